@@ -1,0 +1,112 @@
+"""The `mems-ilc` command: run an experiment, or the paper's four, and write what they measured."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+from . import paper as paper_mod
+from .core.params import ParamError, load_experiment
+
+
+def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: str | None,
+             progress=None, domain_id: int | None = None) -> dict:
+    overrides = {"seed": seed} if seed is not None else None
+    params = load_experiment(config, overrides)
+    if backend == "core":
+        from .core.experiment import run_core
+        summary = run_core(params, progress)
+    else:
+        from .graph import run_graph
+        summary = run_graph(config, params, processes=processes, progress=progress, domain_id=domain_id)
+    if out:
+        os.makedirs(out, exist_ok=True)
+        shutil.copyfile(config, os.path.join(out, "params.yaml"))
+        if seed is not None:
+            with open(os.path.join(out, "params.yaml"), "a") as fh:
+                fh.write(f"# run with --seed {seed}\n")
+        with open(os.path.join(out, "summary.json"), "w") as fh:
+            json.dump(summary, fh, indent=2)
+    return summary
+
+
+def _job(args):
+    key, config, seed, backend, processes, out, domain_id = args
+    t0 = time.perf_counter()
+    summary = _run_one(config, seed, backend, processes, out, None, domain_id)
+    return key, seed, summary, time.perf_counter() - t0
+
+
+def cmd_run(ns) -> int:
+    def progress(line):
+        print(line, flush=True)
+    summary = _run_one(ns.config, ns.seed, ns.backend, ns.processes, ns.out, progress)
+    print(f"wrote {os.path.join(ns.out, 'summary.json')}  (experiment {summary['experiment']}, "
+          f"seed {summary['seed']}, backend {summary['backend']})")
+    return 0
+
+
+def cmd_paper(ns) -> int:
+    seeds = [int(s) for s in ns.seeds.split(",")]
+    cdir = paper_mod.config_dir()
+    jobs = []
+    for i, exp in enumerate(paper_mod.EXPERIMENTS):
+        for s in seeds:
+            out = os.path.join(ns.out, f"{exp.key}_seed{s}")
+            jobs.append((exp.key, os.path.join(cdir, exp.config), s, ns.backend, ns.processes, out,
+                         None if ns.backend == "core" else 100 + len(jobs) % 100))
+    results = {}
+    print(f"running experiments A-D, seeds {ns.seeds}, backend {ns.backend}"
+          f"{' (processes)' if ns.processes else ''}, {ns.jobs} at a time", flush=True)
+    with ProcessPoolExecutor(max_workers=ns.jobs) as pool:
+        for key, seed, summary, secs in pool.map(_job, jobs):
+            f = summary["final"]
+            est = f["rms_estimator_um"]
+            print(f"{key} seed {seed}: {len(summary['trials'])} trials, rms10 {f['rms_10hz_um']:.3f}  "
+                  f"rms100 {f['rms_100hz_um']:.3f}  max {f['max_abs_100hz_um']:.2f}"
+                  f"{'' if est is None else f'  est {est:.3f}'}  ({secs:.1f} s)", flush=True)
+            results.setdefault(key, []).append(summary)
+    text, ok = paper_mod.table(results, seeds)
+    os.makedirs(ns.out, exist_ok=True)
+    with open(os.path.join(ns.out, "table.md"), "w") as fh:
+        fh.write(f"# mems_ilc_ros against the paper (backend {ns.backend})\n\n{text}\n")
+    print()
+    print(text)
+    print(f"\nwrote {os.path.join(ns.out, 'table.md')}")
+    return 0 if ok or not ns.strict else 1
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="mems-ilc", description=__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run one experiment and write DIR/summary.json")
+    r.add_argument("config", help="experiment parameter file (ROS 2 format)")
+    r.add_argument("--out", required=True, help="run directory")
+    r.add_argument("--seed", type=int, default=None, help="override the file's seed")
+    r.add_argument("--backend", choices=("core", "graph"), default="core")
+    r.add_argument("--processes", action="store_true", help="graph: each node in its own OS process")
+    r.set_defaults(func=cmd_run)
+    p = sub.add_parser("paper", help="run experiments A-D and compare with the paper")
+    p.add_argument("--out", default="runs/paper")
+    p.add_argument("--seeds", default="0,1,2,3,4")
+    p.add_argument("--backend", choices=("core", "graph"), default="core")
+    p.add_argument("--processes", action="store_true")
+    p.add_argument("--jobs", type=int, default=2, help="runs at a time")
+    p.add_argument("--strict", action="store_true", help="exit 1 when a figure is off by more than 35 %%")
+    p.set_defaults(func=cmd_paper)
+    ns = ap.parse_args(argv)
+    if getattr(ns, "processes", False) and ns.backend != "graph":
+        ap.error("--processes needs --backend graph")
+    try:
+        return ns.func(ns)
+    except (ParamError, ValueError, FileNotFoundError) as exc:
+        print(f"mems-ilc: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

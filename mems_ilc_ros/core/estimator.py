@@ -1,0 +1,300 @@
+"""Intersample estimation (eq. 6-19) and the residual-driven beta search (eq. 20-21).
+
+The model is scalar per stage: x(k+1) = A_d x(k) + B_d v(k) + w(k), y(k) = x(k) + r(k), with
+v(k) = g(u(k)) u(k) (eq. 4) and B_d = (1 - A_d) beta (eq. 3). Measurements exist only at the
+camera instants (every N-th step) and only where a frame was accepted; the rest are skipped.
+
+The covariance recursion (eq. 11, 12, 14, 16) depends only on Q, R, P0 and the sampling pattern,
+so the gains are computed once per pattern and cached. Given the gains, the filter and the RTS
+smoother are linear in the data and are evaluated in vectorized form:
+
+* the open-loop prediction p(k) (eq. 10 with no updates) is one IIR filter over v,
+* the filter correction d(k) = x(k|k) - p(k) only decays by A_d between frames, so it is a
+  recursion over the frames alone,
+* the smoother correction x(k|kf) - x(k|k) = S(k) [x(k+1|kf) - x(k+1|k)] (eq. 18-19) is a
+  backward recursion over the frames with data-independent products of S(k) in between.
+
+filterpy's rts_smoother ignores B u (its issue #164), which on this driven plant is wrong by
+tens of micrometres; the smoother here uses the stored priors x(k+1|k) that include B_d v(k).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from .plant import discretize, gain, simulate_first_order, static_map
+
+
+class EstimatorError(ValueError):
+    """Bad estimator settings or data."""
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    control_rate_hz: float = 1000.0
+    pole_rad_s: float = 85.0
+    q_um2: float = 1e-4           # model noise variance per step (eq. 11)
+    r_um2: float = 0.0625         # measurement noise variance (eq. 12), (0.25 um)^2
+    x0_um: float = 0.0            # eq. 8: the stage starts at rest
+    p0_um2: float = 1e-6          # eq. 9
+    beta_correction: bool = False
+    beta_update: str = "paper"    # "paper": eq. 21 as printed; "newton": exact step on the affine residual
+    beta_alpha: float = 0.2       # alpha of eq. 21
+    beta_tol_um: float = 0.005    # stop when |mean residual| < tol
+    beta_max_passes: int = 50
+    beta_min: float = 0.5
+    beta_max: float = 2.0
+    g_min_um_per_v: float = 0.5   # guard: eq. 21 divides by g(u_avg); skip when it is smaller
+    use_first_frame: bool = False  # the frame at k = 0 is exposed while the first input already acts
+
+    def validate(self):
+        checks = [
+            (self.control_rate_hz > 0, "control_rate_hz must be > 0"),
+            (self.pole_rad_s > 0, "pole_rad_s must be > 0"),
+            (self.q_um2 > 0, "q_um2 must be > 0"),
+            (self.r_um2 > 0, "r_um2 must be > 0"),
+            (self.p0_um2 >= 0, "p0_um2 must be >= 0"),
+            (self.beta_update in ("paper", "newton"), "beta_update must be 'paper' or 'newton'"),
+            (0 < self.beta_alpha <= 2, "beta_alpha must be in (0, 2]"),
+            (self.beta_tol_um > 0, "beta_tol_um must be > 0"),
+            (self.beta_max_passes >= 1, "beta_max_passes must be >= 1"),
+            (0 < self.beta_min < 1 < self.beta_max, "need 0 < beta_min < 1 < beta_max"),
+            (self.g_min_um_per_v > 0, "g_min_um_per_v must be > 0"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise EstimatorError(msg)
+        return self
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Data-independent part of the filter and smoother for one sampling pattern."""
+
+    meas: np.ndarray      # indices k of the measurements
+    F: np.ndarray         # (K+1,) Kalman gain, eq. 12 (0 where no measurement)
+    M: np.ndarray         # (K+1,) prior variance M(k), eq. 11 (M(0) = P0)
+    Z: np.ndarray         # (K+1,) posterior variance Z(k), eq. 14 / 16
+    S: np.ndarray         # (K,) smoother gain S(k) = Z(k) A_d / M(k+1), eq. 18
+    P: np.ndarray         # (K,) prod of S(l) for l = k .. (next measurement after k) - 1
+    a_pow: np.ndarray     # (K+1,) A_d^k
+    last_le: np.ndarray   # (K+1,) index into meas of the last measurement <= k, -1 if none
+    next_gt: np.ndarray   # (K,) index into meas of the first measurement > k, len(meas) if none
+
+
+@lru_cache(maxsize=256)
+def _gains_cached(steps: int, mask_bytes: bytes, a_d: float, q: float, r: float, p0: float) -> Gains:
+    mask = np.frombuffer(mask_bytes, dtype=bool)
+    F = np.zeros(steps + 1)
+    M = np.empty(steps + 1)
+    Z = np.empty(steps + 1)
+    m = p0
+    for k in range(steps + 1):
+        M[k] = m
+        if mask[k]:
+            f = m / (m + r)         # eq. 12
+            F[k] = f
+            z = (1.0 - f) * m       # eq. 14
+        else:
+            z = m                   # eq. 16
+        Z[k] = z
+        m = a_d * a_d * z + q       # eq. 11
+    S = Z[:-1] * a_d / M[1:]        # eq. 18
+    P = np.empty(steps)
+    acc = 1.0
+    for k in range(steps - 1, -1, -1):
+        acc = S[k] * (1.0 if mask[k + 1] else acc)
+        P[k] = acc
+    meas = np.flatnonzero(mask)
+    last_le = np.searchsorted(meas, np.arange(steps + 1), side="right") - 1
+    next_gt = np.searchsorted(meas, np.arange(steps), side="right")
+    for arr in (F, M, Z, S, P, meas, last_le, next_gt):
+        arr.setflags(write=False)
+    a_pow = a_d ** np.arange(steps + 1)
+    a_pow.setflags(write=False)
+    return Gains(meas, F, M, Z, S, P, a_pow, last_le, next_gt)
+
+
+def gains(mask: np.ndarray, a_d: float, q: float, r: float, p0: float) -> Gains:
+    mask = np.ascontiguousarray(mask, dtype=bool)
+    return _gains_cached(len(mask) - 1, mask.tobytes(), float(a_d), float(q), float(r), float(p0))
+
+
+@dataclass
+class FilterPass:
+    """One forward pass: priors x(k|k-1), posteriors x(k|k) and the residuals of eq. 20."""
+
+    x_prior: np.ndarray     # (g, K+1)
+    x_filt: np.ndarray      # (g, K+1)
+    residual: np.ndarray    # (g, n_meas) y(k) - x(k|k-1) at the measurements
+    correction: np.ndarray  # (g, n_meas) D_i = x(m_i|m_i) - p(m_i)
+
+
+def _frame_recursion(G: Gains, y_meas, p_meas):
+    """D_i = A^{m_i - m_{i-1}} D_{i-1} + F (y - p - A^{..} D_{i-1}); returns residuals and D."""
+    g, n = y_meas.shape
+    D = np.zeros((g, n))
+    res = np.zeros((g, n))
+    d = np.zeros(g)
+    prev = None
+    for i, k in enumerate(G.meas):
+        dp = d * G.a_pow[k - prev] if prev is not None else d
+        res[:, i] = y_meas[:, i] - p_meas[:, i] - dp    # eq. 20
+        d = dp + G.F[k] * res[:, i]                      # eq. 13
+        D[:, i] = d
+        prev = k
+    return res, D
+
+
+def forward(G: Gains, p: np.ndarray, y: np.ndarray) -> FilterPass:
+    """Kalman filter (eq. 10-16) for open-loop prediction p (g, K+1) and measurements y (g, K+1)."""
+    meas = G.meas
+    res, D = _frame_recursion(G, y[:, meas], p[:, meas])
+    steps = p.shape[1] - 1
+    k = np.arange(steps + 1)
+    li = G.last_le
+    has = li >= 0
+    corr = np.zeros_like(p)
+    if len(meas):
+        corr[:, has] = D[:, li[has]] * G.a_pow[k[has] - meas[li[has]]]
+    x_filt = p + corr
+    x_prior = p.copy()
+    x_prior[:, 1:] += corr[:, :-1] * G.a_pow[1]          # eq. 10 on the correction: A_d d(k-1)
+    return FilterPass(x_prior, x_filt, res, D)
+
+
+def smooth(G: Gains, fp: FilterPass) -> np.ndarray:
+    """RTS smoother (eq. 18-19) with the stored priors: x(k|kf), shape (g, K+1)."""
+    x_filt = fp.x_filt
+    g, kp1 = x_filt.shape
+    steps = kp1 - 1
+    n = len(G.meas)
+    c = fp.residual * G.F[G.meas]                  # x(m|m) - x(m|m-1) at each frame
+    E = np.zeros((g, n + 1))                       # E_i = x(m_i|kf) - x(m_i|m_i - 1); E_n = 0
+    for i in range(n - 1, -1, -1):
+        k = G.meas[i]
+        E[:, i] = c[:, i] + (G.P[k] * E[:, i + 1] if k < steps else 0.0)
+    # e(k) = x(k|kf) - x(k|k-1): P(k) E_next between frames (0 after the last), E_i at frame i
+    e = np.append(G.P, 0.0) * E[:, np.append(G.next_gt, n)]
+    e[:, G.meas] = E[:, :n]
+    delta = np.zeros_like(x_filt)
+    delta[:, :-1] = G.S * e[:, 1:]                  # eq. 19
+    return x_filt + delta
+
+
+@dataclass
+class EstimateResult:
+    """What the estimator hands to the ILC for one trial."""
+
+    x_smooth: np.ndarray       # (n, K+1) um, x(k|kf)
+    x_filt: np.ndarray         # (n, K+1) um, x(k|k)
+    beta: np.ndarray           # (n,) correction factor used for the estimate
+    mean_residual: np.ndarray  # (n,) um, mean of eq. 20 at the final beta
+    passes: np.ndarray         # (n,) beta search passes
+    notes: list                # per stage: why the search stopped ("" when it converged)
+
+
+class Estimator:
+    """Kalman filter + RTS smoother + beta search for n stages at the control rate."""
+
+    def __init__(self, params: EstimatorParams):
+        self.params = params.validate()
+        self.dt = 1.0 / params.control_rate_hz
+        self.a_d, self.b_unit = discretize(self.dt, params.pole_rad_s)
+
+    def gains_for(self, mask):
+        p = self.params
+        return gains(mask, self.a_d, p.q_um2, p.r_um2, p.p0_um2)
+
+    def open_loop_unit(self, u):
+        """s(k): model response to v = h(u) from rest with beta = 1, (n, K+1)."""
+        return simulate_first_order(static_map(u), self.a_d, self.b_unit, 0.0)
+
+    def run(self, u, y, beta_prev) -> EstimateResult:
+        """u: (n, K) applied volts; y: (n, K+1) measured um, NaN where there is no frame."""
+        p = self.params
+        u = np.atleast_2d(np.asarray(u, dtype=float))
+        y = np.atleast_2d(np.asarray(y, dtype=float))
+        n, steps = u.shape
+        if y.shape != (n, steps + 1):
+            raise EstimatorError(f"measurements have shape {y.shape}, expected {(n, steps + 1)}")
+        if not np.all(np.isfinite(u)):
+            raise EstimatorError("applied input has non-finite values")
+        beta = np.broadcast_to(np.asarray(beta_prev, dtype=float), (n,)).copy()
+        s = self.open_loop_unit(u)
+        free = p.x0_um * self.a_d ** np.arange(steps + 1)
+        xs = np.empty((n, steps + 1))
+        xf = np.empty((n, steps + 1))
+        mean_res = np.zeros(n)
+        passes = np.zeros(n, int)
+        notes = [""] * n
+        masks = np.isfinite(y)
+        if not p.use_first_frame:
+            masks[:, 0] = False  # x(0) comes from eq. 8-9 (the stage starts at rest)
+        groups = {}
+        for i in range(n):
+            groups.setdefault(masks[i].tobytes(), []).append(i)
+        for key, idx in groups.items():
+            idx = np.array(idx)
+            G = self.gains_for(masks[idx[0]])
+            yy = np.where(masks[idx], y[idx], 0.0)
+            if p.beta_correction:
+                beta[idx], passes[idx], g_notes = self._beta_search(G, u[idx], yy, s[idx], free, beta[idx])
+                for j, note in zip(idx, g_notes):
+                    notes[j] = note
+            fp = forward(G, free + beta[idx, None] * s[idx], yy)
+            xf[idx] = fp.x_filt
+            xs[idx] = smooth(G, fp)
+            mean_res[idx] = fp.residual.mean(axis=1) if len(G.meas) else np.nan
+            if len(G.meas) == 0:
+                for j in idx:
+                    notes[j] = "no measurements: open-loop estimate"
+        return EstimateResult(xs, xf, beta, mean_res, passes, notes)
+
+    def _beta_search(self, G: Gains, u, y, s, free, beta):
+        """eq. 21 iterated: beta_{n+1} = beta_n + alpha ybar_n / g(u_avg), per stage."""
+        p = self.params
+        g_cnt = len(beta)
+        notes = [""] * g_cnt
+        passes = np.zeros(g_cnt, int)
+        if len(G.meas) == 0:
+            return beta, passes, ["no measurements: beta kept"] * g_cnt
+        meas = G.meas
+        y_m = y[:, meas]
+        # residual is affine in beta: ybar(beta) = a - b beta (two recursions give a and b)
+        res_y, _ = _frame_recursion(G, y_m, np.broadcast_to(free[meas], y_m.shape))
+        res_s, _ = _frame_recursion(G, np.zeros_like(y_m), -s[:, meas])
+        a = res_y.mean(axis=1)
+        b = res_s.mean(axis=1)
+        u_avg = u.mean(axis=1)
+        g_avg = gain(u_avg)
+        active = np.ones(g_cnt, bool)
+        for i in range(g_cnt):
+            if abs(g_avg[i]) < p.g_min_um_per_v:
+                active[i] = False
+                notes[i] = f"beta search skipped: |g(u_avg)| = {abs(g_avg[i]):.3g} < {p.g_min_um_per_v} um/V"
+        for _ in range(p.beta_max_passes):
+            ybar = a - b * beta
+            done = np.abs(ybar) < p.beta_tol_um
+            active &= ~done
+            if not active.any():
+                break
+            if p.beta_update == "paper":
+                step = p.beta_alpha * ybar / g_avg                       # eq. 21
+            else:
+                step = p.beta_alpha * np.divide(ybar, b, out=np.zeros_like(ybar), where=b != 0)
+            beta = np.where(active, beta + step, beta)
+            passes += active
+            clipped = (beta < p.beta_min) | (beta > p.beta_max)
+            for i in np.flatnonzero(clipped & active):
+                notes[i] = f"beta {beta[i]:.4g} left [{p.beta_min}, {p.beta_max}]: clamped, search stopped"
+            beta = np.clip(beta, p.beta_min, p.beta_max)
+            active &= ~clipped
+        else:
+            ybar = a - b * beta
+            for i in np.flatnonzero(np.abs(ybar) >= p.beta_tol_um):
+                if not notes[i]:
+                    notes[i] = f"beta search hit {p.beta_max_passes} passes, |mean residual| = {abs(ybar[i]):.4g} um"
+        return beta, passes, notes

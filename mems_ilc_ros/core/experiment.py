@@ -1,0 +1,220 @@
+"""Experiments: the pieces each node runs, built from its parameters, and the in-process core runner.
+
+The node graph builds the very same objects from the very same parameter blocks (params.py), so
+the core runner and the graph compute the same numbers for a given seed.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import ilc as ilc_mod
+from .estimator import Estimator, EstimatorParams
+from .metrics import trial_metrics
+from .params import load_experiment
+from .plant import TrialTruth, TrueStage, TrueStageParams, exposure_times
+from .references import TimeGrid, build
+from .vision import Camera, CameraParams
+
+METRIC_KEYS = ("rms_10hz_um", "rms_100hz_um", "max_abs_100hz_um", "rms_estimator_um")
+
+
+@dataclass
+class Rates:
+    """The control grid and how the camera and ground truth sample it."""
+
+    grid: TimeGrid
+    n_per_frame: int   # N = f_i / f_c
+    n_per_truth: int   # f_i / f_g
+
+    @classmethod
+    def from_params(cls, p: dict):
+        grid = TimeGrid(p["control_rate_hz"], p["duration_s"])
+        return cls(grid, int(round(p["control_rate_hz"] / p["camera_rate_hz"])),
+                   int(round(p["control_rate_hz"] / p["ground_truth_rate_hz"])))
+
+    @property
+    def steps(self) -> int:
+        return self.grid.steps
+
+    @property
+    def frame_steps(self) -> np.ndarray:
+        """Control steps k of the camera triggers: 0, N, 2N, ..., K."""
+        return np.arange(0, self.steps + 1, self.n_per_frame)
+
+    @property
+    def truth_steps(self) -> np.ndarray:
+        return np.arange(0, self.steps + 1, self.n_per_truth)
+
+
+@dataclass
+class StageSim:
+    """What stage_node runs: the true stage, the trigger instants and the exposure positions."""
+
+    rates: Rates
+    stage: TrueStage
+    exposure_s: float
+    exposure_samples: int
+
+    @classmethod
+    def from_params(cls, p: dict):
+        rates = Rates.from_params(p)
+        tp = TrueStageParams(gain=p["true_gain"], shape_slope_per_v=p["true_shape_slope_per_v"],
+                             shape_pivot_v=p["true_shape_pivot_v"], pole_rad_s=p["true_pole_rad_s"],
+                             wear_per_trial=p["wear_per_trial"], contact_spread=p["contact_spread"],
+                             stage_gain_spread=p["stage_gain_spread"],
+                             stage_shape_spread_per_v=p["stage_shape_spread_per_v"])
+        stage = TrueStage(rates.grid.dt, tp, p["n_stages"], p["seed"], p["v_max_v"])
+        return cls(rates, stage, p["exposure_s"], p["exposure_samples"])
+
+    def run(self, u, trial: int) -> TrialTruth:
+        return self.stage.run(u, trial)
+
+    def exposure(self, truth: TrialTruth, trial: int, frame: int) -> np.ndarray:
+        """(n, M) positions over the exposure of frame `frame` (um)."""
+        t = self.rates.frame_steps[frame] * self.rates.grid.dt
+        return self.stage.position_at(truth, exposure_times(t, self.exposure_s, self.exposure_samples), trial)
+
+
+def camera_from_params(p: dict) -> Camera:
+    cp = CameraParams(um_per_px=p["um_per_px"], width_px=p["width_px"], height_px=p["height_px"],
+                      blur_sigma_px=p["blur_sigma_px"], background_dn=p["background_dn"],
+                      pattern_dn=p["pattern_dn"], shot_noise_gain=p["shot_noise_gain"],
+                      read_noise_dn=p["read_noise_dn"], jitter_um=p["jitter_um"],
+                      score_threshold=p["score_threshold"], travel_min_um=p["travel_min_um"],
+                      travel_max_um=p["travel_max_um"], search_margin_um=p["search_margin_um"])
+    return Camera(cp, p["n_stages"], p["seed"])
+
+
+def estimator_from_params(p: dict) -> Estimator:
+    keys = EstimatorParams.__dataclass_fields__
+    return Estimator(EstimatorParams(**{k: p[k] for k in keys if k in p}))
+
+
+@dataclass
+class TrialRecord:
+    trial: int
+    metrics: list            # per stage dicts of METRIC_KEYS
+    beta: np.ndarray | None  # per stage, estimator mode with beta correction
+    clipped: int             # samples the learner held at a limit for the next trial
+
+    def summary(self) -> dict:
+        out = {"trial": self.trial}
+        for key in METRIC_KEYS:
+            vals = [m[key] for m in self.metrics]
+            out[key] = None if vals[0] is None else float(np.mean(vals))
+        out["beta"] = None if self.beta is None else float(np.mean(self.beta))
+        if len(self.metrics) > 1:
+            out["stages"] = [dict(m, beta=None if self.beta is None else float(self.beta[i]))
+                             for i, m in enumerate(self.metrics)]
+        return out
+
+
+@dataclass
+class Learner:
+    """What ilc_node runs: reference, eq. 5 in the chosen mode, scores, trial bookkeeping."""
+
+    rates: Rates
+    reference: np.ndarray       # (n, K+1) um
+    gamma: float
+    mode: str
+    first: str
+    v_max: float
+    bound: ilc_mod.ConvergenceReport
+    records: list = field(default_factory=list)
+
+    @classmethod
+    def from_params(cls, p: dict, warn=print):
+        rates = Rates.from_params(p)
+        r = build(rates.grid, p["reference_kind"], amplitude_um=p["reference_amplitude_um"],
+                  offset_um=p["reference_offset_um"], frequency_hz=p["reference_frequency_hz"],
+                  csv_path=p["reference_csv"], n_stages=p["n_stages"],
+                  phase_step_rad=p["reference_phase_step_rad"])
+        bound = ilc_mod.convergence_check(p["gamma"], r, p["v_max_v"])
+        if not bound.ok:
+            if p["bound_policy"] == "error":
+                raise ilc_mod.ConvergenceError(bound.text() + "; lower gamma or set bound_policy: warn")
+            warn("warning: " + bound.text())
+        return cls(rates, r, p["gamma"], p["mode"], p["first_input"], p["v_max_v"], bound)
+
+    def first_input(self) -> np.ndarray:
+        return ilc_mod.first_input(self.reference, self.first, self.v_max, self.mode, self.rates.n_per_frame)
+
+    def learn(self, u, y_frames, x_est) -> ilc_mod.Update:
+        """Next trial's input from this trial's frames (measurement) or estimate (estimator)."""
+        if self.mode == "estimator":
+            return ilc_mod.update_estimator(u, self.reference - x_est, self.gamma, self.v_max)
+        e = self.reference[:, self.rates.frame_steps] - y_frames
+        return ilc_mod.update_measurement(u, e, self.rates.n_per_frame, self.gamma, self.v_max)
+
+    def score(self, x_true, y_frames, x_est):
+        return trial_metrics(self.reference, x_true, y_frames, self.rates.n_per_frame,
+                             self.rates.n_per_truth, x_est)
+
+
+def frames_to_samples(y_frames: np.ndarray, rates: Rates) -> np.ndarray:
+    """Measurements on the control grid (n, K+1): values at the frame steps, NaN elsewhere."""
+    y = np.full((y_frames.shape[0], rates.steps + 1), np.nan)
+    y[:, rates.frame_steps] = y_frames
+    return y
+
+
+def summary_dict(experiment: str, seed: int, backend: str, records: list) -> dict:
+    trials = [r.summary() for r in records]
+    return {"experiment": experiment, "seed": seed, "backend": backend, "trials": trials,
+            "final": dict(trials[-1]) if trials else None}
+
+
+def run_core(params: dict, progress=None) -> dict:
+    """Run every trial of an experiment in-process, without ROS. Returns the summary dict."""
+    sp, cp, ep, ip = (params[n] for n in ("stage_node", "camera_node", "estimator_node", "ilc_node"))
+    sim = StageSim.from_params(sp)
+    cam = camera_from_params(cp)
+    est = estimator_from_params(ep) if ip["mode"] == "estimator" else None
+    learner = Learner.from_params(ip, warn=progress or print)
+    rates = learner.rates
+    n = ip["n_stages"]
+    beta = np.ones(n)
+    u = learner.first_input()
+    records = []
+    for trial in range(1, ip["trials"] + 1):
+        t0 = time.perf_counter()
+        truth = sim.run(u, trial)
+        y_frames = np.full((n, len(rates.frame_steps)), np.nan)
+        for f in range(len(rates.frame_steps)):
+            _, m = cam.measure(sim.exposure(truth, trial, f), trial, f)
+            y_frames[:, f] = np.where(m.accepted, m.x_um, np.nan)
+        x_est = None
+        beta_out = None
+        if est is not None:
+            er = est.run(truth.u_applied, frames_to_samples(y_frames, rates), beta)
+            x_est = er.x_smooth
+            if ep["beta_correction"]:
+                beta = er.beta
+                beta_out = beta.copy()
+        upd = learner.learn(u, y_frames, x_est)
+        rec = TrialRecord(trial, learner.score(truth.x, y_frames, x_est), beta_out, upd.clipped)
+        records.append(rec)
+        if progress:
+            progress(progress_line(rec, ip["trials"], time.perf_counter() - t0))
+        u = upd.u_next
+    return summary_dict(ip["experiment"], ip["seed"], "core", records)
+
+
+def progress_line(rec: TrialRecord, total: int, seconds: float) -> str:
+    s = rec.summary()
+    parts = [f"trial {rec.trial:3d}/{total}", f"rms10 {s['rms_10hz_um']:.3f} um",
+             f"rms100 {s['rms_100hz_um']:.3f} um", f"max {s['max_abs_100hz_um']:.2f} um"]
+    if s["rms_estimator_um"] is not None:
+        parts.append(f"est {s['rms_estimator_um']:.3f} um")
+    if s["beta"] is not None:
+        parts.append(f"beta {s['beta']:.4f}")
+    parts.append(f"{seconds * 1e3:.0f} ms")
+    return "  ".join(parts)
+
+
+def run_file(path: str, seed: int | None = None, progress=None) -> dict:
+    overrides = {"seed": seed} if seed is not None else None
+    return run_core(load_experiment(path, overrides), progress)

@@ -1,0 +1,90 @@
+"""P-type iterative learning control (eq. 5): u_{j+1}(k) = u_j(k) + gamma e_j(k+1).
+
+Two modes, as in the paper's experiments:
+* estimator (C, D): e is r - x(k|kf) at the control rate; every sample is learned.
+* measurement (A, B): e exists only at the camera instants k = mN; the input at k = mN learns from
+  e((m+1)N) and is held (zero-order hold) over the N steps up to the next frame. A missing or
+  rejected frame leaves the input of that interval unchanged.
+The learned input is kept inside [0, v_max]; how many samples hit a limit is reported.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .plant import U_MONOTONIC, inverse_static_map, static_slope
+
+
+class ConvergenceError(ValueError):
+    """gamma h'(u) leaves (0, 2) over the reference's range: P-ILC would not converge monotonically."""
+
+
+@dataclass
+class ConvergenceReport:
+    gamma: float
+    u_lo: float
+    u_hi: float
+    lo: float            # min over the range of gamma h'(u)
+    hi: float            # max over the range
+    ok: bool
+
+    def text(self):
+        verdict = "ok" if self.ok else "VIOLATED"
+        return (f"convergence bound 0 < gamma h'(u) < 2 over u in [{self.u_lo:.3f}, {self.u_hi:.3f}] V: "
+                f"gamma h' in [{self.lo:.3f}, {self.hi:.3f}] ({verdict})")
+
+
+def convergence_check(gamma: float, r_um: np.ndarray, v_max: float, skip_first: bool = True) -> ConvergenceReport:
+    """Check the monotonic-convergence bound over the voltages that track the reference's range."""
+    r = np.asarray(r_um)[..., 1:] if skip_first else np.asarray(r_um)
+    u_lo, u_hi = inverse_static_map([max(float(r.min()), 0.0), float(r.max())], v_max)
+    u = np.linspace(max(u_lo, U_MONOTONIC), u_hi, 512)
+    slope = gamma * static_slope(u)
+    lo, hi = float(slope.min()), float(slope.max())
+    return ConvergenceReport(gamma, float(u_lo), float(u_hi), lo, hi, bool(lo > 0 and hi < 2))
+
+
+def first_input(r_um: np.ndarray, kind: str, v_max: float, mode: str, n_per_frame: int) -> np.ndarray:
+    """Trial-1 input (n, K): zero (the paper) or the inverse gain curve of the shifted reference."""
+    r = np.atleast_2d(r_um)
+    n, kp1 = r.shape
+    steps = kp1 - 1
+    if kind == "zero":
+        return np.zeros((n, steps))
+    if kind != "inverse":
+        raise ValueError(f"unknown first_input {kind!r}")
+    if mode == "estimator":
+        return np.clip(inverse_static_map(r[:, 1:], v_max), 0.0, v_max)
+    u = np.zeros((n, steps))
+    for k0 in range(0, steps, n_per_frame):
+        target = r[:, min(k0 + n_per_frame, steps)]
+        u[:, k0:k0 + n_per_frame] = inverse_static_map(target, v_max)[:, None]
+    return np.clip(u, 0.0, v_max)
+
+
+@dataclass
+class Update:
+    u_next: np.ndarray   # (n, K)
+    clipped: int         # samples held at 0 or v_max
+
+
+def update_estimator(u: np.ndarray, e_full: np.ndarray, gamma: float, v_max: float) -> Update:
+    """eq. 5 at the control rate: e_full (n, K+1) = r - x(k|kf)."""
+    raw = u + gamma * e_full[:, 1:]
+    out = np.clip(raw, 0.0, v_max)
+    return Update(out, int(np.count_nonzero(out != raw)))
+
+
+def update_measurement(u: np.ndarray, e_frames: np.ndarray, n_per_frame: int, gamma: float, v_max: float) -> Update:
+    """eq. 5 at the camera rate with ZOH: e_frames (n, F) = r - y at k = 0, N, 2N, ..., NaN if no frame."""
+    out = u.copy()
+    steps = u.shape[1]
+    for m, k0 in enumerate(range(0, steps, n_per_frame)):
+        if m + 1 >= e_frames.shape[1]:
+            break
+        e = e_frames[:, m + 1]
+        ok = np.isfinite(e)
+        out[ok, k0:k0 + n_per_frame] = u[ok, k0:k0 + n_per_frame] + gamma * e[ok, None]
+    clipped = np.clip(out, 0.0, v_max)
+    return Update(clipped, int(np.count_nonzero(clipped != out)))

@@ -1,0 +1,207 @@
+"""Stage models: the paper's nominal LPV model (eq. 1-4) and a simulated "true" stage.
+
+Units inside the core: micrometres (position), volts (input), seconds (time).
+Arrays of stages are handled throughout: inputs have shape (n_stages, K).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .rng import stream
+
+# eq. 2: g(u) = -0.000144u^6 + 0.00532u^5 - 0.0634u^4 + 0.268u^3 + 0.00588u^2 - 0.125u + 0.0237 (um/V)
+GAIN_POLY = np.array([-0.000144, 0.00532, -0.0634, 0.268, 0.00588, -0.125, 0.0237])
+GAIN_POLY_DERIV = np.polyder(GAIN_POLY)
+POLE_RAD_S = 85.0  # eq. 1: (1/85) x' + x = beta g(u) u
+V_MAX_DEFAULT = 10.0
+# h(u) = g(u) u has a local minimum here; it is increasing on [U_MONOTONIC, 10 V].
+U_MONOTONIC = 0.45
+
+
+class InputError(ValueError):
+    """An input voltage profile that cannot be applied."""
+
+
+def gain(u):
+    """g(u) of eq. 2, um/V."""
+    return np.polyval(GAIN_POLY, u)
+
+
+def static_map(u):
+    """h(u) = g(u) u, the static displacement (eq. 4 with beta = 1), um."""
+    u = np.asarray(u, dtype=float)
+    return np.polyval(GAIN_POLY, u) * u
+
+
+def static_slope(u):
+    """h'(u) = g'(u) u + g(u), um/V."""
+    u = np.asarray(u, dtype=float)
+    return np.polyval(GAIN_POLY_DERIV, u) * u + np.polyval(GAIN_POLY, u)
+
+
+def inverse_static_map(x_um, v_max=V_MAX_DEFAULT):
+    """u with h(u) = x on the increasing branch [U_MONOTONIC, v_max]; clipped to that branch."""
+    grid = np.linspace(U_MONOTONIC, v_max, 4001)
+    return np.interp(np.asarray(x_um, dtype=float), static_map(grid), grid)
+
+
+def discretize(dt, pole_rad_s=POLE_RAD_S, beta=1.0):
+    """Exact zero-order-hold discretization of eq. 1 (eq. 3): A_d = e^{-p dt}, B_d = (1 - A_d) beta."""
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be positive and finite, got {dt!r}")
+    a_d = float(np.exp(-pole_rad_s * dt))
+    return a_d, (1.0 - a_d) * beta
+
+
+@dataclass
+class ClipReport:
+    """What the input interlock changed: counts per stage, never hidden."""
+
+    nonfinite: np.ndarray
+    below: np.ndarray
+    above: np.ndarray
+
+    @property
+    def total(self) -> int:
+        return int(self.nonfinite.sum() + self.below.sum() + self.above.sum())
+
+    def as_dict(self):
+        return {"nonfinite": int(self.nonfinite.sum()), "below_zero": int(self.below.sum()),
+                "above_v_max": int(self.above.sum()), "total": self.total}
+
+
+def clip_input(u, v_max=V_MAX_DEFAULT):
+    """Interlock: map every sample into [0, v_max]; NaN/inf become 0 V. Returns (u_clipped, ClipReport)."""
+    u = np.atleast_2d(np.asarray(u, dtype=float))
+    nonfinite = ~np.isfinite(u)
+    safe = np.where(nonfinite, 0.0, u)
+    below = (safe < 0.0)
+    above = (safe > v_max)
+    out = np.clip(safe, 0.0, v_max)
+    return out, ClipReport(nonfinite.sum(axis=1), below.sum(axis=1), above.sum(axis=1))
+
+
+def simulate_first_order(v, a_d, b_d, x0=0.0):
+    """x(k+1) = a_d x(k) + b_d v(k) for v of shape (n, K); returns x of shape (n, K+1).
+
+    a_d and b_d may be scalars or per-stage arrays of shape (n,).
+    """
+    from scipy.signal import lfilter
+
+    v = np.atleast_2d(v)
+    n, k_len = v.shape
+    a_d = np.broadcast_to(np.asarray(a_d, dtype=float), (n,))
+    b_d = np.broadcast_to(np.asarray(b_d, dtype=float), (n,))
+    x0 = np.broadcast_to(np.asarray(x0, dtype=float), (n,))
+    x = np.empty((n, k_len + 1))
+    x[:, 0] = x0
+    for i in range(n):
+        y, _ = lfilter([b_d[i]], [1.0, -a_d[i]], v[i], zi=[a_d[i] * x0[i]])
+        x[i, 1:] = y
+    return x
+
+
+@dataclass
+class NominalModel:
+    """The identified model of eq. 1-4 at control step dt, with correction factor beta per stage."""
+
+    dt: float
+    pole_rad_s: float = POLE_RAD_S
+
+    @property
+    def a_d(self):
+        return discretize(self.dt, self.pole_rad_s)[0]
+
+    @property
+    def b_d_unit(self):
+        """B_d for beta = 1 (eq. 3)."""
+        return discretize(self.dt, self.pole_rad_s)[1]
+
+    def simulate(self, u, beta=1.0, x0=0.0):
+        v = static_map(np.atleast_2d(u))  # eq. 4
+        return simulate_first_order(v, self.a_d, self.b_d_unit * np.asarray(beta, dtype=float), x0)
+
+
+@dataclass
+class TrueStageParams:
+    """How the simulated device differs from the fit (calibration notes: c = 0.97, s = 0.02/V)."""
+
+    gain: float = 0.97                 # hidden uniform gain factor c
+    shape_slope_per_v: float = 0.02    # shape error s: static map c h(u) (1 + s (u - shape_pivot_v))
+    shape_pivot_v: float = 4.5
+    pole_rad_s: float = POLE_RAD_S     # true pole (the fit says 85 rad/s)
+    wear_per_trial: float = 0.0        # relative gain loss per trial (contact wear)
+    contact_spread: float = 0.0        # relative std of a seeded per-trial contact-resistance factor
+    stage_gain_spread: float = 0.0     # relative std of a per-stage fixed gain (arrays)
+    stage_shape_spread_per_v: float = 0.0  # std of the per-stage shape slope around shape_slope_per_v
+
+
+@dataclass
+class TrialTruth:
+    """One trial as the true stage ran it."""
+
+    u_applied: np.ndarray  # (n, K) volts after the interlock
+    x: np.ndarray          # (n, K+1) um at the control instants
+    clip: ClipReport
+    static_gain: np.ndarray  # (n,) the trial's gain factor (wear x contact x stage)
+
+
+@dataclass
+class TrueStage:
+    """Simulated device: exact ZOH simulation at the control rate with hidden model error."""
+
+    dt: float
+    params: TrueStageParams = field(default_factory=TrueStageParams)
+    n_stages: int = 1
+    seed: int = 0
+    v_max: float = V_MAX_DEFAULT
+
+    def __post_init__(self):
+        rng = stream(self.seed, "stage-array")
+        p = self.params
+        self.stage_gain = 1.0 + p.stage_gain_spread * rng.standard_normal(self.n_stages)
+        self.stage_slope = p.shape_slope_per_v + p.stage_shape_spread_per_v * rng.standard_normal(self.n_stages)
+
+    def trial_gain(self, trial: int) -> np.ndarray:
+        """Gain factor of trial j (1-based): wear lowers it, contact resistance scatters it."""
+        p = self.params
+        contact = 1.0 + p.contact_spread * stream(self.seed, "contact", trial).standard_normal(self.n_stages)
+        wear = (1.0 - p.wear_per_trial) ** (trial - 1)
+        return p.gain * self.stage_gain * wear * contact
+
+    def static_map(self, u, trial: int):
+        """True static displacement for input u (n, K)."""
+        u = np.atleast_2d(u)
+        c = self.trial_gain(trial)[:, None]
+        shape = 1.0 + self.stage_slope[:, None] * (u - self.params.shape_pivot_v)
+        return c * static_map(u) * shape
+
+    def run(self, u, trial: int, x0=0.0) -> TrialTruth:
+        u = np.atleast_2d(np.asarray(u, dtype=float))
+        if u.shape[0] != self.n_stages:
+            raise InputError(f"input has {u.shape[0]} stages, the stage has {self.n_stages}")
+        u_applied, report = clip_input(u, self.v_max)
+        a_d, b_d = discretize(self.dt, self.params.pole_rad_s)
+        x = simulate_first_order(self.static_map(u_applied, trial), a_d, b_d, x0)
+        return TrialTruth(u_applied, x, report, self.trial_gain(trial))
+
+    def position_at(self, truth: TrialTruth, t, trial: int):
+        """Exact position at arbitrary times t (s, array) within the trial: the fine-grid position.
+
+        Within a control step the input is held, so x relaxes exponentially towards its static value.
+        Returns (n, len(t)).
+        """
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        k_len = truth.u_applied.shape[1]
+        k = np.clip(np.floor(t / self.dt + 1e-9).astype(int), 0, k_len - 1)
+        tau = t - k * self.dt
+        x_ss = self.static_map(truth.u_applied, trial)[:, k]
+        decay = np.exp(-self.params.pole_rad_s * tau)
+        return x_ss + (truth.x[:, k] - x_ss) * decay
+
+
+def exposure_times(t_trigger: float, exposure_s: float, samples: int) -> np.ndarray:
+    """Sub-instants (midpoints) of an exposure that starts at the trigger instant."""
+    return t_trigger + (np.arange(samples) + 0.5) * (exposure_s / samples)

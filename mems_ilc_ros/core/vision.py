@@ -1,0 +1,308 @@
+"""Synthetic camera frames of the device tips and an OpenCV pattern matcher.
+
+Pixel convention: pixel (row i, column j) has its centre at (x = j, y = i) in pixel units.
+Devices move along +x. Every device in the frame has its own rest position (a layout), so
+one frame can show an array of stages.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.special import erf
+
+from .rng import stream
+
+SQRT2 = np.sqrt(2.0)
+
+
+class VisionError(ValueError):
+    """Bad camera or matcher settings."""
+
+
+@dataclass
+class CameraParams:
+    um_per_px: float = 0.35
+    width_px: int = 1280
+    height_px: int = 1024
+    blur_sigma_px: float = 1.2          # optical blur (Gaussian PSF)
+    background_dn: float = 40.0
+    pattern_dn: float = 150.0           # brightness of the device above the background
+    shot_noise_gain: float = 0.25       # shot-noise variance per DN of signal
+    read_noise_dn: float = 2.0
+    jitter_um: float = 0.22             # scene vibration (std of a common frame offset, x and y)
+    score_threshold: float = 0.5
+    travel_min_um: float = -5.0         # where the matcher looks for a tip along x
+    travel_max_um: float = 75.0
+    search_margin_um: float = 4.0       # extra search margin (x) and lateral window (y)
+
+    def validate(self):
+        checks = [
+            (self.um_per_px > 0, "um_per_px must be > 0"),
+            (self.width_px >= 64 and self.height_px >= 64, "frame must be at least 64x64 px"),
+            (self.blur_sigma_px >= 0.3, "blur_sigma_px must be >= 0.3"),
+            (self.shot_noise_gain >= 0 and self.read_noise_dn >= 0 and self.jitter_um >= 0,
+             "noise levels must be >= 0"),
+            (0 < self.score_threshold < 1, "score_threshold must be in (0, 1)"),
+            (self.travel_max_um > self.travel_min_um, "travel_max_um must exceed travel_min_um"),
+            (self.search_margin_um > 0, "search_margin_um must be > 0"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise VisionError(msg)
+        return self
+
+
+@dataclass(frozen=True)
+class TipPattern:
+    """The device tip as seen from above: a bright paddle with a dark window, in um.
+
+    Coordinates are relative to the tip (x = 0 at the paddle's leading edge).
+    """
+
+    paddle: tuple = (-18.0, 0.0, -5.0, 5.0)   # x0, x1, y0, y1
+    hole: tuple = (-11.0, -5.0, -2.0, 2.0)
+
+    def extent_um(self):
+        x0, x1, y0, y1 = self.paddle
+        return x0, x1, y0, y1
+
+
+def _box_profile(centres_px, a_px, b_px, sigma_px):
+    """Box [a, b] blurred by a Gaussian and integrated over each unit pixel: values in [0, 1]."""
+    def psi(z):  # antiderivative of the normal CDF
+        return z * 0.5 * (1.0 + erf(z / SQRT2)) + np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
+
+    lo = centres_px - 0.5
+    hi = centres_px + 0.5
+    s = sigma_px
+    return s * (psi((hi - a_px) / s) - psi((lo - a_px) / s) - psi((hi - b_px) / s) + psi((lo - b_px) / s))
+
+
+_NORMAL_TABLE = None
+
+
+def _normal_noise(rng, shape):
+    """Standard normal noise, fast: 16-bit uniform indices into a table of normal quantiles."""
+    global _NORMAL_TABLE
+    if _NORMAL_TABLE is None:
+        from scipy.special import ndtri
+        _NORMAL_TABLE = ndtri((np.arange(65536) + 0.5) / 65536).astype(np.float32)
+    count = int(np.prod(shape))
+    idx = np.frombuffer(rng.bytes(2 * count), dtype=np.uint16).reshape(shape)
+    return _NORMAL_TABLE[idx]
+
+
+def array_layout(n_stages: int, params: CameraParams, pattern: TipPattern = TipPattern()):
+    """Rest positions (px) of the tip of each device: up to 4 columns, rows as needed."""
+    upp = params.um_per_px
+    x0, x1, y0, y1 = pattern.extent_um()
+    margin = params.search_margin_um
+    span_x = ((x1 - x0) + (params.travel_max_um - params.travel_min_um) + 2 * margin) / upp + 12
+    span_y = ((y1 - y0) + 2 * margin) / upp + 8
+    cols = max(1, min(n_stages, int(params.width_px // span_x)))
+    rows = -(-n_stages // cols)
+    if rows * span_y > params.height_px or cols == 0:
+        raise VisionError(f"{n_stages} devices do not fit a {params.width_px}x{params.height_px} frame "
+                          f"({cols} columns x {int(params.height_px // span_y)} rows at most)")
+    pitch_x = params.width_px / cols
+    pitch_y = params.height_px / rows
+    out = np.empty((n_stages, 2))
+    for i in range(n_stages):
+        c, r = i % cols, i // cols
+        left = c * pitch_x + (pitch_x - span_x) / 2 + 6
+        out[i, 0] = np.floor(left + (-x0 + margin - params.travel_min_um) / upp)
+        out[i, 1] = np.floor(r * pitch_y + pitch_y / 2)
+    return out
+
+
+@dataclass
+class Renderer:
+    """Renders 8-bit frames of every device tip at its (exposure-averaged) position."""
+
+    params: CameraParams
+    rest_px: np.ndarray            # (n, 2) rest positions of the tips in px
+    pattern: TipPattern = field(default_factory=TipPattern)
+
+    def __post_init__(self):
+        self.params.validate()
+        self.rest_px = np.atleast_2d(np.asarray(self.rest_px, dtype=float))
+
+    def _profiles(self, x_um_samples, y_um, cols, rows):
+        """Clean device image (len(rows), len(cols)), 0..1, averaged over the exposure positions.
+
+        cols, rows: pixel-centre coordinates relative to the device's rest position (px).
+        """
+        upp = self.params.um_per_px
+        s = self.params.blur_sigma_px
+        paddle, hole = self.pattern.paddle, self.pattern.hole
+        fy_paddle = _box_profile(rows, (y_um + paddle[2]) / upp, (y_um + paddle[3]) / upp, s)
+        fy_hole = _box_profile(rows, (y_um + hole[2]) / upp, (y_um + hole[3]) / upp, s)
+        fx_paddle = np.zeros(len(cols))
+        fx_hole = np.zeros(len(cols))
+        for xs in x_um_samples:
+            fx_paddle += _box_profile(cols, (xs + paddle[0]) / upp, (xs + paddle[1]) / upp, s)
+            fx_hole += _box_profile(cols, (xs + hole[0]) / upp, (xs + hole[1]) / upp, s)
+        m = len(x_um_samples)
+        return np.outer(fy_paddle, fx_paddle / m) - np.outer(fy_hole, fx_hole / m)
+
+    def render(self, exposure_um, rng: np.random.Generator | None = None, noise: bool = True):
+        """One frame. exposure_um: (n, M) tip positions over the exposure (um from rest).
+
+        With noise, a scene jitter (common to all devices), shot and read noise are drawn from rng.
+        Returns (frame uint8 (H, W), jitter_um (2,)).
+        """
+        p = self.params
+        exposure_um = np.atleast_2d(np.asarray(exposure_um, dtype=float))
+        if exposure_um.shape[0] != len(self.rest_px):
+            raise VisionError(f"{exposure_um.shape[0]} positions for {len(self.rest_px)} devices")
+        upp = p.um_per_px
+        if noise and rng is None:
+            raise VisionError("a noisy frame needs a random generator")
+        jitter = rng.standard_normal(2) * p.jitter_um if (noise and p.jitter_um > 0) else np.zeros(2)
+        clean = np.full((p.height_px, p.width_px), p.background_dn, dtype=np.float32)
+        x0, x1, y0, y1 = self.pattern.extent_um()
+        pad = int(np.ceil(4 * p.blur_sigma_px)) + 2
+        rois = []
+        for i, (rx, ry) in enumerate(self.rest_px):
+            xs = exposure_um[i] + jitter[0]
+            c0 = int(np.floor(rx + (xs.min() + x0) / upp)) - pad
+            c1 = int(np.ceil(rx + (xs.max() + x1) / upp)) + pad + 1
+            r0 = int(np.floor(ry + (jitter[1] + y0) / upp)) - pad
+            r1 = int(np.ceil(ry + (jitter[1] + y1) / upp)) + pad + 1
+            cc0, cc1 = max(c0, 0), min(c1, p.width_px)
+            rr0, rr1 = max(r0, 0), min(r1, p.height_px)
+            if cc1 <= cc0 or rr1 <= rr0:
+                continue  # out of view
+            cols = np.arange(cc0, cc1) - rx
+            rows = np.arange(rr0, rr1) - ry
+            rois.append((rr0, rr1, cc0, cc1))
+            clean[rr0:rr1, cc0:cc1] += (p.pattern_dn * self._profiles(xs, jitter[1], cols, rows)).astype(np.float32)
+        if noise:
+            z = _normal_noise(rng, clean.shape)
+            bg_sigma = np.float32(np.sqrt(p.read_noise_dn ** 2 + p.shot_noise_gain * p.background_dn))
+            noisy = clean + bg_sigma * z
+            for rr0, rr1, cc0, cc1 in rois:  # signal-dependent shot noise where the devices are
+                sig = np.sqrt(np.float32(p.read_noise_dn ** 2) + np.float32(p.shot_noise_gain) * clean[rr0:rr1, cc0:cc1])
+                noisy[rr0:rr1, cc0:cc1] = clean[rr0:rr1, cc0:cc1] + sig * z[rr0:rr1, cc0:cc1]
+            clean = noisy
+        np.maximum(clean, 0.0, out=clean)
+        frame = cv2.convertScaleAbs(clean)  # round and saturate to 0..255
+        return frame, jitter
+
+
+@dataclass
+class MatchResult:
+    """Per device: x (um from rest), y (um, lateral), NCC score, accepted flag and a reason if not."""
+
+    x_um: np.ndarray
+    y_um: np.ndarray
+    score: np.ndarray
+    accepted: np.ndarray
+    reasons: list
+
+
+def _parabolic(lm, c, rp):
+    den = lm - 2.0 * c + rp
+    if den >= 0 or not np.isfinite(den):
+        return 0.0
+    return float(np.clip(0.5 * (lm - rp) / den, -0.5, 0.5))
+
+
+@dataclass
+class Matcher:
+    """cv2.matchTemplate (TM_CCOEFF_NORMED) with a parabolic sub-pixel peak fit, per device."""
+
+    params: CameraParams
+    rest_px: np.ndarray
+    pattern: TipPattern = field(default_factory=TipPattern)
+
+    def __post_init__(self):
+        self.params.validate()
+        self.rest_px = np.atleast_2d(np.asarray(self.rest_px, dtype=float))
+        p = self.params
+        upp = p.um_per_px
+        x0, x1, y0, y1 = self.pattern.extent_um()
+        pad = int(np.ceil(3 * p.blur_sigma_px)) + 3
+        # template pixel (0, 0) sits at offset (tx, ty) px from the tip origin
+        self._tx = int(np.floor(x0 / upp)) - pad
+        self._ty = int(np.floor(y0 / upp)) - pad
+        w = int(np.ceil(x1 / upp)) + pad - self._tx + 1
+        h = int(np.ceil(y1 / upp)) + pad - self._ty + 1
+        cols = np.arange(w) + self._tx
+        rows = np.arange(h) + self._ty
+        r = Renderer(p, np.zeros((1, 2)), self.pattern)
+        self.template = (p.background_dn + p.pattern_dn * r._profiles([0.0], 0.0, cols, rows)).astype(np.float32)
+
+    def match(self, frame: np.ndarray, expected_um=None, search_radius_um=None) -> MatchResult:
+        """Find every device in frame. expected_um (n,) and search_radius_um narrow the x window."""
+        p = self.params
+        if frame.ndim != 2:
+            raise VisionError(f"expected a mono frame, got shape {frame.shape}")
+        n = len(self.rest_px)
+        upp = p.um_per_px
+        th, tw = self.template.shape
+        out = MatchResult(np.full(n, np.nan), np.full(n, np.nan), np.zeros(n), np.zeros(n, bool), [""] * n)
+        m_px = p.search_margin_um / upp
+        for i, (rx, ry) in enumerate(self.rest_px):
+            lo_um, hi_um = p.travel_min_um, p.travel_max_um
+            if expected_um is not None and search_radius_um is not None:
+                lo_um = max(lo_um, expected_um[i] - search_radius_um)
+                hi_um = min(hi_um, expected_um[i] + search_radius_um)
+            # range of template top-left positions to search
+            lx0 = int(np.floor(rx + lo_um / upp - m_px)) + self._tx
+            lx1 = int(np.ceil(rx + hi_um / upp + m_px)) + self._tx
+            ly0 = int(np.floor(ry - m_px)) + self._ty
+            ly1 = int(np.ceil(ry + m_px)) + self._ty
+            lx0, ly0 = max(lx0, 0), max(ly0, 0)
+            lx1 = min(lx1, frame.shape[1] - tw)
+            ly1 = min(ly1, frame.shape[0] - th)
+            if lx1 - lx0 < 2 or ly1 - ly0 < 2:
+                out.reasons[i] = "search window outside the frame"
+                continue
+            window = frame[ly0:ly1 + th, lx0:lx1 + tw].astype(np.float32)
+            if float(window.std()) < 1e-3:
+                out.reasons[i] = "blank search window"
+                continue
+            res = cv2.matchTemplate(window, self.template, cv2.TM_CCOEFF_NORMED)
+            res = np.nan_to_num(res, nan=-1.0, posinf=-1.0, neginf=-1.0)
+            _, score, _, (bx, by) = cv2.minMaxLoc(res)
+            out.score[i] = score
+            if score < p.score_threshold:
+                out.reasons[i] = f"score {score:.3f} below threshold {p.score_threshold}"
+                continue
+            if bx in (0, res.shape[1] - 1) or by in (0, res.shape[0] - 1):
+                out.reasons[i] = "peak on the edge of the search window"
+                continue
+            dx = _parabolic(res[by, bx - 1], res[by, bx], res[by, bx + 1])
+            dy = _parabolic(res[by - 1, bx], res[by, bx], res[by + 1, bx])
+            out.x_um[i] = (lx0 + bx + dx - self._tx - rx) * upp
+            out.y_um[i] = (ly0 + by + dy - self._ty - ry) * upp
+            out.accepted[i] = True
+        return out
+
+
+@dataclass
+class Camera:
+    """Renderer + matcher for one camera watching n devices; frame noise from (seed, trial, frame)."""
+
+    params: CameraParams
+    n_stages: int = 1
+    seed: int = 0
+    render_noise: bool = True
+
+    def __post_init__(self):
+        self.params.validate()
+        self.rest_px = array_layout(self.n_stages, self.params)
+        self.renderer = Renderer(self.params, self.rest_px)
+        self.matcher = Matcher(self.params, self.rest_px)
+
+    def frame(self, exposure_um, trial: int, frame_index: int):
+        rng = stream(self.seed, "camera", trial, frame_index)
+        return self.renderer.render(exposure_um, rng, noise=self.render_noise)[0]
+
+    def measure(self, exposure_um, trial: int, frame_index: int):
+        """Render and match one frame. Returns (frame, MatchResult)."""
+        img = self.frame(exposure_um, trial, frame_index)
+        return img, self.matcher.match(img)

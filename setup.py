@@ -1,0 +1,27 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "mems_ilc_ros"
+NODES = ["stage_node", "camera_node", "estimator_node", "ilc_node"]
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config/experiments", glob("config/experiments/*.yaml")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="mems_ilc_ros maintainers",
+    maintainer_email="maintainers@mems-ilc-ros.org",
+    description="Vision-based ILC of MEMS micropositioning stages as a ROS 2 node graph",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [f"{n} = {package_name}.{n}:main" for n in NODES]
+        + ["mems-ilc = mems_ilc_ros.cli:main"],
+    },
+)
