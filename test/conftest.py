@@ -1,0 +1,33 @@
+"""Shared fixtures. Each pytest-xdist worker gets its own ROS_DOMAIN_ID so parallel graph tests
+do not cross-talk (equal topic names in one domain would); set before rclpy is imported."""
+import os
+
+_worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+_index = int("".join(ch for ch in _worker if ch.isdigit()) or 0)
+os.environ["ROS_DOMAIN_ID"] = str(40 + _index)
+
+import pytest  # noqa: E402
+
+from mems_ilc_ros.paper import config_dir  # noqa: E402
+
+
+@pytest.fixture
+def experiments_dir():
+    return config_dir()
+
+
+def small_params(mode="estimator", trials=3, beta=True, duration_s=0.5, seed=0, **extra):
+    """A short, small-frame experiment for fast tests (same code paths as the paper's)."""
+    from mems_ilc_ros.core.params import load_experiment
+
+    name = "paper_d_sine4hz_kf_beta.yaml" if mode == "estimator" else "paper_b_sine4hz_10hz.yaml"
+    p = load_experiment(os.path.join(config_dir(), name), {"seed": seed, "duration_s": duration_s})
+    p["ilc_node"]["trials"] = trials
+    p["estimator_node"]["beta_correction"] = beta
+    for node in ("camera_node",):
+        p[node]["width_px"] = 400
+        p[node]["height_px"] = 160
+    for key, value in extra.items():
+        node, name = key.split("__")
+        p[node][name] = value
+    return p

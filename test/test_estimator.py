@@ -1,0 +1,135 @@
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+
+from mems_ilc_ros.core.estimator import Estimator, EstimatorError, EstimatorParams
+from mems_ilc_ros.core.plant import TrueStage, TrueStageParams, static_map
+
+
+def _data(seed, steps=300, every=10, drop=()):
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(2, 6, (1, steps))
+    y = np.full((1, steps + 1), np.nan)
+    y[0, ::every] = rng.normal(20, 3, len(y[0, ::every]))
+    for k in drop:
+        y[0, k] = np.nan
+    return u, y
+
+
+def _params(**kw):
+    base = dict(control_rate_hz=1000.0, q_um2=0.01, r_um2=0.05, p0_um2=0.3, x0_um=1.0, use_first_frame=True)
+    base.update(kw)
+    return EstimatorParams(**base)
+
+
+@pytest.mark.parametrize("drop", [(), (50, 120, 130)])
+def test_filter_equals_filterpy(drop):
+    u, y = _data(1, drop=drop)
+    est = Estimator(_params())
+    beta = 1.3
+    res = est.run(u, y, beta)
+    kf = KalmanFilter(dim_x=1, dim_z=1, dim_u=1)
+    kf.x = np.array([[1.0]]); kf.P = np.array([[0.3]]); kf.F = np.array([[est.a_d]])
+    kf.B = np.array([[est.b_unit * beta]]); kf.H = np.array([[1.0]])
+    kf.Q = np.array([[0.01]]); kf.R = np.array([[0.05]])
+    v = static_map(u)
+    out = []
+    for k in range(y.shape[1]):
+        if k:
+            kf.predict(u=np.array([[v[0, k - 1]]]))
+        kf.update(None if np.isnan(y[0, k]) else np.array([[y[0, k]]]))
+        out.append(kf.x[0, 0])
+    np.testing.assert_allclose(res.x_filt[0], out, atol=1e-9, rtol=0)
+
+
+def _map(est, u, y, beta, p):
+    """Dense batch least-squares (MAP) solution of the same linear-Gaussian model."""
+    a, b = est.a_d, est.b_unit * beta
+    v = static_map(u)[0]
+    n = y.shape[1]
+    H = np.zeros((n, n)); g = np.zeros(n)
+    H[0, 0] += 1 / p.p0_um2; g[0] += p.x0_um / p.p0_um2
+    for k in range(n - 1):
+        row = np.zeros(n); row[k + 1] = 1; row[k] = -a
+        H += np.outer(row, row) / p.q_um2; g += row * b * v[k] / p.q_um2
+    for k in range(n):
+        if np.isfinite(y[0, k]):
+            H[k, k] += 1 / p.r_um2; g[k] += y[0, k] / p.r_um2
+    return np.linalg.solve(H, g)
+
+
+@pytest.mark.parametrize("seed,drop", [(2, ()), (3, (0, 40, 50, 60)), (4, (290, 300))])
+def test_smoother_equals_batch_map(seed, drop):
+    u, y = _data(seed, drop=drop)
+    p = _params()
+    est = Estimator(p)
+    res = est.run(u, y, 0.9)
+    np.testing.assert_allclose(res.x_smooth[0], _map(est, u, y, 0.9, p), atol=1e-8, rtol=0)
+
+
+def test_stages_with_different_frame_patterns():
+    u1, y1 = _data(5)
+    u2, y2 = _data(6, drop=(30, 70))
+    p = _params()
+    est = Estimator(p)
+    res = est.run(np.vstack([u1, u2]), np.vstack([y1, y2]), [1.0, 1.1])
+    np.testing.assert_allclose(res.x_smooth[1], _map(est, u2, y2, 1.1, p), atol=1e-8)
+    np.testing.assert_allclose(res.x_smooth[0], est.run(u1, y1, 1.0).x_smooth[0], atol=1e-12)
+
+
+def _truth_data(gain, seed=0, noise=0.1):
+    st = TrueStage(1e-3, TrueStageParams(gain=gain, shape_slope_per_v=0.0), seed=seed)
+    t = np.arange(2000) * 1e-3
+    u = (4.5 + 0.6 * np.sin(2 * np.pi * 4 * t))[None, :]
+    tr = st.run(u, 1)
+    y = np.full((1, 2001), np.nan)
+    y[0, ::100] = tr.x[0, ::100] + noise * np.random.default_rng(seed).standard_normal(21)
+    return u, y, tr
+
+
+@pytest.mark.parametrize("update", ["paper", "newton"])
+def test_beta_search_finds_a_uniform_gain_error(update):
+    u, y, tr = _truth_data(0.95)
+    alpha = 0.2 if update == "paper" else 1.0
+    est = Estimator(EstimatorParams(beta_correction=True, beta_update=update, r_um2=0.01, beta_alpha=alpha))
+    res = est.run(u, y, 1.0)
+    assert res.beta[0] == pytest.approx(0.95, abs=0.005)
+    assert abs(res.mean_residual[0]) < 0.005
+    assert res.notes == [""]
+    no = Estimator(EstimatorParams(r_um2=0.01)).run(u, y, 1.0)
+    err = lambda r: np.sqrt(np.mean((r.x_smooth[0, ::10] - tr.x[0, ::10]) ** 2))  # noqa: E731
+    assert err(res) < 0.3 * err(no)
+
+
+def test_beta_search_guard_for_small_inputs():
+    u = np.full((1, 2000), 0.3)  # g(0.3 V) < 0: eq. 21 would blow up
+    y = np.full((1, 2001), np.nan)
+    y[0, ::100] = 0.5
+    res = Estimator(EstimatorParams(beta_correction=True)).run(u, y, 1.0)
+    assert res.beta[0] == 1.0 and "skipped" in res.notes[0]
+
+
+def test_beta_bounds_and_pass_limit_are_reported():
+    u, y, _ = _truth_data(0.95)
+    res = Estimator(EstimatorParams(beta_correction=True, beta_max_passes=1, r_um2=0.01)).run(u, y, 1.0)
+    assert "passes" in res.notes[0]
+    y2 = y * 3.0
+    res2 = Estimator(EstimatorParams(beta_correction=True, beta_update="newton", beta_alpha=1.0)).run(u, y2, 1.0)
+    assert res2.beta[0] == 2.0 and "clamped" in res2.notes[0]
+
+
+def test_no_measurements_gives_open_loop_estimate():
+    u, y, _ = _truth_data(1.0)
+    y[:] = np.nan
+    res = Estimator(EstimatorParams(beta_correction=True)).run(u, y, 1.0)
+    assert np.all(np.isfinite(res.x_smooth)) and "no measurements" in res.notes[0]
+
+
+def test_bad_input_is_a_clear_error():
+    est = Estimator(EstimatorParams())
+    with pytest.raises(EstimatorError, match="shape"):
+        est.run(np.zeros((1, 10)), np.zeros((1, 10)), 1.0)
+    with pytest.raises(EstimatorError, match="non-finite"):
+        est.run(np.full((1, 10), np.nan), np.zeros((1, 11)), 1.0)
+    with pytest.raises(EstimatorError, match="q_um2"):
+        EstimatorParams(q_um2=0).validate()

@@ -1,0 +1,68 @@
+import json
+import os
+
+import numpy as np
+import pytest
+
+from conftest import small_params
+from mems_ilc_ros import cli
+from mems_ilc_ros.core.experiment import run_core
+from mems_ilc_ros.paper import EXPERIMENTS, TOLERANCE
+
+
+def test_same_seed_same_numbers_other_seed_other_numbers():
+    a = run_core(small_params(seed=1))
+    b = run_core(small_params(seed=1))
+    c = run_core(small_params(seed=2))
+    assert a == b
+    assert a["final"]["rms_100hz_um"] != c["final"]["rms_100hz_um"]
+
+
+def test_learning_reduces_the_error():
+    s = run_core(small_params(trials=6))
+    rms = [t["rms_100hz_um"] for t in s["trials"]]
+    assert rms[-1] < 0.2 * rms[0]
+    assert s["final"]["beta"] != 1.0
+
+
+def test_measurement_mode_runs_and_learns():
+    s = run_core(small_params(mode="measurement", trials=5))
+    assert s["final"]["rms_estimator_um"] is None and s["final"]["beta"] is None
+    assert s["trials"][-1]["rms_10hz_um"] < s["trials"][0]["rms_10hz_um"]
+
+
+def test_array_summary_has_every_stage():
+    s = run_core(small_params(trials=2, ilc_node__n_stages=2, stage_node__n_stages=2,
+                              camera_node__n_stages=2, estimator_node__n_stages=2))
+    assert len(s["final"]["stages"]) == 2
+
+
+@pytest.mark.parametrize("exp", EXPERIMENTS, ids=[e.key for e in EXPERIMENTS])
+def test_defaults_reproduce_the_paper_seed0(exp, experiments_dir):
+    """One seed of each experiment lands within the +-35 % band (the mean over 5 seeds is the goal)."""
+    from mems_ilc_ros.core.params import load_experiment
+    s = run_core(load_experiment(os.path.join(experiments_dir, exp.config), {"seed": 0}))
+    for field, _label, paper in exp.figures:
+        assert abs(s["final"][field] / paper - 1) <= TOLERANCE, (field, s["final"][field], paper)
+
+
+def test_cli_run_writes_summary(tmp_path, experiments_dir, capsys):
+    cfg = tmp_path / "short.yaml"
+    text = open(os.path.join(experiments_dir, "paper_b_sine4hz_10hz.yaml")).read()
+    cfg.write_text(text.replace("trials: 10", "trials: 2").replace("duration_s: 2.0", "duration_s: 0.5"))
+    out = tmp_path / "run"
+    assert cli.main(["run", str(cfg), "--out", str(out), "--seed", "3"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["seed"] == 3 and s["backend"] == "core" and len(s["trials"]) == 2
+    assert set(s["final"]) == {"trial", "rms_10hz_um", "rms_100hz_um", "max_abs_100hz_um", "rms_estimator_um", "beta"}
+    assert (out / "params.yaml").exists()
+    printed = capsys.readouterr().out
+    assert printed.count("trial ") >= 2
+
+
+def test_cli_reports_bad_config(tmp_path, capsys):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("ilc_node:\n  ros__parameters:\n    gama: 1\n")
+    assert cli.main(["run", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    assert "gama" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "summary.json").exists()

@@ -1,0 +1,67 @@
+import numpy as np
+import pytest
+
+from mems_ilc_ros.core import ilc
+from mems_ilc_ros.core.experiment import Learner
+from mems_ilc_ros.core.metrics import trial_metrics
+from mems_ilc_ros.core.plant import static_map
+
+
+def test_convergence_bound():
+    r = np.linspace(0, 30, 100)[None, :]
+    assert ilc.convergence_check(0.1, r, 10.0).ok           # gamma h' < 1.75 up to 30 um
+    bad = ilc.convergence_check(0.12, np.linspace(0, 60, 10)[None, :], 10.0)
+    assert not bad.ok and bad.hi > 2 and "VIOLATED" in bad.text()
+
+
+def test_learner_refuses_or_warns_on_the_bound(experiments_dir):
+    from mems_ilc_ros.core.params import load_experiment
+    p = load_experiment(f"{experiments_dir}/paper_b_sine4hz_10hz.yaml")["ilc_node"]
+    p["gamma"] = 0.2
+    with pytest.raises(ilc.ConvergenceError, match="gamma h'"):
+        Learner.from_params(p)
+    p["bound_policy"] = "warn"
+    said = []
+    Learner.from_params(p, warn=said.append)
+    assert said and "VIOLATED" in said[0]
+
+
+def test_update_estimator_mode_is_eq5_with_forward_shift():
+    u = np.full((1, 4), 2.0)
+    e = np.array([[9.0, 1.0, 2.0, 3.0, 4.0]])
+    upd = ilc.update_estimator(u, e, 0.5, 10.0)
+    np.testing.assert_allclose(upd.u_next, [[2.5, 3.0, 3.5, 4.0]])
+    assert upd.clipped == 0
+    upd2 = ilc.update_estimator(u, e * 10, 0.5, 10.0)
+    np.testing.assert_allclose(upd2.u_next, [[7.0, 10.0, 10.0, 10.0]])
+    assert upd2.clipped == 3
+
+
+def test_update_measurement_mode_holds_between_frames_and_skips_missing():
+    u = np.zeros((1, 6))
+    e = np.array([[5.0, 1.0, np.nan, 3.0]])  # frames at k = 0, 2, 4, 6
+    upd = ilc.update_measurement(u, e, 2, 0.1, 10.0)
+    np.testing.assert_allclose(upd.u_next, [[0.1, 0.1, 0.0, 0.0, 0.3, 0.3]])
+
+
+def test_first_input_inverse_tracks_static_reference():
+    r = np.full((1, 11), 30.0)
+    u = ilc.first_input(r, "inverse", 10.0, "estimator", 1)
+    np.testing.assert_allclose(static_map(u), 30.0, atol=1e-2)
+    um = ilc.first_input(r, "inverse", 10.0, "measurement", 5)
+    assert um.shape == (1, 10) and np.all(um == um[0, 0])
+    assert not ilc.first_input(r, "zero", 10.0, "estimator", 1).any()
+
+
+def test_metrics_never_score_k0_and_skip_rejected_frames():
+    r = np.zeros((1, 201))
+    x = np.zeros((1, 201))
+    x[0, 0] = 100.0  # k = 0 is not scored
+    x[0, 10] = 1.0
+    y = np.zeros((1, 3))
+    y[0, 0] = 50.0
+    y[0, 2] = np.nan
+    m = trial_metrics(r, x, y, 100, 10)[0]
+    assert m["rms_10hz_um"] == 0.0
+    assert m["rms_100hz_um"] == pytest.approx(np.sqrt(1 / 20))
+    assert m["max_abs_100hz_um"] == 1.0 and m["rms_estimator_um"] is None

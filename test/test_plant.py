@@ -1,0 +1,86 @@
+import numpy as np
+import pytest
+
+from mems_ilc_ros.core import plant
+
+
+def test_static_map_matches_calibration_notes():
+    # h is about 9 um at 3 V, 22 at 4 V, 39 at 5 V, 59 at 6 V
+    np.testing.assert_allclose(plant.static_map([3, 4, 5, 6]), [8.97, 21.59, 38.98, 59.14], atol=0.01)
+    # h' about 17.5 / 19.2 / 21.1 um/V at 30 / 40 / 60 um
+    u = plant.inverse_static_map([30.0, 40.0, 60.0])
+    np.testing.assert_allclose(plant.static_slope(u), [17.5, 19.2, 21.1], atol=0.1)
+
+
+def test_inverse_static_map_round_trip():
+    x = np.linspace(0.5, 200, 50)
+    np.testing.assert_allclose(plant.static_map(plant.inverse_static_map(x)), x, atol=1e-3)
+
+
+def test_discretization_is_exact_against_fine_rk4():
+    dt = 1e-3
+    a_d, b_d = plant.discretize(dt, 85.0, beta=0.9)
+    x, v = 3.0, 20.0
+    n = 1000
+    h = dt / n
+    f = lambda x: 85.0 * (0.9 * v - x)  # noqa: E731
+    y = x
+    for _ in range(n):
+        k1 = f(y); k2 = f(y + h / 2 * k1); k3 = f(y + h / 2 * k2); k4 = f(y + h * k3)
+        y += h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    assert abs((a_d * x + b_d * v) - y) < 1e-9
+
+
+def test_discretize_rejects_bad_dt():
+    for dt in (0.0, -1e-3, float("nan")):
+        with pytest.raises(ValueError):
+            plant.discretize(dt)
+
+
+def test_interlock_counts_every_changed_sample():
+    u = np.array([[1.0, np.nan, -0.5, 12.0, np.inf, -np.inf, 10.0, 0.0]])
+    out, rep = plant.clip_input(u, 10.0)
+    np.testing.assert_array_equal(out, [[1.0, 0.0, 0.0, 10.0, 0.0, 0.0, 10.0, 0.0]])
+    assert rep.as_dict() == {"nonfinite": 3, "below_zero": 1, "above_v_max": 1, "total": 5}
+
+
+def test_true_stage_never_sees_out_of_range_input():
+    st = plant.TrueStage(1e-3, plant.TrueStageParams(), seed=1)
+    u = np.full((1, 50), 50.0)
+    u[0, :10] = np.nan
+    tr = st.run(u, 1)
+    assert tr.u_applied.max() <= 10.0 and tr.u_applied.min() >= 0.0
+    assert tr.clip.total == 50
+    assert np.all(np.isfinite(tr.x))
+
+
+def test_true_stage_fine_grid_matches_control_instants():
+    st = plant.TrueStage(1e-3, plant.TrueStageParams(pole_rad_s=95.0), seed=2)
+    u = np.random.default_rng(0).uniform(2, 6, (1, 200))
+    tr = st.run(u, 1)
+    t = np.arange(1, 200) * 1e-3
+    np.testing.assert_allclose(st.position_at(tr, t, 1)[0], tr.x[0, 1:200], atol=1e-9)
+    # halfway through a step the position lies between the two samples
+    mid = st.position_at(tr, t[:-1] + 0.5e-3, 1)[0]
+    lo = np.minimum(tr.x[0, 1:199], tr.x[0, 2:200]) - 1e-12
+    hi = np.maximum(tr.x[0, 1:199], tr.x[0, 2:200]) + 1e-12
+    assert np.all((mid >= lo) & (mid <= hi))
+
+
+def test_true_stage_differs_from_fit_and_wears():
+    p = plant.TrueStageParams(gain=0.97, shape_slope_per_v=0.02, wear_per_trial=0.01, contact_spread=0.01)
+    st = plant.TrueStage(1e-3, p, seed=3)
+    g1, g10 = st.trial_gain(1)[0], st.trial_gain(10)[0]
+    assert g10 < g1 * 0.95  # nine trials of 1 % wear outweigh a 1 % contact spread
+    u = np.full((1, 1), 6.0)
+    assert st.static_map(u, 1)[0, 0] != pytest.approx(plant.static_map(6.0))
+    # same seed, same stage; another seed, another contact spread
+    assert plant.TrueStage(1e-3, p, seed=3).trial_gain(4)[0] == st.trial_gain(4)[0]
+    assert plant.TrueStage(1e-3, p, seed=4).trial_gain(4)[0] != st.trial_gain(4)[0]
+
+
+def test_nominal_model_simulates_eq3():
+    m = plant.NominalModel(1e-3)
+    u = np.full((1, 2000), 5.0)
+    x = m.simulate(u, beta=1.0)
+    assert x[0, -1] == pytest.approx(plant.static_map(5.0), rel=1e-6)  # settles to h(u)
