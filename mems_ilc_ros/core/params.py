@@ -143,6 +143,8 @@ ILC = [
     _p("reference_frequency_hz", 4.0, "reference frequency (offset_sine)", min=0.0),
     _p("reference_phase_step_rad", 0.0, "phase shift between consecutive stages (arrays)"),
     _p("reference_csv", "", "CSV file with columns t_s, r_um (reference_kind csv)"),
+    _p("wait_timeout_s", 10.0, "wall time to wait for a trial's data before declaring what is missing",
+       positive=True),
 ]
 
 SCHEMA = {"shared": SHARED, "stage_node": STAGE, "camera_node": CAMERA,

@@ -1,0 +1,273 @@
+"""ilc_node: holds the experiment and learns the next trial's feedforward (eq. 5).
+
+Publishes each trial's feedforward on ilc/feedforward (reliable, transient-local: a late
+subscriber still gets it), waits for the trial's data (frames, ground truth and, in estimator
+mode, the estimate and beta), scores it, learns, and publishes the next one. Services
+(std_srvs/Trigger): ilc/start begins or continues the experiment, ilc/reset starts over.
+Per-trial metrics go to ilc/metrics, the node's state to ilc/status.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticStatus
+from rclpy.clock import Clock, ClockType
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+
+from . import wire
+from .assembly import AssemblyError, TrialBuffer
+from .core.experiment import METRIC_KEYS, Learner, TrialRecord
+from .core.ilc import ConvergenceError
+from .node_common import ExperimentNode, run_node
+
+
+def metrics_msg(run: int, summary: dict) -> DiagnosticStatus:
+    """A trial's summary (um) as SI key/values: <metric>_m, beta, and s<i>/<metric>_m per stage."""
+    values = {"run": run, "trial": summary["trial"]}
+
+    def put(prefix, d):
+        for key in METRIC_KEYS:
+            v = d[key]
+            values[prefix + key[:-3] + "_m"] = "none" if v is None else float(v) * wire.UM
+        values[prefix + "beta"] = "none" if d["beta"] is None else float(d["beta"])
+
+    put("", summary)
+    for i, st in enumerate(summary.get("stages", [])):
+        put(f"s{i}/", st)
+    return wire.status_msg("ilc_node", wire.OK, f"trial {summary['trial']}", values)
+
+
+def summary_from_metrics(msg: DiagnosticStatus) -> dict:
+    """The inverse of metrics_msg: a trial summary in um, as summary.json holds it."""
+    v = wire.status_values(msg)
+
+    def get(prefix):
+        out = {}
+        for key in METRIC_KEYS:
+            raw = v[prefix + key[:-3] + "_m"]
+            out[key] = None if raw == "none" else float(raw) / wire.UM
+        out["beta"] = None if v[prefix + "beta"] == "none" else float(v[prefix + "beta"])
+        return out
+
+    out = {"trial": int(v["trial"])}
+    out.update(get(""))
+    stages = []
+    while f"s{len(stages)}/beta" in v:
+        stages.append(get(f"s{len(stages)}/"))
+    if stages:
+        out["stages"] = stages
+    return out
+
+
+class IlcNode(ExperimentNode):
+    schema_name = "ilc_node"
+
+    def __init__(self, **kwargs):
+        super().__init__("ilc_node", **kwargs)
+        self.learner = Learner.from_params(self.p, warn=self.get_logger().warn)
+        self.get_logger().info(self.learner.bound.text())
+        self.pub_ff = self.create_publisher(Float64MultiArray, "ilc/feedforward", wire.LATCHED_QOS)
+        self.pub_metrics = self.create_publisher(DiagnosticStatus, "ilc/metrics", wire.STREAM_QOS)
+        self.pub_status = self.create_publisher(DiagnosticStatus, "ilc/status", wire.STATUS_QOS)
+        self.create_subscription(Float64MultiArray, "stage/ground_truth", self._on_truth, wire.STREAM_QOS)
+        self.create_subscription(JointState, "camera/measurement", self._on_measurement, wire.STREAM_QOS)
+        self.create_subscription(Float64MultiArray, "estimator/estimate", self._on_estimate, wire.STREAM_QOS)
+        self.create_subscription(Float64MultiArray, "estimator/beta", self._on_beta, wire.STREAM_QOS)
+        self.create_subscription(DiagnosticStatus, "stage/trial_done", self._on_done, wire.STREAM_QOS)
+        self.create_service(Trigger, "ilc/start", self._srv_start)
+        self.create_service(Trigger, "ilc/reset", self._srv_reset)
+        self.create_timer(0.05, self._check, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.run = 0
+        self.state = "idle"
+        self._clear()
+        self._status(wire.OK, "idle")
+
+    # ---- parameters
+    def validate_params(self, values):
+        try:
+            Learner.from_params(values, warn=lambda _msg: None)
+        except (ConvergenceError, ValueError) as exc:
+            return str(exc)
+        return None
+
+    def params_changed(self):
+        # gamma, trials, ... take effect from the next update; the reference only after a reset
+        old_ref = self.learner.reference
+        self.learner = Learner.from_params(self.p, warn=self.get_logger().warn)
+        if self.state != "idle":
+            self.learner.reference = old_ref
+
+    # ---- state
+    def _clear(self):
+        self.trial = 0
+        self.attempt = 1
+        self.u = None
+        self.records = []
+        self.buf = None
+        self.est = None
+        self.beta = None
+        self.sent_at = None
+
+    def _status(self, level, message):
+        total = self.p["trials"]
+        self.pub_status.publish(wire.status_msg("ilc_node", level, message, {
+            "state": self.state, "run": self.run, "trial": self.trial, "trials": total,
+            "done_trials": len(self.records)}))
+
+    def _error(self, message):
+        self.state = "error"
+        self.get_logger().error(message)
+        self._status(wire.ERROR, message)
+
+    def _srv_start(self, _req, resp):
+        if self.state == "running":
+            resp.success, resp.message = True, f"already running trial {self.trial}"
+        elif self.state == "error" and self.u is not None:
+            self.state = "running"
+            self._send(self.trial, self.u, self.attempt + 1)  # the failed trial again, same input
+            resp.success, resp.message = True, f"repeating trial {self.trial} (attempt {self.attempt})"
+        elif self.state == "done" and len(self.records) < self.p["trials"]:
+            self.state = "running"
+            self._send(self.trial + 1, self.u)
+            resp.success, resp.message = True, f"continuing with trial {self.trial}"
+        elif self.state == "done":
+            resp.success, resp.message = False, "experiment complete: call ilc/reset to start over"
+        else:
+            self.run += 1
+            self._clear()
+            self.state = "running"
+            self._send(1, self.learner.first_input())
+            resp.success, resp.message = True, f"run {self.run} started"
+        return resp
+
+    def _srv_reset(self, _req, resp):
+        self.run += 1  # data of the old run is ignored from now on
+        self._clear()
+        self.learner = Learner.from_params(self.p, warn=self.get_logger().warn)
+        self.state = "idle"
+        self._status(wire.OK, "idle")
+        resp.success, resp.message = True, f"reset; next start is run {self.run + 1}"
+        return resp
+
+    def _send(self, trial, u, attempt=1):
+        self.trial = trial
+        self.attempt = attempt
+        self.u = u
+        self.buf = TrialBuffer(self.p["n_stages"], self.learner.rates)
+        self.est = None
+        self.beta = None
+        self.sent_at = time.monotonic()
+        meta = {"run": self.run, "trial": trial, "attempt": attempt, "t0_ns": 0, "rate_hz": self.p["control_rate_hz"], "start": 0}
+        self.pub_ff.publish(wire.series_msg(meta, u))
+        self._status(wire.OK, f"running trial {trial}")
+
+    # ---- data of the current trial
+    def _mine(self, meta) -> bool:
+        return (self.state == "running" and wire.meta_int(meta, "run") == self.run
+                and wire.meta_int(meta, "trial") == self.trial and int(meta.get("attempt", 1)) == self.attempt)
+
+    def _guard(self, what, fn):
+        try:
+            fn()
+        except (wire.WireError, AssemblyError) as exc:
+            self.get_logger().error(f"{what} dropped: {exc}")
+
+    def _on_truth(self, msg):
+        def do():
+            meta, x = wire.parse_series(msg, wire.UM)
+            if self._mine(meta):
+                self.buf.add_truth(wire.meta_int(meta, "start"), x)
+        self._guard("ground truth", do)
+
+    def _on_measurement(self, msg):
+        def do():
+            meta, _, x, score = wire.parse_measurement(msg)
+            if self._mine(meta):
+                self.buf.add_frame(wire.meta_int(meta, "frame"), x, score)
+        self._guard("measurement", do)
+        self._check()
+
+    def _on_estimate(self, msg):
+        def do():
+            meta, x = wire.parse_series(msg, wire.UM)
+            if self._mine(meta):
+                self.est = x
+        self._guard("estimate", do)
+        self._check()
+
+    def _on_beta(self, msg):
+        def do():
+            meta, b = wire.parse_series(msg)
+            if self._mine(meta):
+                self.beta = (b[:, 0].copy(), meta.get("correction") == "1")
+        self._guard("beta", do)
+        self._check()
+
+    def _on_done(self, msg):
+        values = wire.status_values(msg)
+        try:
+            if self._mine(values):
+                self.buf.done_at = time.monotonic()
+                self.buf.stage_report = values
+        except wire.WireError as exc:
+            self.get_logger().error(f"trial_done dropped: {exc}")
+        self._check()
+
+    def _check(self):
+        if self.state != "running" or self.buf is None:
+            return
+        now = time.monotonic()
+        wait = self.p["wait_timeout_s"]
+        buf = self.buf
+        if buf.done_at is None:
+            limit = wait + self.p["duration_s"]  # the stage plays at real time at the slowest
+            if now - self.sent_at > limit:
+                self._error(f"trial {self.trial}: stage_node did not report the trial done within "
+                            f"{limit:.1f} s (is stage_node running?)")
+            return
+        waited = now - buf.done_at
+        if not buf.frames_complete and waited < wait:
+            return
+        estimator = self.learner.mode == "estimator"
+        if estimator and (self.est is None or self.beta is None) and waited < 2 * wait:
+            return
+        if buf.frames_received == 0:
+            return self._error(f"trial {self.trial}: no camera frames arrived (is camera_node running?)")
+        if not buf.truth_complete:
+            return self._error(f"trial {self.trial}: ground truth incomplete (stage_node)")
+        if estimator and self.est is None:
+            return self._error(f"trial {self.trial}: no estimate arrived (is estimator_node running?)")
+        if buf.frames_received < buf.frames_expected:
+            self.get_logger().warn(f"trial {self.trial}: {buf.frames_expected - buf.frames_received} frames "
+                                   f"missing {buf.missing_frames()}; learning from the rest")
+        self._learn()
+
+    def _learn(self):
+        x_est = self.est if self.learner.mode == "estimator" else None
+        beta = None
+        if x_est is not None and self.beta is not None and self.beta[1]:
+            beta = self.beta[0]
+        upd = self.learner.learn(self.u, self.buf.frames, x_est)
+        rec = TrialRecord(self.trial, self.learner.score(self.buf.truth, self.buf.frames, x_est), beta, upd.clipped)
+        self.records.append(rec)
+        self.pub_metrics.publish(metrics_msg(self.run, rec.summary()))
+        if upd.clipped:
+            self.get_logger().info(f"trial {self.trial}: {upd.clipped} samples of the next input held at a limit")
+        if len(self.records) < self.p["trials"]:
+            self._send(self.trial + 1, upd.u_next)
+        else:
+            self.u = upd.u_next
+            self.buf = None
+            self.state = "done"
+            self._status(wire.OK, f"done: {len(self.records)} trials")
+
+
+def main(args=None):
+    return run_node(IlcNode, args)
+
+
+if __name__ == "__main__":
+    main()
