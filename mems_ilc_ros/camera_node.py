@@ -51,8 +51,8 @@ class CameraNode(ExperimentNode):
         self.pub_image = self.create_publisher(Image, "camera/image_raw", wire.SENSOR_QOS)
         self._triggers = OrderedDict()  # stamp_ns -> meta, for frames from a real camera
         self.create_subscription(Float64MultiArray, "sim/exposure", self._on_exposure, wire.STREAM_QOS)
-        self.create_subscription(Header, "stage/camera_trigger", self._on_trigger, wire.STREAM_QOS)
-        if not self.p["render"]:  # match a real camera's frames (read at start-up)
+        if not self.p["render"]:  # match a real camera's frames, paired with the triggers (read at start-up)
+            self.create_subscription(Header, "stage/camera_trigger", self._on_trigger, wire.STREAM_QOS)
             self.create_subscription(Image, self.p["image_topic"], self._on_image, wire.SENSOR_QOS)
         self.frames = 0
         self.rejected = 0

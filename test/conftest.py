@@ -31,3 +31,54 @@ def small_params(mode="estimator", trials=3, beta=True, duration_s=0.5, seed=0, 
         node, name = key.split("__")
         p[node][name] = value
     return p
+
+
+class RosHarness:
+    """A fresh rclpy Context per test (the rclpy/test pattern), nodes on one executor."""
+
+    def __init__(self, tmp_path, params=None):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        from mems_ilc_ros.graph import write_param_file
+
+        self.params = params if params is not None else small_params()
+        self.param_file = write_param_file(self.params, str(tmp_path / "params.yaml"))
+        self.context = Context()
+        rclpy.init(context=self.context, args=["--ros-args", "--params-file", self.param_file],
+                   domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.nodes = []
+
+    def add(self, node):
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def node(self, name):
+        from rclpy.node import Node
+        return self.add(Node(name, context=self.context))
+
+    def spin_until(self, cond, timeout=10.0):
+        import time
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if cond():
+                return True
+            self.executor.spin_once(timeout_sec=0.01)
+        return cond()
+
+    def close(self):
+        import rclpy
+        self.executor.shutdown()
+        for n in self.nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+@pytest.fixture
+def ros(tmp_path):
+    h = RosHarness(tmp_path)
+    yield h
+    h.close()

@@ -90,8 +90,32 @@ def _normal_noise(rng, shape):
         from scipy.special import ndtri
         _NORMAL_TABLE = ndtri((np.arange(65536) + 0.5) / 65536).astype(np.float32)
     count = int(np.prod(shape))
-    idx = np.frombuffer(rng.bytes(2 * count), dtype=np.uint16).reshape(shape)
-    return _NORMAL_TABLE[idx]
+    return _NORMAL_TABLE[_random_bits(rng, count, np.uint16).reshape(shape)]
+
+
+def _random_bits(rng, count: int, dtype) -> np.ndarray:
+    """count uniform integers of dtype straight from the bit generator (several times faster than bytes())."""
+    words = -(-count * np.dtype(dtype).itemsize // 8)
+    return rng.bit_generator.random_raw(words).view(dtype)[:count]
+
+
+def _background_lut(level: float, sigma: float) -> np.ndarray:
+    """256 quantiles (i + 0.5) / 256 of round(level + sigma z), z standard normal, clipped to 0..255.
+
+    Sampling it with uniform bytes gives the background's integer grey levels with their
+    probabilities resolved to 1/256 (tails beyond 2.9 sigma are cut).
+    """
+    key = (float(level), float(sigma))
+    lut = _BACKGROUND_LUTS.get(key)
+    if lut is None:
+        from scipy.special import ndtri
+        q = ndtri((np.arange(256) + 0.5) / 256)
+        lut = np.clip(np.rint(level + sigma * q), 0, 255).astype(np.uint8)
+        _BACKGROUND_LUTS[key] = lut
+    return lut
+
+
+_BACKGROUND_LUTS = {}
 
 
 def array_layout(n_stages: int, params: CameraParams, pattern: TipPattern = TipPattern()):
@@ -139,13 +163,11 @@ class Renderer:
         paddle, hole = self.pattern.paddle, self.pattern.hole
         fy_paddle = _box_profile(rows, (y_um + paddle[2]) / upp, (y_um + paddle[3]) / upp, s)
         fy_hole = _box_profile(rows, (y_um + hole[2]) / upp, (y_um + hole[3]) / upp, s)
-        fx_paddle = np.zeros(len(cols))
-        fx_hole = np.zeros(len(cols))
-        for xs in x_um_samples:
-            fx_paddle += _box_profile(cols, (xs + paddle[0]) / upp, (xs + paddle[1]) / upp, s)
-            fx_hole += _box_profile(cols, (xs + hole[0]) / upp, (xs + hole[1]) / upp, s)
-        m = len(x_um_samples)
-        return np.outer(fy_paddle, fx_paddle / m) - np.outer(fy_hole, fx_hole / m)
+        xs = np.asarray(x_um_samples, dtype=float)[:, None]
+        c = np.asarray(cols, dtype=float)[None, :]
+        fx_paddle = _box_profile(c, (xs + paddle[0]) / upp, (xs + paddle[1]) / upp, s).mean(axis=0)
+        fx_hole = _box_profile(c, (xs + hole[0]) / upp, (xs + hole[1]) / upp, s).mean(axis=0)
+        return np.outer(fy_paddle, fx_paddle) - np.outer(fy_hole, fx_hole)
 
     def render(self, exposure_um, rng: np.random.Generator | None = None, noise: bool = True):
         """One frame. exposure_um: (n, M) tip positions over the exposure (um from rest).
@@ -161,34 +183,40 @@ class Renderer:
         if noise and rng is None:
             raise VisionError("a noisy frame needs a random generator")
         jitter = rng.standard_normal(2) * p.jitter_um if (noise and p.jitter_um > 0) else np.zeros(2)
-        clean = np.full((p.height_px, p.width_px), p.background_dn, dtype=np.float32)
         x0, x1, y0, y1 = self.pattern.extent_um()
         pad = int(np.ceil(4 * p.blur_sigma_px)) + 2
-        rois = []
+        boxes = []  # (device, rows r0:r1, cols c0:c1) clipped to the frame
         for i, (rx, ry) in enumerate(self.rest_px):
             xs = exposure_um[i] + jitter[0]
-            c0 = int(np.floor(rx + (xs.min() + x0) / upp)) - pad
-            c1 = int(np.ceil(rx + (xs.max() + x1) / upp)) + pad + 1
-            r0 = int(np.floor(ry + (jitter[1] + y0) / upp)) - pad
-            r1 = int(np.ceil(ry + (jitter[1] + y1) / upp)) + pad + 1
-            cc0, cc1 = max(c0, 0), min(c1, p.width_px)
-            rr0, rr1 = max(r0, 0), min(r1, p.height_px)
-            if cc1 <= cc0 or rr1 <= rr0:
-                continue  # out of view
-            cols = np.arange(cc0, cc1) - rx
-            rows = np.arange(rr0, rr1) - ry
-            rois.append((rr0, rr1, cc0, cc1))
-            clean[rr0:rr1, cc0:cc1] += (p.pattern_dn * self._profiles(xs, jitter[1], cols, rows)).astype(np.float32)
-        if noise:
-            z = _normal_noise(rng, clean.shape)
-            bg_sigma = np.float32(np.sqrt(p.read_noise_dn ** 2 + p.shot_noise_gain * p.background_dn))
-            noisy = clean + bg_sigma * z
-            for rr0, rr1, cc0, cc1 in rois:  # signal-dependent shot noise where the devices are
-                sig = np.sqrt(np.float32(p.read_noise_dn ** 2) + np.float32(p.shot_noise_gain) * clean[rr0:rr1, cc0:cc1])
-                noisy[rr0:rr1, cc0:cc1] = clean[rr0:rr1, cc0:cc1] + sig * z[rr0:rr1, cc0:cc1]
-            clean = noisy
-        np.maximum(clean, 0.0, out=clean)
-        frame = cv2.convertScaleAbs(clean)  # round and saturate to 0..255
+            c0 = max(int(np.floor(rx + (xs.min() + x0) / upp)) - pad, 0)
+            c1 = min(int(np.ceil(rx + (xs.max() + x1) / upp)) + pad + 1, p.width_px)
+            r0 = max(int(np.floor(ry + (jitter[1] + y0) / upp)) - pad, 0)
+            r1 = min(int(np.ceil(ry + (jitter[1] + y1) / upp)) + pad + 1, p.height_px)
+            if c1 > c0 and r1 > r0:  # else out of view
+                boxes.append((i, r0, r1, c0, c1))
+        patches = []
+        for _, r0, r1, c0, c1 in boxes:
+            clean = np.full((r1 - r0, c1 - c0), p.background_dn, dtype=np.float32)
+            for j, q0, q1, d0, d1 in boxes:  # every device whose box overlaps this one
+                if q0 < r1 and r0 < q1 and d0 < c1 and c0 < d1:
+                    rx, ry = self.rest_px[j]
+                    prof = self._profiles(exposure_um[j] + jitter[0], jitter[1],
+                                          np.arange(c0, c1) - rx, np.arange(r0, r1) - ry)
+                    clean += (p.pattern_dn * prof).astype(np.float32)
+            patches.append(((r0, r1, c0, c1), clean))
+        if not noise:
+            frame = np.full((p.height_px, p.width_px), np.uint8(np.clip(np.rint(p.background_dn), 0, 255)))
+            for (r0, r1, c0, c1), clean in patches:
+                frame[r0:r1, c0:c1] = cv2.convertScaleAbs(np.maximum(clean, 0.0))
+            return frame, jitter
+        # background: one byte per pixel through the quantile table of its (integer) grey level
+        idx = _random_bits(rng, p.height_px * p.width_px, np.uint8).reshape(p.height_px, p.width_px)
+        frame = cv2.LUT(idx, _background_lut(p.background_dn, np.sqrt(p.read_noise_dn ** 2 + p.shot_noise_gain * p.background_dn)))
+        # devices: signal-dependent shot noise plus read noise, 16-bit normal quantiles
+        read2, gain = np.float32(p.read_noise_dn ** 2), np.float32(p.shot_noise_gain)
+        for (r0, r1, c0, c1), c in patches:
+            noisy = c + np.sqrt(read2 + gain * np.maximum(c, 0)) * _normal_noise(rng, c.shape)
+            frame[r0:r1, c0:c1] = cv2.convertScaleAbs(np.maximum(noisy, 0.0))
         return frame, jitter
 
 

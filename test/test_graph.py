@@ -1,0 +1,60 @@
+"""The whole graph: same seed, same numbers as the core; a missing node is named, not waited for."""
+import os
+import time
+
+import pytest
+
+from conftest import small_params
+from mems_ilc_ros.core.experiment import run_core
+from mems_ilc_ros.core.params import load_experiment
+from mems_ilc_ros.graph import GraphError, run_graph
+from mems_ilc_ros.paper import EXPERIMENTS
+
+FIELDS = ("rms_10hz_um", "rms_100hz_um", "max_abs_100hz_um", "rms_estimator_um", "beta")
+
+
+def assert_same(core, graph, tol=1e-9):
+    assert len(core["trials"]) == len(graph["trials"])
+    for a, b in zip(core["trials"], graph["trials"]):
+        assert a["trial"] == b["trial"]
+        for f in FIELDS:
+            if a[f] is None:
+                assert b[f] is None, (a["trial"], f)
+            else:
+                assert abs(a[f] - b[f]) <= tol, (a["trial"], f, a[f], b[f])
+
+
+@pytest.mark.parametrize("exp", EXPERIMENTS, ids=[e.key for e in EXPERIMENTS])
+def test_graph_equals_core_for_the_paper_experiments(exp, experiments_dir, tmp_path):
+    path = os.path.join(experiments_dir, exp.config)
+    params = load_experiment(path, {"seed": 1})
+    assert_same(run_core(params), run_graph(path, params, run_dir=str(tmp_path)))
+
+
+def test_graph_in_processes_equals_core(tmp_path):
+    p = small_params(mode="estimator", trials=3, seed=4)
+    g = run_graph(None, p, processes=True, run_dir=str(tmp_path))
+    assert g["processes"] is True
+    assert_same(run_core(p), g)
+    assert (tmp_path / "logs" / "stage_node.log").exists()
+
+
+def test_array_of_stages_through_the_graph(tmp_path):
+    p = small_params(trials=2)
+    for node in p:
+        p[node]["n_stages"] = 3
+    p["camera_node"]["height_px"] = 320
+    g = run_graph(None, p, run_dir=str(tmp_path))
+    assert len(g["final"]["stages"]) == 3
+    assert_same(run_core(p), g)
+
+
+def test_missing_node_is_named(tmp_path, monkeypatch):
+    import mems_ilc_ros.graph as graph
+    p = small_params(trials=1)
+    monkeypatch.setattr(graph, "NODES", tuple(n for n in graph.NODES if n != "camera_node"))
+    t0 = time.monotonic()
+    with pytest.raises(GraphError, match="camera_node"):
+        run_graph(None, p, processes=True, run_dir=str(tmp_path), startup_timeout_s=8.0)
+    assert time.monotonic() - t0 < 40
+

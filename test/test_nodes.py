@@ -1,0 +1,287 @@
+"""Each node alone, against a small test node that plays its peers (in-process executors)."""
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticStatus
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Float64MultiArray, Header
+from std_srvs.srv import Trigger
+
+from conftest import RosHarness, small_params
+from mems_ilc_ros import wire
+from mems_ilc_ros.core.experiment import (Learner, Rates, StageSim, camera_from_params, estimator_from_params,
+                                          frames_to_samples)
+from mems_ilc_ros.core.params import ParamError
+
+
+def collect(h, topic, msg_type, qos=wire.STREAM_QOS):
+    got = []
+    h.nodes[-1].create_subscription(msg_type, topic, got.append, qos)
+    return got
+
+
+def ff_msg(p, u, trial=1, run=1, rate=None):
+    return wire.series_msg({"run": run, "trial": trial, "attempt": 1, "t0_ns": 0,
+                            "rate_hz": rate or p["control_rate_hz"], "start": 0}, u)
+
+
+# ---------------------------------------------------------------- stage_node
+def test_stage_plays_a_trial_and_never_applies_unsafe_voltages(ros):
+    from mems_ilc_ros.stage_node import StageNode, trial_t0_ns
+    stage = ros.add(StageNode(context=ros.context))
+    peer = ros.node("peer")
+    sp = ros.params["stage_node"]
+    rates = Rates.from_params(sp)
+    applied = collect(ros, "stage/applied_voltage", Float64MultiArray)
+    truth = collect(ros, "stage/ground_truth", Float64MultiArray)
+    trig = collect(ros, "stage/camera_trigger", Header)
+    done = collect(ros, "stage/trial_done", DiagnosticStatus)
+    clock = collect(ros, "/clock", Clock)
+    pub = peer.create_publisher(Float64MultiArray, "ilc/feedforward", wire.LATCHED_QOS)
+    u = np.full((1, rates.steps), 4.0)
+    u[0, :5] = [np.nan, -1.0, 50.0, np.inf, 4.0]
+    pub.publish(ff_msg(sp, u))
+    n_truth = len(rates.truth_steps)
+    assert ros.spin_until(lambda: len(done) == 1 and len(trig) == len(rates.frame_steps)
+                          and sum(m.layout.dim[2].size for m in truth) == n_truth
+                          and sum(m.layout.dim[2].size for m in applied) == rates.steps)
+    v = wire.status_values(done[0])
+    assert (v["trial"], v["clipped"], v["clipped_nonfinite"], v["clipped_above"]) == ("1", "4", "2", "1")
+    got_u = np.hstack([wire.parse_series(m)[1] for m in applied])
+    assert got_u.shape == (1, rates.steps) and got_u.min() >= 0.0 and got_u.max() <= sp["v_max_v"]
+    expect = StageSim.from_params(sp).run(u, 1)
+    np.testing.assert_array_equal(got_u, expect.u_applied)
+    x = np.hstack([wire.parse_series(m, wire.UM)[1] for m in truth])
+    np.testing.assert_allclose(x, expect.x[:, rates.truth_steps], atol=1e-12)
+    t0 = trial_t0_ns(1, sp["duration_s"])
+    stamps = [wire.stamp_ns(h.stamp) for h in trig]
+    assert stamps == [t0 + f * 100_000_000 for f in range(len(rates.frame_steps))]
+    assert wire.decode_meta(trig[3].frame_id)["frame"] == "3"
+    assert clock and wire.stamp_ns(clock[-1].clock) == t0 + rates.steps * 1_000_000
+    # the latched copy of the same trial is not played twice; a malformed one is rejected
+    status = collect(ros, "stage/status", DiagnosticStatus, wire.STATUS_QOS)
+    pub.publish(ff_msg(sp, u[:, :10], trial=2))
+    assert ros.spin_until(lambda: any("rejected" in s.message for s in status))
+    assert len(done) == 1
+
+
+# ---------------------------------------------------------------- camera_node
+def test_camera_renders_matches_and_stamps_with_the_trigger(ros):
+    from mems_ilc_ros.camera_node import CameraNode
+    ros.add(CameraNode(context=ros.context))
+    peer = ros.node("peer")
+    meas = collect(ros, "camera/measurement", JointState)
+    images = collect(ros, "camera/image_raw", Image, wire.SENSOR_QOS)
+    pub = peer.create_publisher(Float64MultiArray, "sim/exposure", wire.STREAM_QOS)
+    meta = {"run": 1, "trial": 2, "attempt": 1, "frame": 3, "t0_ns": 5_000_000_000, "rate_hz": 10.0, "start": 3}
+    ros.spin_until(lambda: pub.get_subscription_count() > 0, 5)
+    pub.publish(wire.series_msg(meta, np.full((1, 5), 20.0), wire.UM))
+    pub.publish(wire.series_msg(dict(meta, frame=4, start=4), np.full((1, 5), 500.0), wire.UM))  # out of view
+    assert ros.spin_until(lambda: len(meas) == 2)
+    m0, t0, x0, s0 = wire.parse_measurement(meas[0])
+    assert t0 == 5_000_000_000 + 300_000_000 and m0["frame"] == "3" and m0["trial"] == "2"
+    cp = ros.params["camera_node"]
+    expect = camera_from_params(cp).measure(np.full((1, 5), 20.0), 2, 3)[1]
+    np.testing.assert_allclose(x0, expect.x_um, atol=1e-9)
+    assert abs(x0[0] - 20.0) < 1.0 and s0[0] > 0.9
+    _, _, x1, s1 = wire.parse_measurement(meas[1])
+    assert np.isnan(x1[0])  # rejected: published as rejected, never as a position
+    assert ros.spin_until(lambda: len(images) >= 1, 3)
+    assert images[0].encoding == "mono8" and (images[0].height, images[0].width) == (cp["height_px"], cp["width_px"])
+
+
+def test_camera_matches_frames_from_another_driver(tmp_path):
+    from mems_ilc_ros.camera_node import CameraNode, image_msg
+    p = small_params()
+    p["camera_node"]["render"] = False
+    p["camera_node"]["image_topic"] = "driver/image"
+    h = RosHarness(tmp_path, p)
+    try:
+        h.add(CameraNode(context=h.context))
+        peer = h.node("peer")
+        meas = collect(h, "camera/measurement", JointState)
+        trig = peer.create_publisher(Header, "stage/camera_trigger", wire.STREAM_QOS)
+        img = peer.create_publisher(Image, "driver/image", wire.SENSOR_QOS)
+        h.spin_until(lambda: img.get_subscription_count() > 0 and trig.get_subscription_count() > 0, 5)
+        hdr = Header(frame_id="run=1 trial=1 attempt=1 frame=2")
+        wire.set_stamp(hdr.stamp, 1_200_000_000)
+        trig.publish(hdr)
+        h.spin_until(lambda: False, 0.2)
+        frame = camera_from_params(p["camera_node"]).frame(np.full((1, 1), 33.0), 1, 2)
+        img.publish(image_msg(frame, 1_200_000_000))
+        img.publish(image_msg(frame, 9_999))  # no trigger at that instant: dropped
+        assert h.spin_until(lambda: len(meas) == 1)
+        h.spin_until(lambda: False, 0.3)
+        assert len(meas) == 1
+        m, t, x, _ = wire.parse_measurement(meas[0])
+        assert m["frame"] == "2" and t == 1_200_000_000 and abs(x[0] - 33.0) < 1.0
+    finally:
+        h.close()
+
+
+# ---------------------------------------------------------------- estimator_node
+def test_estimator_node_equals_the_core_estimator(ros):
+    from mems_ilc_ros.estimator_node import EstimatorNode
+    ros.add(EstimatorNode(context=ros.context))
+    peer = ros.node("peer")
+    ep = ros.params["estimator_node"]
+    rates = Rates.from_params(ep)
+    est_out = collect(ros, "estimator/estimate", Float64MultiArray)
+    beta_out = collect(ros, "estimator/beta", Float64MultiArray)
+    pa = peer.create_publisher(Float64MultiArray, "stage/applied_voltage", wire.STREAM_QOS)
+    pm = peer.create_publisher(JointState, "camera/measurement", wire.STREAM_QOS)
+    pd = peer.create_publisher(DiagnosticStatus, "stage/trial_done", wire.STREAM_QOS)
+    ros.spin_until(lambda: pd.get_subscription_count() > 0, 5)
+    rng = np.random.default_rng(0)
+    u = rng.uniform(3.5, 5.5, (1, rates.steps))
+    sim = StageSim.from_params(ros.params["stage_node"])
+    x = sim.run(u, 1).x
+    y = x[:, rates.frame_steps] + 0.2 * rng.standard_normal((1, len(rates.frame_steps)))
+    y[0, 2] = np.nan  # a rejected frame
+    base = {"run": 7, "trial": 1, "attempt": 1, "t0_ns": 0}
+    for k0 in range(0, rates.steps, 100):
+        pa.publish(wire.series_msg(dict(base, rate_hz=1000.0, start=k0), u[:, k0:k0 + 100]))
+    for f in reversed(range(len(rates.frame_steps))):  # any order
+        pm.publish(wire.measurement_msg(dict(base, frame=f), f * 100_000_000, y[:, f], [0.99]))
+    pd.publish(wire.status_msg("stage_node", wire.OK, "done", dict(base)))
+    assert ros.spin_until(lambda: est_out and beta_out)
+    core = estimator_from_params(ep).run(u, frames_to_samples(y, rates), np.ones(1))
+    np.testing.assert_allclose(wire.parse_series(est_out[0], wire.UM)[1], core.x_smooth, atol=1e-9)
+    meta, b = wire.parse_series(beta_out[0])
+    assert meta["correction"] == "1" and b[0, 0] == pytest.approx(core.beta[0], abs=1e-12)
+
+
+def test_estimator_waits_for_missing_frames_then_runs_with_what_it_has(tmp_path):
+    from mems_ilc_ros.estimator_node import EstimatorNode
+    p = small_params()
+    p["estimator_node"]["trial_timeout_s"] = 0.5
+    h = RosHarness(tmp_path, p)
+    try:
+        h.add(EstimatorNode(context=h.context))
+        peer = h.node("peer")
+        rates = Rates.from_params(p["estimator_node"])
+        out = collect(h, "estimator/estimate", Float64MultiArray)
+        pa = peer.create_publisher(Float64MultiArray, "stage/applied_voltage", wire.STREAM_QOS)
+        pm = peer.create_publisher(JointState, "camera/measurement", wire.STREAM_QOS)
+        pd = peer.create_publisher(DiagnosticStatus, "stage/trial_done", wire.STREAM_QOS)
+        h.spin_until(lambda: pd.get_subscription_count() > 0, 5)
+        base = {"run": 1, "trial": 1, "attempt": 1, "t0_ns": 0}
+        pa.publish(wire.series_msg(dict(base, rate_hz=1000.0, start=0), np.full((1, rates.steps), 4.0)))
+        pm.publish(wire.measurement_msg(dict(base, frame=1), 0, [20.0], [0.9]))
+        pd.publish(wire.status_msg("stage_node", wire.OK, "done", dict(base)))
+        assert not h.spin_until(lambda: out, 0.3)  # still waiting for the other frames
+        assert h.spin_until(lambda: out, 3.0)
+    finally:
+        h.close()
+
+
+# ---------------------------------------------------------------- ilc_node
+def test_ilc_node_runs_a_trial_cycle_like_the_core(ros):
+    from mems_ilc_ros.ilc_node import IlcNode, summary_from_metrics
+    ilc = ros.add(IlcNode(context=ros.context))
+    peer = ros.node("peer")
+    ip = ros.params["ilc_node"]
+    rates = Rates.from_params(ip)
+    ff = collect(ros, "ilc/feedforward", Float64MultiArray, wire.LATCHED_QOS)
+    metrics = collect(ros, "ilc/metrics", DiagnosticStatus)
+    start = peer.create_client(Trigger, "ilc/start")
+    assert ros.spin_until(start.service_is_ready, 5)
+    fut = start.call_async(Trigger.Request())
+    assert ros.spin_until(lambda: fut.done() and ff)
+    meta, u1 = wire.parse_series(ff[0])
+    assert meta["trial"] == "1" and not u1.any()  # the paper's zero first input
+    run = int(meta["run"])
+    # play the peers: truth, frames, estimate, beta, trial done
+    sim = StageSim.from_params(ros.params["stage_node"])
+    truth = sim.run(u1, 1)
+    y = truth.x[:, rates.frame_steps] + 0.1
+    x_est = truth.x + 0.05
+    base = {"run": run, "trial": 1, "attempt": 1, "t0_ns": 0}
+    pubs = {t: peer.create_publisher(m, t, wire.STREAM_QOS) for t, m in (
+        ("stage/ground_truth", Float64MultiArray), ("camera/measurement", JointState),
+        ("estimator/estimate", Float64MultiArray), ("estimator/beta", Float64MultiArray),
+        ("stage/trial_done", DiagnosticStatus))}
+    ros.spin_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 5)
+    pubs["stage/ground_truth"].publish(wire.series_msg(dict(base, rate_hz=100.0, start=0),
+                                                       truth.x[:, rates.truth_steps], wire.UM))
+    for f in range(len(rates.frame_steps)):
+        pubs["camera/measurement"].publish(wire.measurement_msg(dict(base, frame=f), 0, y[:, f], [0.9]))
+    pubs["estimator/estimate"].publish(wire.series_msg(dict(base, rate_hz=1000.0, start=0), x_est, wire.UM))
+    pubs["estimator/beta"].publish(wire.series_msg(dict(base, correction=1), np.array([[0.97]])))
+    pubs["stage/trial_done"].publish(wire.status_msg("stage_node", wire.OK, "done", dict(base)))
+    assert ros.spin_until(lambda: len(ff) >= 2 and metrics)
+    learner = Learner.from_params(ip)
+    expect = learner.learn(u1, y, x_est)
+    np.testing.assert_allclose(wire.parse_series(ff[-1])[1], expect.u_next, atol=1e-12)
+    s = summary_from_metrics(metrics[0])
+    core = learner.score(truth.x, y, x_est)[0]
+    assert s["beta"] == 0.97
+    for k, v in core.items():
+        assert s[k] == pytest.approx(v, abs=1e-9)
+    # a bad gamma is refused and the old value stays
+    setp = peer.create_client(SetParameters, "ilc_node/set_parameters")
+    assert ros.spin_until(setp.service_is_ready, 5)
+    for bad in (-0.1, 0.5):
+        req = SetParameters.Request(parameters=[Parameter("gamma", value=bad).to_parameter_msg()])
+        f2 = setp.call_async(req)
+        assert ros.spin_until(f2.done)
+        assert not f2.result().results[0].successful and f2.result().results[0].reason
+        assert ilc.get_parameter("gamma").value == ip["gamma"]
+    # reset: a new run starts from the first input again
+    reset = peer.create_client(Trigger, "ilc/reset")
+    assert ros.spin_until(reset.service_is_ready, 5)
+    fr = reset.call_async(Trigger.Request())
+    assert ros.spin_until(fr.done) and fr.result().success
+    fs = start.call_async(Trigger.Request())
+    assert ros.spin_until(lambda: fs.done() and wire.parse_series(ff[-1])[0]["run"] != str(run))
+    assert not wire.parse_series(ff[-1])[1].any()
+
+
+def test_ilc_reports_a_missing_stage_instead_of_hanging(tmp_path):
+    from mems_ilc_ros.ilc_node import IlcNode
+    p = small_params()
+    p["ilc_node"]["wait_timeout_s"] = 0.3
+    h = RosHarness(tmp_path, p)
+    try:
+        h.add(IlcNode(context=h.context))
+        peer = h.node("peer")
+        status = collect(h, "ilc/status", DiagnosticStatus, wire.STATUS_QOS)
+        start = peer.create_client(Trigger, "ilc/start")
+        assert h.spin_until(start.service_is_ready, 5)
+        start.call_async(Trigger.Request())
+        assert h.spin_until(lambda: any(wire.level_of(s) == 2 for s in status), 5)
+        err = [s.message for s in status if wire.level_of(s) == 2][0]
+        assert "stage_node" in err
+    finally:
+        h.close()
+
+
+# ---------------------------------------------------------------- parameters
+def test_unknown_parameter_in_the_file_fails_at_start_naming_it(tmp_path):
+    from mems_ilc_ros.estimator_node import EstimatorNode
+    f = tmp_path / "p.yaml"
+    f.write_text("estimator_node:\n  ros__parameters:\n    q_um2: 0.001\n    r_um_2: 0.1\n")
+    import os
+    import rclpy
+    from rclpy.context import Context
+    ctx = Context()
+    rclpy.init(context=ctx, args=["--ros-args", "--params-file", str(f)], domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+    try:
+        with pytest.raises(ParamError, match="'r_um_2'"):
+            EstimatorNode(context=ctx)
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_rates_are_read_only_and_bad_values_keep_the_old_one(ros):
+    from mems_ilc_ros.stage_node import StageNode
+    stage = ros.add(StageNode(context=ros.context))
+    res = stage.set_parameters([Parameter("control_rate_hz", value=777.0)])
+    assert not res[0].successful
+    res = stage.set_parameters([Parameter("wear_per_trial", value=-1.0)])
+    assert not res[0].successful and "wear_per_trial" in res[0].reason
+    assert stage.get_parameter("wear_per_trial").value == ros.params["stage_node"]["wear_per_trial"]
+    res = stage.set_parameters([Parameter("wear_per_trial", value=0.01)])
+    assert res[0].successful and stage.p["wear_per_trial"] == 0.01
