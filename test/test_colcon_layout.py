@@ -1,0 +1,121 @@
+"""The package builds with colcon into the layout `ros2 run` resolves, and each executable runs from it.
+
+`ros2 run mems_ilc_ros stage_node` looks the package up in the ament index (AMENT_PREFIX_PATH)
+and starts <prefix>/lib/mems_ilc_ros/stage_node. This test does the same with
+ament_index_python, without a home-made `ros2`.
+"""
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+NODES = ("stage_node", "camera_node", "estimator_node", "ilc_node")
+
+
+def _colcon():
+    exe = os.path.join(os.path.dirname(sys.executable), "colcon")
+    if not os.access(exe, os.X_OK):
+        exe = shutil.which("colcon")
+    if not exe:
+        pytest.skip("colcon (pip colcon-common-extensions) is not installed")
+    return exe
+
+
+@pytest.fixture(scope="module")
+def install(tmp_path_factory):
+    colcon = _colcon()
+    root = tmp_path_factory.mktemp("colcon")
+    src = root / "src" / "mems_ilc_ros"
+    files = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
+    for f in files:
+        (src / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(os.path.join(REPO, f), src / f)
+    listed = subprocess.run([colcon, "list", "--base-paths", str(root / "src")], capture_output=True, text=True,
+                            check=True).stdout
+    assert "(ros.ament_python)" in listed, listed
+    subprocess.run([colcon, "--log-base", str(root / "log"), "build", "--base-paths", str(root / "src"),
+                    "--build-base", str(root / "build"), "--install-base", str(root / "install")],
+                   cwd=root, check=True, capture_output=True, text=True)
+    return root / "install"
+
+
+def _env(install):
+    prefix = install / "mems_ilc_ros"
+    site = next((prefix / "lib").glob("python3*/site-packages"))
+    env = dict(os.environ)
+    env["AMENT_PREFIX_PATH"] = str(prefix)
+    env["PYTHONPATH"] = str(site) + os.pathsep + env.get("PYTHONPATH", "")
+    return env, site
+
+
+def test_layout_and_ament_index(install):
+    env, _site = _env(install)
+    code = ("from ament_index_python.packages import get_package_prefix, get_package_share_directory;"
+            "import os;p=get_package_prefix('mems_ilc_ros');print(p);"
+            "print(os.listdir(os.path.join(p,'lib','mems_ilc_ros')));"
+            "print(os.listdir(os.path.join(get_package_share_directory('mems_ilc_ros'),'config','experiments')))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    assert str(install / "mems_ilc_ros") in out
+    for n in NODES:
+        assert n in out
+        assert os.access(install / "mems_ilc_ros" / "lib" / "mems_ilc_ros" / n, os.X_OK)
+    assert "paper_d_sine4hz_kf_beta.yaml" in out
+    assert (install / "mems_ilc_ros" / "share" / "ament_index" / "resource_index" / "packages" / "mems_ilc_ros").exists()
+
+
+@pytest.mark.parametrize("name", NODES)
+def test_each_executable_starts_from_the_index_and_stops_on_sigint(install, name, tmp_path):
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.node import Node
+
+    env, site = _env(install)
+    resolve = ("from ament_index_python.packages import get_package_prefix;import os;"
+               f"print(os.path.join(get_package_prefix('mems_ilc_ros'),'lib','mems_ilc_ros','{name}'))")
+    exe = subprocess.run([sys.executable, "-c", resolve], env=env, capture_output=True, text=True,
+                         check=True).stdout.strip()
+    params = install / "mems_ilc_ros" / "share" / "mems_ilc_ros" / "config" / "experiments" / "paper_d_sine4hz_kf_beta.yaml"
+    log = open(tmp_path / "node.log", "w")
+    proc = subprocess.Popen([exe, "--ros-args", "--params-file", str(params)], env=env, stdout=log,
+                            stderr=subprocess.STDOUT)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+    try:
+        probe = Node("layout_probe", context=ctx)
+        end = time.monotonic() + 30
+        while time.monotonic() < end and name not in probe.get_node_names():
+            assert proc.poll() is None, (tmp_path / "node.log").read_text()
+            time.sleep(0.1)
+        assert name in probe.get_node_names(), (tmp_path / "node.log").read_text()
+        probe.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            code = proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise
+        log.close()
+    text = (tmp_path / "node.log").read_text()
+    assert code == 0, text
+    assert "Traceback" not in text, text
+    # it ran the installed copy, not the source tree
+    assert str(site) in subprocess.run([sys.executable, "-c", "import mems_ilc_ros;print(mems_ilc_ros.__file__)"],
+                                       env=env, capture_output=True, text=True, cwd=tmp_path).stdout
+
+
+def test_unknown_parameter_makes_the_executable_fail_naming_it(install, tmp_path):
+    env, _ = _env(install)
+    exe = install / "mems_ilc_ros" / "lib" / "mems_ilc_ros" / "ilc_node"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("ilc_node:\n  ros__parameters:\n    gama: 0.07\n")
+    r = subprocess.run([str(exe), "--ros-args", "--params-file", str(bad)], env=env, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "'gama'" in r.stderr
