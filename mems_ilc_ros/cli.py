@@ -22,7 +22,8 @@ def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: 
         summary = run_core(params, progress)
     else:
         from .graph import run_graph
-        summary = run_graph(config, params, processes=processes, progress=progress, domain_id=domain_id)
+        summary = run_graph(config, params, processes=processes, progress=progress, domain_id=domain_id,
+                            run_dir=out)
     if out:
         os.makedirs(out, exist_ok=True)
         shutil.copyfile(config, os.path.join(out, "params.yaml"))

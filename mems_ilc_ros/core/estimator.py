@@ -82,6 +82,56 @@ class Gains:
     a_pow: np.ndarray     # (K+1,) A_d^k
     last_le: np.ndarray   # (K+1,) index into meas of the last measurement <= k, -1 if none
     next_gt: np.ndarray   # (K,) index into meas of the first measurement > k, len(meas) if none
+    fwd: "FrameRecursion"  # D_i = a_i D_{i-1} + F_i w_i over the frames (filter correction)
+    bwd: "FrameRecursion"  # E_i = c_i + G_i E_{i+1} over the frames, backwards (smoother)
+    F_meas: np.ndarray     # F at the frames
+    gap_pow: np.ndarray    # A_d^(m_i - m_{i-1}) for i >= 1
+    corr_idx: np.ndarray   # (K+1,) frame whose correction decays into step k (0 where none)
+    corr_pow: np.ndarray   # (K+1,) A_d^(k - m) for that frame, 0 before the first frame
+    P_ext: np.ndarray      # (K+1,) P with 0 appended
+    next_ext: np.ndarray   # (K+1,) next_gt with len(meas) appended
+
+
+class FrameRecursion:
+    """A first-order recursion over the frames with data-independent coefficients, solved at once.
+
+    x_i = coef_i x_{i-1} + b_i (forward) is the lower-bidiagonal system L x = b; its inverse is
+    cached as a dense matrix (one product per pass) up to DENSE_MAX frames, else solved banded.
+    """
+
+    DENSE_MAX = 1024
+
+    def __init__(self, coef: np.ndarray, backward: bool):
+        self.n = len(coef)
+        self.backward = backward
+        self.coef = np.asarray(coef, dtype=float)
+        self.inv = None
+        if 0 < self.n <= self.DENSE_MAX:
+            L = np.eye(self.n)
+            if self.n > 1:
+                if backward:
+                    L[np.arange(self.n - 1), np.arange(1, self.n)] = -self.coef[:-1]
+                else:
+                    L[np.arange(1, self.n), np.arange(self.n - 1)] = -self.coef[1:]
+            from scipy.linalg import solve_triangular
+            self.inv = solve_triangular(L, np.eye(self.n), lower=not backward)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """b: (g, n) -> x: (g, n)."""
+        if self.n == 0:
+            return b.copy()
+        if self.inv is not None:
+            return b @ self.inv.T
+        from scipy.linalg import solve_banded
+        ab = np.zeros((2, self.n))
+        ab[0 if self.backward else 1] = 1.0
+        if self.backward:
+            ab[1, :] = 1.0
+            ab[0, 1:] = -self.coef[:-1]
+            return solve_banded((0, 1), ab, b.T).T
+        ab[0, :] = 1.0
+        ab[1, :-1] = -self.coef[1:]
+        return solve_banded((1, 0), ab, b.T).T
 
 
 @lru_cache(maxsize=256)
@@ -114,7 +164,17 @@ def _gains_cached(steps: int, mask_bytes: bytes, a_d: float, q: float, r: float,
         arr.setflags(write=False)
     a_pow = a_d ** np.arange(steps + 1)
     a_pow.setflags(write=False)
-    return Gains(meas, F, M, Z, S, P, a_pow, last_le, next_gt)
+    gap = np.diff(meas, prepend=meas[0] if len(meas) else 0)
+    fwd = FrameRecursion((1.0 - F[meas]) * a_pow[gap], backward=False)     # eq. 10 + 13 between frames
+    g_back = np.array([P[k] if k < steps else 0.0 for k in meas])
+    bwd = FrameRecursion(g_back, backward=True)                             # eq. 18-19 between frames
+    has = last_le >= 0
+    corr_idx = np.where(has, last_le, 0)
+    corr_pow = np.where(has, a_pow[np.arange(steps + 1) - meas[corr_idx]] if len(meas) else 0.0, 0.0)
+    extra = [F[meas], a_pow[np.diff(meas)], corr_idx, corr_pow, np.append(P, 0.0), np.append(next_gt, len(meas))]
+    for arr in extra:
+        arr.setflags(write=False)
+    return Gains(meas, F, M, Z, S, P, a_pow, last_le, next_gt, fwd, bwd, *extra)
 
 
 def gains(mask: np.ndarray, a_d: float, q: float, r: float, p0: float) -> Gains:
@@ -133,18 +193,12 @@ class FilterPass:
 
 
 def _frame_recursion(G: Gains, y_meas, p_meas):
-    """D_i = A^{m_i - m_{i-1}} D_{i-1} + F (y - p - A^{..} D_{i-1}); returns residuals and D."""
-    g, n = y_meas.shape
-    D = np.zeros((g, n))
-    res = np.zeros((g, n))
-    d = np.zeros(g)
-    prev = None
-    for i, k in enumerate(G.meas):
-        dp = d * G.a_pow[k - prev] if prev is not None else d
-        res[:, i] = y_meas[:, i] - p_meas[:, i] - dp    # eq. 20
-        d = dp + G.F[k] * res[:, i]                      # eq. 13
-        D[:, i] = d
-        prev = k
+    """D_i = A^{m_i - m_{i-1}} D_{i-1} + F (y - p - A^{..} D_{i-1}); returns residuals (eq. 20) and D."""
+    w = y_meas - p_meas
+    D = G.fwd.solve(w * G.F_meas)
+    res = w
+    if w.shape[1] > 1:
+        res[:, 1:] -= D[:, :-1] * G.gap_pow
     return res, D
 
 
@@ -152,13 +206,7 @@ def forward(G: Gains, p: np.ndarray, y: np.ndarray) -> FilterPass:
     """Kalman filter (eq. 10-16) for open-loop prediction p (g, K+1) and measurements y (g, K+1)."""
     meas = G.meas
     res, D = _frame_recursion(G, y[:, meas], p[:, meas])
-    steps = p.shape[1] - 1
-    k = np.arange(steps + 1)
-    li = G.last_le
-    has = li >= 0
-    corr = np.zeros_like(p)
-    if len(meas):
-        corr[:, has] = D[:, li[has]] * G.a_pow[k[has] - meas[li[has]]]
+    corr = D[:, G.corr_idx] * G.corr_pow if len(meas) else np.zeros_like(p)
     x_filt = p + corr
     x_prior = p.copy()
     x_prior[:, 1:] += corr[:, :-1] * G.a_pow[1]          # eq. 10 on the correction: A_d d(k-1)
@@ -168,16 +216,13 @@ def forward(G: Gains, p: np.ndarray, y: np.ndarray) -> FilterPass:
 def smooth(G: Gains, fp: FilterPass) -> np.ndarray:
     """RTS smoother (eq. 18-19) with the stored priors: x(k|kf), shape (g, K+1)."""
     x_filt = fp.x_filt
-    g, kp1 = x_filt.shape
-    steps = kp1 - 1
+    g = x_filt.shape[0]
     n = len(G.meas)
     c = fp.residual * G.F[G.meas]                  # x(m|m) - x(m|m-1) at each frame
     E = np.zeros((g, n + 1))                       # E_i = x(m_i|kf) - x(m_i|m_i - 1); E_n = 0
-    for i in range(n - 1, -1, -1):
-        k = G.meas[i]
-        E[:, i] = c[:, i] + (G.P[k] * E[:, i + 1] if k < steps else 0.0)
+    E[:, :n] = G.bwd.solve(c)
     # e(k) = x(k|kf) - x(k|k-1): P(k) E_next between frames (0 after the last), E_i at frame i
-    e = np.append(G.P, 0.0) * E[:, np.append(G.next_gt, n)]
+    e = G.P_ext * E[:, G.next_ext]
     e[:, G.meas] = E[:, :n]
     delta = np.zeros_like(x_filt)
     delta[:, :-1] = G.S * e[:, 1:]                  # eq. 19
@@ -224,7 +269,7 @@ class Estimator:
             raise EstimatorError("applied input has non-finite values")
         beta = np.broadcast_to(np.asarray(beta_prev, dtype=float), (n,)).copy()
         s = self.open_loop_unit(u)
-        free = p.x0_um * self.a_d ** np.arange(steps + 1)
+        free = None
         xs = np.empty((n, steps + 1))
         xf = np.empty((n, steps + 1))
         mean_res = np.zeros(n)
@@ -239,6 +284,8 @@ class Estimator:
         for key, idx in groups.items():
             idx = np.array(idx)
             G = self.gains_for(masks[idx[0]])
+            if free is None:
+                free = p.x0_um * G.a_pow  # eq. 8: the initial estimate's free decay
             yy = np.where(masks[idx], y[idx], 0.0)
             if p.beta_correction:
                 beta[idx], passes[idx], g_notes = self._beta_search(G, u[idx], yy, s[idx], free, beta[idx])
@@ -264,7 +311,7 @@ class Estimator:
         meas = G.meas
         y_m = y[:, meas]
         # residual is affine in beta: ybar(beta) = a - b beta (two recursions give a and b)
-        res_y, _ = _frame_recursion(G, y_m, np.broadcast_to(free[meas], y_m.shape))
+        res_y, _ = _frame_recursion(G, y_m, free[meas])
         res_s, _ = _frame_recursion(G, np.zeros_like(y_m), -s[:, meas])
         a = res_y.mean(axis=1)
         b = res_s.mean(axis=1)
@@ -275,23 +322,22 @@ class Estimator:
             if abs(g_avg[i]) < p.g_min_um_per_v:
                 active[i] = False
                 notes[i] = f"beta search skipped: |g(u_avg)| = {abs(g_avg[i]):.3g} < {p.g_min_um_per_v} um/V"
+        paper = p.beta_update == "paper"
+        # eq. 21 divides by g(u_avg); "newton" divides by the exact slope b of the mean residual
+        denom = g_avg if paper else np.where(b != 0, b, np.inf)
         for _ in range(p.beta_max_passes):
             ybar = a - b * beta
-            done = np.abs(ybar) < p.beta_tol_um
-            active &= ~done
+            active &= np.abs(ybar) >= p.beta_tol_um
             if not active.any():
                 break
-            if p.beta_update == "paper":
-                step = p.beta_alpha * ybar / g_avg                       # eq. 21
-            else:
-                step = p.beta_alpha * np.divide(ybar, b, out=np.zeros_like(ybar), where=b != 0)
-            beta = np.where(active, beta + step, beta)
+            beta = beta + active * (p.beta_alpha * ybar / denom)       # eq. 21
             passes += active
-            clipped = (beta < p.beta_min) | (beta > p.beta_max)
-            for i in np.flatnonzero(clipped & active):
-                notes[i] = f"beta {beta[i]:.4g} left [{p.beta_min}, {p.beta_max}]: clamped, search stopped"
-            beta = np.clip(beta, p.beta_min, p.beta_max)
-            active &= ~clipped
+            out = (beta < p.beta_min) | (beta > p.beta_max)
+            if out.any():
+                for i in np.flatnonzero(out & active):
+                    notes[i] = f"beta {beta[i]:.4g} left [{p.beta_min}, {p.beta_max}]: clamped, search stopped"
+                beta = np.clip(beta, p.beta_min, p.beta_max)
+                active &= ~out
         else:
             ybar = a - b * beta
             for i in np.flatnonzero(np.abs(ybar) >= p.beta_tol_um):

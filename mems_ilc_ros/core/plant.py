@@ -92,14 +92,16 @@ def simulate_first_order(v, a_d, b_d, x0=0.0):
 
     v = np.atleast_2d(v)
     n, k_len = v.shape
+    x = np.empty((n, k_len + 1))
+    if np.ndim(a_d) == 0 and np.ndim(b_d) == 0:  # one model for every stage: one filter call
+        x[:, 0] = x0
+        x[:, 1:], _ = lfilter([float(b_d)], [1.0, -float(a_d)], v, axis=1, zi=(float(a_d) * x[:, :1]))
+        return x
     a_d = np.broadcast_to(np.asarray(a_d, dtype=float), (n,))
     b_d = np.broadcast_to(np.asarray(b_d, dtype=float), (n,))
-    x0 = np.broadcast_to(np.asarray(x0, dtype=float), (n,))
-    x = np.empty((n, k_len + 1))
     x[:, 0] = x0
     for i in range(n):
-        y, _ = lfilter([b_d[i]], [1.0, -a_d[i]], v[i], zi=[a_d[i] * x0[i]])
-        x[i, 1:] = y
+        x[i, 1:], _ = lfilter([b_d[i]], [1.0, -a_d[i]], v[i], zi=[a_d[i] * x[i, 0]])
     return x
 
 

@@ -1,0 +1,127 @@
+"""`make bench`: speed figures measured side by side in one run (goals in brackets).
+
+* estimator: our KF + RTS smoother + beta search over one 2-s trial at 1 kHz against filterpy's
+  KalmanFilter forward pass alone on the same data (goal: >= 50x faster while doing more)
+* matcher: time per 1280x1024 frame with one device (goal: <= 5 ms), and rendering
+* experiment D: wall time with the core backend, through the graph in one process and with
+  one process per node; real-time factor = simulated seconds / wall seconds (goal: >= 20x in
+  one process)
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+
+def _best(fn, repeat=5, number=1):
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        times.append((time.perf_counter() - t0) / number)
+    return min(times)
+
+
+def bench_estimator():
+    from filterpy.kalman import KalmanFilter
+
+    from .core import estimator as est_mod
+    from .core.estimator import Estimator, EstimatorParams
+    from .core.plant import TrueStage, TrueStageParams, static_map
+
+    st = TrueStage(1e-3, TrueStageParams(), seed=0)
+    t = np.arange(2000) * 1e-3
+    u = (4.4 + 0.6 * np.sin(2 * np.pi * 4 * t))[None, :]
+    x = st.run(u, 1).x
+    y = np.full((1, 2001), np.nan)
+    y[0, ::100] = x[0, ::100] + 0.22 * np.random.default_rng(0).standard_normal(21)
+    p = EstimatorParams(beta_correction=True)
+    est = Estimator(p)
+    ours_warm = _best(lambda: est.run(u, y, 1.0), repeat=7, number=20)
+
+    def cold():
+        est_mod._gains_cached.cache_clear()
+        est.run(u, y, 1.0)
+    ours_cold = _best(cold, repeat=7, number=5)
+    v = static_map(u)[0]
+
+    def filterpy_forward():
+        kf = KalmanFilter(dim_x=1, dim_z=1, dim_u=1)
+        kf.x = np.array([[0.0]]); kf.P = np.array([[p.p0_um2]]); kf.F = np.array([[est.a_d]])
+        kf.B = np.array([[est.b_unit]]); kf.H = np.array([[1.0]])
+        kf.Q = np.array([[p.q_um2]]); kf.R = np.array([[p.r_um2]])
+        for k in range(2001):
+            if k:
+                kf.predict(u=np.array([[v[k - 1]]]))
+            kf.update(None if np.isnan(y[0, k]) else np.array([[y[0, k]]]))
+    fp = _best(filterpy_forward, repeat=3)
+    passes = int(est.run(u, y, 1.0).passes[0])
+    return [("estimator: filterpy KalmanFilter, forward pass only", fp * 1e3, "ms", ""),
+            (f"estimator: ours, KF + RTS + beta search ({passes} passes), gains cached", ours_warm * 1e3, "ms",
+             f"{fp / ours_warm:.0f}x faster [goal >= 50x]"),
+            ("estimator: ours, same, gains computed afresh", ours_cold * 1e3, "ms", f"{fp / ours_cold:.0f}x faster")]
+
+
+def bench_vision():
+    from .core.rng import stream
+    from .core.vision import Camera, CameraParams
+
+    cam = Camera(CameraParams(), 1, seed=0)
+    expo = np.full((1, 5), 25.0)
+    frame = cam.frame(expo, 1, 0)
+    match = _best(lambda: cam.matcher.match(frame), repeat=7, number=20)
+    render = _best(lambda: cam.renderer.render(expo, stream(0, "bench")), repeat=7, number=10)
+    return [("matcher: one device in a 1280x1024 frame", match * 1e3, "ms", "[goal <= 5 ms]"),
+            ("renderer: one 1280x1024 frame with noise", render * 1e3, "ms", "")]
+
+
+def bench_experiment_d(processes: bool):
+    from .core.experiment import run_core
+    from .core.params import load_experiment
+    from .graph import run_graph
+    from .paper import config_dir
+
+    path = os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")
+    params = load_experiment(path, {"seed": 0})
+    sim_s = params["ilc_node"]["trials"] * params["ilc_node"]["duration_s"]
+    run_core(params)  # warm-up: imports, caches
+    t0 = time.perf_counter()
+    core = run_core(params)
+    t_core = time.perf_counter() - t0
+    run_graph(path, params)  # warm-up of the graph in this process
+    t0 = time.perf_counter()
+    graph = run_graph(path, params)
+    t_graph = time.perf_counter() - t0
+    same = max(abs(a[k] - b[k]) for a, b in zip(core["trials"], graph["trials"])
+               for k in ("rms_100hz_um", "rms_estimator_um"))
+    rows = [("experiment D, core backend", t_core, "s", f"RTF {sim_s / t_core:.1f}x"),
+            ("experiment D, graph in one process", t_graph, "s",
+             f"RTF {sim_s / t_graph:.1f}x [goal >= 20x]; graph/core {t_graph / t_core:.2f}; max |diff| {same:.1e} um")]
+    if processes:
+        t0 = time.perf_counter()
+        run_graph(path, params, processes=True)
+        t_proc = time.perf_counter() - t0
+        rows.append(("experiment D, graph with one process per node (start-up included)", t_proc, "s",
+                     f"RTF {sim_s / t_proc:.1f}x; graph/core {t_proc / t_core:.2f}"))
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m mems_ilc_ros.bench", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--no-processes", action="store_true", help="skip the one-process-per-node run")
+    ns = ap.parse_args(argv)
+    rows = bench_estimator() + bench_vision() + bench_experiment_d(not ns.no_processes)
+    width = max(len(r[0]) for r in rows)
+    print(f"{'what':<{width}}  {'time':>10}  ratio / note")
+    for name, value, unit, note in rows:
+        print(f"{name:<{width}}  {value:8.3f} {unit:<2} {note}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
