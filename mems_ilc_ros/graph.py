@@ -147,6 +147,7 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
     pfile = write_param_file(params, os.path.join(run_dir, "graph_params.yaml"))
     if domain_id is None:
         domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0"))
+    t_launch = time.monotonic()
     ctx = Context()
     rclpy.init(context=ctx, args=["--ros-args", "--params-file", pfile], domain_id=domain_id)
     nodes, children = [], {}
@@ -193,6 +194,7 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
         settle = time.monotonic() + (0.5 if processes else 0.05)
         while time.monotonic() < settle:  # let the publishers see the subscribers too
             executor.spin_once(timeout_sec=0.02)
+        t_start = time.monotonic()
         fut = driver.start.call_async(Trigger.Request())
         executor.spin_until_future_complete(fut, timeout_sec=10.0)
         if not fut.done() or not fut.result().success:
@@ -208,7 +210,8 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
                 raise GraphError(f"no trial completed for {stall:.0f} s; ilc_node says: {driver.status!r}")
         trials = [driver.records[j] for j in sorted(driver.records)]
         return {"experiment": ip["experiment"], "seed": ip["seed"], "backend": "graph",
-                "processes": bool(processes), "trials": trials, "final": dict(trials[-1])}
+                "processes": bool(processes), "trials": trials, "final": dict(trials[-1]),
+                "wall_s": {"startup": t_start - t_launch, "trials": time.monotonic() - t_start}}
     finally:
         executor.shutdown()
         for n in nodes:

@@ -255,7 +255,7 @@ class IlcNode(ExperimentNode):
         self.records.append(rec)
         self.pub_metrics.publish(metrics_msg(self.run, rec.summary()))
         if upd.clipped:
-            self.get_logger().info(f"trial {self.trial}: {upd.clipped} samples of the next input held at a limit")
+            self.get_logger().debug(f"trial {self.trial}: {upd.clipped} samples of the next input held at a limit")
         if len(self.records) < self.p["trials"]:
             self._send(self.trial + 1, upd.u_next)
         else:

@@ -19,7 +19,7 @@ EXPERIMENTS = (
                     (("rms_10hz_um", "RMS at 10 Hz", 0.40), ("rms_100hz_um", "RMS at 100 Hz", 0.79))),
     PaperExperiment("B", "paper_b_sine4hz_10hz.yaml",
                     (("rms_10hz_um", "RMS at 10 Hz", 1.3), ("rms_100hz_um", "RMS at 100 Hz", 6.4),
-                     ("max_abs_100hz_um", "max |e| at 100 Hz", 13.8))),
+                     ("max_abs_100hz_um", "max abs error at 100 Hz", 13.8))),
     PaperExperiment("C", "paper_c_sine4hz_kf.yaml",
                     (("rms_100hz_um", "total RMS", 0.658), ("rms_estimator_um", "estimator RMS", 0.620))),
     PaperExperiment("D", "paper_d_sine4hz_kf_beta.yaml",
