@@ -3,7 +3,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 package_name = "mems_ilc_ros"
-NODES = ["stage_node", "camera_node", "estimator_node", "ilc_node"]
+NODES = ["stage_node", "camera_node", "estimator_node", "ilc_node", "trial_recorder"]
 
 setup(
     name=package_name,

@@ -92,17 +92,20 @@ def bench_experiment_d(processes: bool):
     t0 = time.perf_counter()
     core = run_core(params)
     t_core = time.perf_counter() - t0
-    run_graph(path, params)  # warm-up of the graph in this process
-    graph = run_graph(path, params)
+    run_graph(path, params, record=False)  # warm-up of the graph in this process
+    graph = run_graph(path, params, record=False)
     t_graph = graph["wall_s"]["trials"]
+    t_rec = run_graph(path, params, record=True)["wall_s"]["trials"]
     same = max(abs(a[k] - b[k]) for a, b in zip(core["trials"], graph["trials"])
                for k in ("rms_100hz_um", "rms_estimator_um"))
     rows = [("experiment D, core backend", t_core, "s", f"RTF {sim_s / t_core:.1f}x"),
             ("experiment D, graph in one process", t_graph, "s",
              f"RTF {sim_s / t_graph:.1f}x [goal >= 20x]; graph/core {t_graph / t_core:.2f}; max |diff| {same:.1e} um; "
-             f"plus {graph['wall_s']['startup']:.2f} s start-up")]
+             f"plus {graph['wall_s']['startup']:.2f} s start-up"),
+            ("experiment D, graph in one process, recording the bag", t_rec, "s",
+             f"RTF {sim_s / t_rec:.1f}x; with / without recording {t_rec / t_graph:.2f}")]
     if processes:
-        wall = run_graph(path, params, processes=True)["wall_s"]
+        wall = run_graph(path, params, processes=True, record=False)["wall_s"]
         t_proc = wall["trials"]
         rows.append(("experiment D, graph with one process per node", t_proc, "s",
                      f"RTF {sim_s / t_proc:.1f}x; graph/core {t_proc / t_core:.2f}; "

@@ -5,6 +5,7 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -14,7 +15,7 @@ from .core.params import ParamError, load_experiment
 
 
 def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: str | None,
-             progress=None, domain_id: int | None = None) -> dict:
+             progress=None, domain_id: int | None = None, record: bool | None = None) -> dict:
     overrides = {"seed": seed} if seed is not None else None
     params = load_experiment(config, overrides)
     if backend == "core":
@@ -23,7 +24,7 @@ def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: 
     else:
         from .graph import run_graph
         summary = run_graph(config, params, processes=processes, progress=progress, domain_id=domain_id,
-                            run_dir=out)
+                            run_dir=out, record=record)
     if out:
         os.makedirs(out, exist_ok=True)
         shutil.copyfile(config, os.path.join(out, "params.yaml"))
@@ -36,18 +37,39 @@ def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: 
 
 
 def _job(args):
-    key, config, seed, backend, processes, out, domain_id = args
+    key, config, seed, backend, processes, out, domain_id, record = args
     t0 = time.perf_counter()
-    summary = _run_one(config, seed, backend, processes, out, None, domain_id)
+    summary = _run_one(config, seed, backend, processes, out, None, domain_id, record)
     return key, seed, summary, time.perf_counter() - t0
 
 
 def cmd_run(ns) -> int:
     def progress(line):
         print(line, flush=True)
-    summary = _run_one(ns.config, ns.seed, ns.backend, ns.processes, ns.out, progress)
+    if ns.backend == "graph" and os.path.exists(os.path.join(ns.out, "bag")):
+        raise ValueError(f"{ns.out}/bag exists: choose a new --out directory (bags are never overwritten)")
+    signal.signal(signal.SIGTERM, _terminate)  # SIGTERM unwinds like Ctrl-C: the bag gets closed
+    summary = _run_one(ns.config, ns.seed, ns.backend, ns.processes, ns.out, progress,
+                       record=False if ns.no_record else None)
     print(f"wrote {os.path.join(ns.out, 'summary.json')}  (experiment {summary['experiment']}, "
           f"seed {summary['seed']}, backend {summary['backend']})")
+    if os.path.isdir(os.path.join(ns.out, "bag")):
+        print(f"bag: {os.path.join(ns.out, 'bag')}  (mems-ilc report {ns.out} draws its figures)")
+    return 0
+
+
+def _terminate(signum, _frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def cmd_report(ns) -> int:
+    from .report import report
+    summary = report(ns.dir)
+    out = os.path.join(ns.dir, "report")
+    print(f"{len(summary['trials'])} completed trials read from {os.path.join(ns.dir, 'bag')}; "
+          f"figures and table.md in {out}")
+    for f in sorted(os.listdir(out)):
+        print(f"  {os.path.join(out, f)}")
     return 0
 
 
@@ -58,8 +80,10 @@ def cmd_paper(ns) -> int:
     for i, exp in enumerate(paper_mod.EXPERIMENTS):
         for s in seeds:
             out = os.path.join(ns.out, f"{exp.key}_seed{s}")
+            if ns.backend == "graph" and os.path.exists(os.path.join(out, "bag")):
+                shutil.rmtree(out)  # `paper` owns its run directories and starts them afresh
             jobs.append((exp.key, os.path.join(cdir, exp.config), s, ns.backend, ns.processes, out,
-                         None if ns.backend == "core" else 100 + len(jobs) % 100))
+                         None if ns.backend == "core" else 100 + len(jobs) % 100, False if ns.no_record else None))
     results = {}
     print(f"running experiments A-D, seeds {ns.seeds}, backend {ns.backend}"
           f"{' (processes)' if ns.processes else ''}, {ns.jobs} at a time", flush=True)
@@ -77,7 +101,9 @@ def cmd_paper(ns) -> int:
         fh.write(f"# mems_ilc_ros against the paper (backend {ns.backend})\n\n{text}\n")
     print()
     print(text)
-    print(f"\nwrote {os.path.join(ns.out, 'table.md')}")
+    from .report import paper_figure
+    fig = paper_figure(results, os.path.join(ns.out, "paper_comparison.png"))
+    print(f"\nwrote {os.path.join(ns.out, 'table.md')} and {fig}")
     return 0 if ok or not ns.strict else 1
 
 
@@ -88,15 +114,21 @@ def main(argv=None) -> int:
     r.add_argument("config", help="experiment parameter file (ROS 2 format)")
     r.add_argument("--out", required=True, help="run directory")
     r.add_argument("--seed", type=int, default=None, help="override the file's seed")
-    r.add_argument("--backend", choices=("core", "graph"), default="core")
+    r.add_argument("--backend", choices=("core", "graph"), default="graph",
+                   help="graph: the ROS 2 node graph (records DIR/bag); core: the ROS-free library")
     r.add_argument("--processes", action="store_true", help="graph: each node in its own OS process")
+    r.add_argument("--no-record", action="store_true", help="graph: leave the trial recorder out")
     r.set_defaults(func=cmd_run)
+    rp = sub.add_parser("report", help="figures and table of a run, from its bag alone")
+    rp.add_argument("dir", help="a run directory written by `mems-ilc run` (holds bag/)")
+    rp.set_defaults(func=cmd_report)
     p = sub.add_parser("paper", help="run experiments A-D and compare with the paper")
     p.add_argument("--out", default="runs/paper")
     p.add_argument("--seeds", default="0,1,2,3,4")
     p.add_argument("--backend", choices=("core", "graph"), default="core")
     p.add_argument("--processes", action="store_true")
     p.add_argument("--jobs", type=int, default=2, help="runs at a time")
+    p.add_argument("--no-record", action="store_true", help="graph: do not record bags")
     p.add_argument("--strict", action="store_true", help="exit 1 when a figure is off by more than 35 %%")
     p.set_defaults(func=cmd_paper)
     ns = ap.parse_args(argv)

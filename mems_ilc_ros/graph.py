@@ -20,10 +20,11 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
 from . import wire
-from .core.params import NODES
+from .core.params import GRAPH_NODES, NODES
 from .ilc_node import summary_from_metrics
 
 PACKAGE = "mems_ilc_ros"
@@ -79,8 +80,9 @@ def find_executable(name: str) -> str:
 
 
 class Driver(Node):
-    def __init__(self, context):
+    def __init__(self, context, recording=False):
         super().__init__("mems_ilc_driver", context=context)
+        self.recording = recording
         self.records = {}
         self.state = None
         self.status = ""
@@ -90,6 +92,8 @@ class Driver(Node):
         self.create_subscription(DiagnosticStatus, "ilc/status", self._on_status, wire.STATUS_QOS)
         for topic in ("stage/status", "estimator/status"):
             self.create_subscription(DiagnosticStatus, topic, self._on_other, wire.STATUS_QOS)
+        self.recorded_metrics = 0
+        self.create_subscription(DiagnosticStatus, "trial_recorder/status", self._on_recorder, wire.STATUS_QOS)
         self.start = self.create_client(Trigger, "ilc/start")
         self.progress = None
 
@@ -107,6 +111,9 @@ class Driver(Node):
         if wire.level_of(msg) >= 2:
             self.errors.append(f"ilc_node: {msg.message}")
 
+    def _on_recorder(self, msg):
+        self.recorded_metrics = int(wire.status_values(msg).get("ilc_metrics", 0))
+
     def _on_other(self, msg):
         if wire.level_of(msg) >= 2:
             self.errors.append(f"{msg.name}: {msg.message}")
@@ -114,6 +121,8 @@ class Driver(Node):
     def missing_connections(self):
         out = []
         for topic, (need, who) in CONNECTIONS.items():
+            if self.recording:
+                need, who = need + 1, who + " and trial_recorder"
             if self.count_subscribers(topic) < need:
                 out.append(f"{topic} has {self.count_subscribers(topic)} of {need} subscribers ({who})")
         if self.count_publishers("ilc/metrics") < 1:
@@ -135,29 +144,44 @@ def _progress_printer(total, progress):
 
 
 def run_graph(config: str, params: dict, processes: bool = False, progress=None, domain_id=None,
-              run_dir: str | None = None, startup_timeout_s: float = 30.0) -> dict:
-    """Run every trial through the graph; returns the same summary dict as the core runner."""
+              run_dir: str | None = None, startup_timeout_s: float = 30.0, record: bool | None = None) -> dict:
+    """Run every trial through the graph; returns the same summary dict as the core runner.
+
+    With recording (the trial_recorder's `record` parameter, unless `record` says otherwise) the
+    bag goes to RUN_DIR/bag.
+    """
+    params = {k: dict(v) for k, v in params.items()}
     ip = params["ilc_node"]
+    if record is None:
+        record = params["trial_recorder"]["record"]
     total = ip["trials"]
     tmp = None
     if run_dir is None:
         tmp = tempfile.mkdtemp(prefix="mems_ilc_")
         run_dir = tmp
     os.makedirs(run_dir, exist_ok=True)
+    if record:
+        params["trial_recorder"]["bag_path"] = os.path.abspath(os.path.join(run_dir, "bag"))
+    params["trial_recorder"]["record"] = bool(record)
+    names = GRAPH_NODES + (("trial_recorder",) if record else ())
     pfile = write_param_file(params, os.path.join(run_dir, "graph_params.yaml"))
     if domain_id is None:
         domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0"))
     t_launch = time.monotonic()
     ctx = Context()
-    rclpy.init(context=ctx, args=["--ros-args", "--params-file", pfile], domain_id=domain_id)
+    # no rclpy signal handlers: Ctrl-C / SIGTERM unwind through `finally` with the graph still up,
+    # so the recorder can write what is in flight and close the bag
+    rclpy.init(context=ctx, args=["--ros-args", "--params-file", pfile], domain_id=domain_id,
+               signal_handler_options=SignalHandlerOptions.NO)
     nodes, children = [], {}
+    driver = None
     executor = SingleThreadedExecutor(context=ctx)
     try:
         if processes:
             env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
             logs = os.path.join(run_dir, "logs")
             os.makedirs(logs, exist_ok=True)
-            for name in NODES:
+            for name in names:
                 log = open(os.path.join(logs, f"{name}.log"), "w")
                 children[name] = (subprocess.Popen([find_executable(name), "--ros-args", "--params-file", pfile],
                                                    env=env, stdout=log, stderr=subprocess.STDOUT), log)
@@ -166,9 +190,12 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
             from .estimator_node import EstimatorNode
             from .ilc_node import IlcNode
             from .stage_node import StageNode
-            for cls in (StageNode, CameraNode, EstimatorNode, IlcNode):
-                nodes.append(cls(context=ctx))
-        driver = Driver(ctx)
+            from .trial_recorder import TrialRecorder
+            classes = {"stage_node": StageNode, "camera_node": CameraNode, "estimator_node": EstimatorNode,
+                       "ilc_node": IlcNode, "trial_recorder": TrialRecorder}
+            for name in names:
+                nodes.append(classes[name](context=ctx))
+        driver = Driver(ctx, recording=record)
         if progress:
             driver.progress = _progress_printer(total, progress)
         for n in nodes + [driver]:
@@ -208,11 +235,21 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
                 raise GraphError("; ".join(dict.fromkeys(driver.errors)))
             if time.monotonic() - driver.last_progress > stall:
                 raise GraphError(f"no trial completed for {stall:.0f} s; ilc_node says: {driver.status!r}")
+        if record:  # the bag holds every trial before the graph goes down
+            end = time.monotonic() + 10.0
+            while driver.recorded_metrics < len(driver.records) and time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.02)
+            if driver.recorded_metrics < len(driver.records):
+                raise GraphError(f"trial_recorder wrote {driver.recorded_metrics} of {len(driver.records)} trials")
         trials = [driver.records[j] for j in sorted(driver.records)]
         return {"experiment": ip["experiment"], "seed": ip["seed"], "backend": "graph",
                 "processes": bool(processes), "trials": trials, "final": dict(trials[-1]),
                 "wall_s": {"startup": t_start - t_launch, "trials": time.monotonic() - t_start}}
     finally:
+        if record and driver is not None and not processes:
+            end = time.monotonic() + 2.0  # let the recorder write every trial the driver has seen
+            while driver.recorded_metrics < len(driver.records) and time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.02)
         executor.shutdown()
         for n in nodes:
             n.destroy_node()

@@ -72,6 +72,7 @@ class IlcNode(ExperimentNode):
         self.pub_ff = self.create_publisher(Float64MultiArray, "ilc/feedforward", wire.LATCHED_QOS)
         self.pub_metrics = self.create_publisher(DiagnosticStatus, "ilc/metrics", wire.STREAM_QOS)
         self.pub_status = self.create_publisher(DiagnosticStatus, "ilc/status", wire.STATUS_QOS)
+        self.pub_ref = self.create_publisher(Float64MultiArray, "ilc/reference", wire.LATCHED_QOS)
         self.create_subscription(Float64MultiArray, "stage/ground_truth", self._on_truth, wire.STREAM_QOS)
         self.create_subscription(JointState, "camera/measurement", self._on_measurement, wire.STREAM_QOS)
         self.create_subscription(Float64MultiArray, "estimator/estimate", self._on_estimate, wire.STREAM_QOS)
@@ -139,6 +140,7 @@ class IlcNode(ExperimentNode):
             self.run += 1
             self._clear()
             self.state = "running"
+            self._publish_reference()
             self._send(1, self.learner.first_input())
             resp.success, resp.message = True, f"run {self.run} started"
         return resp
@@ -151,6 +153,13 @@ class IlcNode(ExperimentNode):
         self._status(wire.OK, "idle")
         resp.success, resp.message = True, f"reset; next start is run {self.run + 1}"
         return resp
+
+    def _publish_reference(self):
+        """The run's reference r(k), metres at f_i, with the rates a report needs to rescore the run."""
+        meta = {"run": self.run, "rate_hz": self.p["control_rate_hz"], "camera_rate_hz": self.p["camera_rate_hz"],
+                "truth_rate_hz": self.p["ground_truth_rate_hz"], "start": 0, "experiment": self.p["experiment"] or "-",
+                "mode": self.learner.mode}
+        self.pub_ref.publish(wire.series_msg(meta, self.learner.reference, wire.UM))
 
     def _send(self, trial, u, attempt=1):
         self.trial = trial

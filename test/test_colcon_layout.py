@@ -14,7 +14,7 @@ import time
 import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-NODES = ("stage_node", "camera_node", "estimator_node", "ilc_node")
+NODES = ("stage_node", "camera_node", "estimator_node", "ilc_node", "trial_recorder")
 
 
 def _colcon():
@@ -81,8 +81,10 @@ def test_each_executable_starts_from_the_index_and_stops_on_sigint(install, name
                          check=True).stdout.strip()
     params = install / "mems_ilc_ros" / "share" / "mems_ilc_ros" / "config" / "experiments" / "paper_d_sine4hz_kf_beta.yaml"
     log = open(tmp_path / "node.log", "w")
-    proc = subprocess.Popen([exe, "--ros-args", "--params-file", str(params)], env=env, stdout=log,
-                            stderr=subprocess.STDOUT)
+    args = [exe, "--ros-args", "--params-file", str(params)]
+    if name == "trial_recorder":
+        args += ["-p", f"bag_path:={tmp_path / 'bag'}"]
+    proc = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path)
     ctx = Context()
     rclpy.init(context=ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
     try:
@@ -105,6 +107,8 @@ def test_each_executable_starts_from_the_index_and_stops_on_sigint(install, name
         log.close()
     text = (tmp_path / "node.log").read_text()
     assert code == 0, text
+    if name == "trial_recorder":
+        assert (tmp_path / "bag" / "metadata.yaml").exists()  # closed cleanly on SIGINT
     assert "Traceback" not in text, text
     # it ran the installed copy, not the source tree
     assert str(site) in subprocess.run([sys.executable, "-c", "import mems_ilc_ros;print(mems_ilc_ros.__file__)"],

@@ -51,7 +51,7 @@ def test_cli_run_writes_summary(tmp_path, experiments_dir, capsys):
     text = open(os.path.join(experiments_dir, "paper_b_sine4hz_10hz.yaml")).read()
     cfg.write_text(text.replace("trials: 10", "trials: 2").replace("duration_s: 2.0", "duration_s: 0.5"))
     out = tmp_path / "run"
-    assert cli.main(["run", str(cfg), "--out", str(out), "--seed", "3"]) == 0
+    assert cli.main(["run", str(cfg), "--out", str(out), "--seed", "3", "--backend", "core"]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["seed"] == 3 and s["backend"] == "core" and len(s["trials"]) == 2
     assert set(s["final"]) == {"trial", "rms_10hz_um", "rms_100hz_um", "max_abs_100hz_um", "rms_estimator_um", "beta"}
@@ -63,6 +63,6 @@ def test_cli_run_writes_summary(tmp_path, experiments_dir, capsys):
 def test_cli_reports_bad_config(tmp_path, capsys):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text("ilc_node:\n  ros__parameters:\n    gama: 1\n")
-    assert cli.main(["run", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    assert cli.main(["run", str(cfg), "--out", str(tmp_path / "o"), "--backend", "core"]) == 2
     assert "gama" in capsys.readouterr().err
     assert not (tmp_path / "o" / "summary.json").exists()

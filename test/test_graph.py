@@ -52,7 +52,7 @@ def test_array_of_stages_through_the_graph(tmp_path):
 def test_missing_node_is_named(tmp_path, monkeypatch):
     import mems_ilc_ros.graph as graph
     p = small_params(trials=1)
-    monkeypatch.setattr(graph, "NODES", tuple(n for n in graph.NODES if n != "camera_node"))
+    monkeypatch.setattr(graph, "GRAPH_NODES", tuple(n for n in graph.GRAPH_NODES if n != "camera_node"))
     t0 = time.monotonic()
     with pytest.raises(GraphError, match="camera_node"):
         run_graph(None, p, processes=True, run_dir=str(tmp_path), startup_timeout_s=8.0)

@@ -11,7 +11,7 @@ def test_every_experiment_file_loads(experiments_dir):
             "paper_d_sine4hz_kf_beta.yaml"} <= set(names)
     for name in names:
         p = load_experiment(os.path.join(experiments_dir, name))
-        assert set(p) == {"stage_node", "camera_node", "estimator_node", "ilc_node"}
+        assert set(p) == {"stage_node", "camera_node", "estimator_node", "ilc_node", "trial_recorder"}
         assert p["ilc_node"]["experiment"] == name[:-5]
 
 

@@ -12,7 +12,8 @@ from typing import Any, Callable
 
 import yaml
 
-NODES = ("stage_node", "camera_node", "estimator_node", "ilc_node")
+NODES = ("stage_node", "camera_node", "estimator_node", "ilc_node", "trial_recorder")
+GRAPH_NODES = NODES[:4]  # the four nodes every run needs; the recorder is optional
 
 
 class ParamError(ValueError):
@@ -147,8 +148,14 @@ ILC = [
        positive=True),
 ]
 
+RECORDER = [
+    _p("record", True, "record the run into a rosbag2 (MCAP) bag; false leaves the recorder out of the graph"),
+    _p("bag_path", "", "bag directory to create (must not exist); empty: mems_ilc_<experiment>_<date>_<time>"),
+    _p("record_images", False, "also record camera/image_raw (about 1.3 MB per frame)"),
+]
+
 SCHEMA = {"shared": SHARED, "stage_node": STAGE, "camera_node": CAMERA,
-          "estimator_node": ESTIMATOR, "ilc_node": ILC}
+          "estimator_node": ESTIMATOR, "ilc_node": ILC, "trial_recorder": RECORDER}
 
 
 def node_schema(node: str) -> list[Param]:

@@ -1,0 +1,123 @@
+"""Recorded bags: independent readers, message counts, summary round trip, a killed run."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+
+import pytest
+
+from conftest import small_params
+from mems_ilc_ros.core.experiment import Rates
+from mems_ilc_ros.graph import run_graph
+from mems_ilc_ros.report import read_bag, report, summary_from_bag
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    d = tmp_path_factory.mktemp("run")
+    p = small_params(trials=3, seed=5)
+    summary = run_graph(None, p, run_dir=str(d), record=True)
+    (d / "summary.json").write_text(json.dumps(summary))
+    return d, p, summary
+
+
+def _expected_counts(p):
+    ip = p["ilc_node"]
+    rates = Rates.from_params(ip)
+    trials = ip["trials"]
+    ticks = -(-rates.steps // int(round(p["stage_node"]["tick_s"] * ip["control_rate_hz"])))
+    return {"/ilc/feedforward": trials, "/ilc/reference": 1, "/stage/applied_voltage": trials * ticks,
+            "/stage/ground_truth": trials * ticks, "/camera/measurement": trials * len(rates.frame_steps),
+            "/stage/camera_trigger": trials * len(rates.frame_steps), "/sim/exposure": trials * len(rates.frame_steps),
+            "/stage/trial_done": trials, "/estimator/estimate": trials, "/estimator/beta": trials,
+            "/estimator/mean_residual": trials, "/ilc/metrics": trials, "/clock": trials * ticks}
+
+
+def test_bag_layout_and_counts_with_mcap_readers(recorded):
+    d, p, _ = recorded
+    bag = d / "bag"
+    assert (bag / "metadata.yaml").exists()
+    mcaps = list(bag.glob("*.mcap"))
+    assert len(mcaps) == 1
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    counts = Counter()
+    with open(mcaps[0], "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        for _schema, channel, _message, decoded in reader.iter_decoded_messages():
+            counts[channel.topic] += 1
+            if channel.topic == "/camera/measurement":
+                assert decoded.name == ["stage0"] and len(decoded.position) == 1
+    for topic, n in _expected_counts(p).items():
+        assert counts[topic] == n, (topic, counts[topic], n)
+    assert "/camera/image_raw" not in counts  # frames only with record_images: true
+
+
+def test_bag_with_rosbags_anyreader_and_qos(recorded):
+    d, p, _ = recorded
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+    counts = Counter()
+    samples = 0
+    with AnyReader([d / "bag"], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+        for conn, _t, raw in reader.messages():
+            counts[conn.topic] += 1
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == "/stage/ground_truth":
+                samples += msg.layout.dim[2].size
+    for topic, n in _expected_counts(p).items():
+        assert counts[topic] == n, (topic, counts[topic], n)
+    rates = Rates.from_params(p["ilc_node"])
+    assert samples == p["ilc_node"]["trials"] * len(rates.truth_steps)
+    assert qos["/ilc/feedforward"][0].durability.name == "TRANSIENT_LOCAL"
+    assert qos["/stage/ground_truth"][0].reliability.name == "RELIABLE"
+
+
+def test_summary_recomputed_from_the_bag_equals_summary_json(recorded):
+    d, _, summary = recorded
+    again = report(str(d))
+    assert len(again["trials"]) == len(summary["trials"])
+    for a, b in zip(summary["trials"], again["trials"]):
+        for k in ("rms_10hz_um", "rms_100hz_um", "max_abs_100hz_um", "rms_estimator_um", "beta"):
+            assert abs(a[k] - b[k]) <= 1e-9, (k, a[k], b[k])
+    figs = set(os.listdir(d / "report"))
+    assert {"tracking.png", "error.png", "rms_per_trial.png", "estimate.png", "beta.png", "table.md"} <= figs
+    for f in figs:
+        if f.endswith(".png"):
+            assert (d / "report" / f).stat().st_size > 10000  # a drawn figure, not an empty canvas
+
+
+def test_recording_images_on_request(tmp_path):
+    p = small_params(trials=1)
+    p["trial_recorder"]["record_images"] = True
+    run_graph(None, p, run_dir=str(tmp_path), record=True)
+    run = read_bag(str(tmp_path / "bag"))
+    assert run.counts["/camera/image_raw"] == len(Rates.from_params(p["ilc_node"]).frame_steps)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_run_killed_mid_experiment_leaves_an_open_bag(tmp_path, experiments_dir, sig):
+    cfg = tmp_path / "long.yaml"
+    text = open(os.path.join(experiments_dir, "paper_d_sine4hz_kf_beta.yaml")).read()
+    cfg.write_text(text.replace("trials: 15", "trials: 400"))
+    out = tmp_path / "run"
+    exe = os.path.join(os.path.dirname(sys.executable), "mems-ilc")
+    proc = subprocess.Popen([exe, "run", str(cfg), "--out", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    seen = 0
+    end = time.monotonic() + 120
+    while seen < 3 and time.monotonic() < end:
+        line = proc.stdout.readline()
+        if line.startswith("trial "):
+            seen += 1
+    assert seen == 3
+    proc.send_signal(sig)
+    proc.wait(timeout=60)
+    run = read_bag(str(out / "bag"))
+    done = summary_from_bag(run)["trials"]
+    assert 3 <= len(done) < 400
+    assert [t["trial"] for t in done] == list(range(1, len(done) + 1))  # every completed trial, in order
