@@ -26,6 +26,12 @@ def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: 
         summary = run_graph(config, params, processes=processes, progress=progress, domain_id=domain_id,
                             run_dir=out, record=record)
     if out:
+        _write_run(out, config, seed, summary)
+    return summary
+
+
+def _write_run(out, config, seed, summary):
+    if out:
         os.makedirs(out, exist_ok=True)
         shutil.copyfile(config, os.path.join(out, "params.yaml"))
         if seed is not None:
@@ -33,7 +39,6 @@ def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: 
                 fh.write(f"# run with --seed {seed}\n")
         with open(os.path.join(out, "summary.json"), "w") as fh:
             json.dump(summary, fh, indent=2)
-    return summary
 
 
 def _job(args):
@@ -48,9 +53,18 @@ def cmd_run(ns) -> int:
         print(line, flush=True)
     if ns.backend == "graph" and os.path.exists(os.path.join(ns.out, "bag")):
         raise ValueError(f"{ns.out}/bag exists: choose a new --out directory (bags are never overwritten)")
-    signal.signal(signal.SIGTERM, _terminate)  # SIGTERM unwinds like Ctrl-C: the bag gets closed
-    summary = _run_one(ns.config, ns.seed, ns.backend, ns.processes, ns.out, progress,
-                       record=False if ns.no_record else None)
+    from .graph import GraphInterrupted
+    signal.signal(signal.SIGTERM, _terminate)  # SIGTERM unwinds like Ctrl-C
+    try:
+        summary = _run_one(ns.config, ns.seed, ns.backend, ns.processes, ns.out, progress,
+                           record=False if ns.no_record else None)
+    except GraphInterrupted as exc:
+        done = exc.summary["trials"] if exc.summary else []
+        if exc.summary:
+            _write_run(ns.out, ns.config, ns.seed, dict(exc.summary, interrupted=True))
+        print(f"interrupted by signal {exc.signum} after {len(done)} completed trials; "
+              f"summary.json and the bag hold them", file=sys.stderr)
+        return 130
     print(f"wrote {os.path.join(ns.out, 'summary.json')}  (experiment {summary['experiment']}, "
           f"seed {summary['seed']}, backend {summary['backend']})")
     if os.path.isdir(os.path.join(ns.out, "bag")):

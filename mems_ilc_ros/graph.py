@@ -45,6 +45,39 @@ class GraphError(RuntimeError):
     """The graph could not run the experiment; the message says what was missing."""
 
 
+class GraphInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped the run between two callbacks; .summary holds the completed trials."""
+
+    def __init__(self, signum, summary):
+        super().__init__(f"signal {signum}")
+        self.signum = signum
+        self.summary = summary
+
+
+class _StopFlag:
+    """SIGINT / SIGTERM set a flag that the run loop reads between callbacks (main thread only),
+    so no callback is cut in half and the recorder can close the bag with everything in it."""
+
+    def __init__(self):
+        self.signum = None
+        self._old = {}
+
+    def __enter__(self):
+        import threading
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._set)
+        return self
+
+    def _set(self, signum, _frame):
+        self.signum = signum
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        return False
+
+
 def write_param_file(params: dict, path: str) -> str:
     """The effective parameters as a ROS 2 parameter file (one block per node, sim time on)."""
     doc = {}
@@ -143,6 +176,13 @@ def _progress_printer(total, progress):
     return show
 
 
+def _summary(ip, processes, driver, t_launch, t_start) -> dict:
+    trials = [driver.records[j] for j in sorted(driver.records)]
+    return {"experiment": ip["experiment"], "seed": ip["seed"], "backend": "graph",
+            "processes": bool(processes), "trials": trials, "final": dict(trials[-1]) if trials else None,
+            "wall_s": {"startup": t_start - t_launch, "trials": time.monotonic() - t_start}}
+
+
 def run_graph(config: str, params: dict, processes: bool = False, progress=None, domain_id=None,
               run_dir: str | None = None, startup_timeout_s: float = 30.0, record: bool | None = None) -> dict:
     """Run every trial through the graph; returns the same summary dict as the core runner.
@@ -176,6 +216,7 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
     nodes, children = [], {}
     driver = None
     executor = SingleThreadedExecutor(context=ctx)
+    stop = _StopFlag().__enter__()
     try:
         if processes:
             env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
@@ -209,6 +250,8 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
 
         deadline = time.monotonic() + startup_timeout_s
         while True:
+            if stop.signum:
+                raise GraphInterrupted(stop.signum, None)
             executor.spin_once(timeout_sec=0.05)
             check_children()
             missing = driver.missing_connections()
@@ -229,6 +272,8 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
         stall = 3 * ip["wait_timeout_s"] + ip["duration_s"] + 30.0
         driver.last_progress = time.monotonic()
         while not (driver.state == "done" and len(driver.records) >= total):
+            if stop.signum:
+                raise GraphInterrupted(stop.signum, _summary(ip, processes, driver, t_launch, t_start))
             executor.spin_once(timeout_sec=0.05)
             check_children()
             if driver.errors:
@@ -241,11 +286,9 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
                 executor.spin_once(timeout_sec=0.02)
             if driver.recorded_metrics < len(driver.records):
                 raise GraphError(f"trial_recorder wrote {driver.recorded_metrics} of {len(driver.records)} trials")
-        trials = [driver.records[j] for j in sorted(driver.records)]
-        return {"experiment": ip["experiment"], "seed": ip["seed"], "backend": "graph",
-                "processes": bool(processes), "trials": trials, "final": dict(trials[-1]),
-                "wall_s": {"startup": t_start - t_launch, "trials": time.monotonic() - t_start}}
+        return _summary(ip, processes, driver, t_launch, t_start)
     finally:
+        stop.__exit__()
         if record and driver is not None and not processes:
             end = time.monotonic() + 2.0  # let the recorder write every trial the driver has seen
             while driver.recorded_metrics < len(driver.records) and time.monotonic() < end:

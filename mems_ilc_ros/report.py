@@ -87,9 +87,7 @@ def read_bag(path: str) -> BagRun:
             if td:
                 td.buffer.add_frame(int(meta["frame"]), x, score)
         elif topic in ("/stage/trial_done", "/ilc/metrics"):
-            values = wire.status_values(m)
-            if topic == "/ilc/metrics" and int(values.get("run", -1)) == run and int(values["trial"]) in out.trials:
-                out.trials[int(values["trial"])].completed = True
+            continue  # below, once every trial's data is in (bag order is receipt order, not causal)
         elif topic != "/ilc/reference":
             meta, x = wire.parse_series(m)
             td = trial_of(meta)
@@ -105,6 +103,11 @@ def read_bag(path: str) -> BagRun:
                 td.estimate = x / wire.UM
             elif topic == "/estimator/beta":
                 td.beta, td.beta_correction = x[:, 0], meta.get("correction") == "1"
+    for topic, m in msgs:
+        if topic == "/ilc/metrics":
+            values = wire.status_values(m)
+            if int(values.get("run", -1)) == run and int(values["trial"]) in out.trials:
+                out.trials[int(values["trial"])].completed = True
     return out
 
 

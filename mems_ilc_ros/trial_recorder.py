@@ -71,18 +71,28 @@ class TrialRecorder(ExperimentNode):
             raise ValueError(f"bag path {path!r} exists: the recorder never overwrites a bag")
         self.path = path
         self.counts = {}
-        self.pub_status = self.create_publisher(DiagnosticStatus, "trial_recorder/status", wire.STATUS_QOS)
         self._writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()
-        typestore = get_typestore(Stores.ROS2_JAZZY)
-        topics = TOPICS + ((IMAGES,) if self.p["record_images"] else ())
-        for topic, cls, qos in topics:
-            name = self.resolve_topic_name(topic)
-            conn = self._writer.add_connection(name, ros_type_name(cls), typestore=typestore,
-                                               offered_qos_profiles=[bag_qos(qos)])
-            self.counts[name] = 0
-            self.create_subscription(cls, topic, self._writer_for(conn, name), qos, raw=True)
+        try:
+            typestore = get_typestore(Stores.ROS2_JAZZY)
+            topics = TOPICS + ((IMAGES,) if self.p["record_images"] else ())
+            for topic, cls, qos in topics:
+                name = self.resolve_topic_name(topic)
+                conn = self._writer.add_connection(name, ros_type_name(cls), typestore=typestore,
+                                                   offered_qos_profiles=[bag_qos(qos)])
+                self.counts[name] = 0
+                self.create_subscription(cls, topic, self._writer_for(conn, name), qos, raw=True)
+            self.pub_status = self.create_publisher(DiagnosticStatus, "trial_recorder/status", wire.STATUS_QOS)
+            self._publish_status()
+        except BaseException:  # interrupted while starting: still leave a closed, readable bag
+            self.close()
+            raise
         self.get_logger().info(f"recording {len(topics)} topics into {path}")
+
+    def _publish_status(self):
+        self.pub_status.publish(wire.status_msg("trial_recorder", wire.OK, "recording", {
+            "path": self.path, "ilc_metrics": self.counts.get(self.resolve_topic_name("ilc/metrics"), 0),
+            "messages": sum(self.counts.values())}))
 
     def _writer_for(self, conn, name):
         report = name == self.resolve_topic_name("ilc/metrics")
@@ -92,9 +102,7 @@ class TrialRecorder(ExperimentNode):
                 self._writer.write(conn, self.get_clock().now().nanoseconds, data)
                 self.counts[name] += 1
                 if report:  # a trial is complete in the bag: say so (the driver waits for it)
-                    self.pub_status.publish(wire.status_msg("trial_recorder", wire.OK, "recording", {
-                        "path": self.path, "ilc_metrics": self.counts[name],
-                        "messages": sum(self.counts.values())}))
+                    self._publish_status()
         return write
 
     def close(self):

@@ -116,8 +116,13 @@ def test_a_run_killed_mid_experiment_leaves_an_open_bag(tmp_path, experiments_di
             seen += 1
     assert seen == 3
     proc.send_signal(sig)
-    proc.wait(timeout=60)
+    assert proc.wait(timeout=60) == 130
     run = read_bag(str(out / "bag"))
     done = summary_from_bag(run)["trials"]
     assert 3 <= len(done) < 400
     assert [t["trial"] for t in done] == list(range(1, len(done) + 1))  # every completed trial, in order
+    partial = json.loads((out / "summary.json").read_text())
+    assert partial["interrupted"] is True
+    assert [t["trial"] for t in partial["trials"]] == [t["trial"] for t in done]  # the bag holds all of them
+    for a, b in zip(partial["trials"], done):
+        assert abs(a["rms_100hz_um"] - b["rms_100hz_um"]) <= 1e-9

@@ -94,6 +94,14 @@ def test_each_executable_starts_from_the_index_and_stops_on_sigint(install, name
             assert proc.poll() is None, (tmp_path / "node.log").read_text()
             time.sleep(0.1)
         assert name in probe.get_node_names(), (tmp_path / "node.log").read_text()
+        # the name shows as soon as the node exists; wait for the end of its start-up (its last publisher)
+        last_pub = {"stage_node": "stage/status", "camera_node": "camera/image_raw",
+                    "estimator_node": "estimator/status", "ilc_node": "ilc/reference",
+                    "trial_recorder": "trial_recorder/status"}[name]
+        while time.monotonic() < end and probe.count_publishers(last_pub) < 1:
+            time.sleep(0.05)
+        assert probe.count_publishers(last_pub) >= 1, (tmp_path / "node.log").read_text()
+        time.sleep(0.3)
         probe.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)

@@ -278,25 +278,30 @@ class Estimator:
         masks = np.isfinite(y)
         if not p.use_first_frame:
             masks[:, 0] = False  # x(0) comes from eq. 8-9 (the stage starts at rest)
-        groups = {}
-        for i in range(n):
-            groups.setdefault(masks[i].tobytes(), []).append(i)
-        for key, idx in groups.items():
-            idx = np.array(idx)
-            G = self.gains_for(masks[idx[0]])
+        if n == 1 or (masks == masks[0]).all():
+            groups = {None: slice(None)}  # one sampling pattern for every stage
+        else:
+            groups = {}
+            for i in range(n):
+                groups.setdefault(masks[i].tobytes(), []).append(i)
+        y0 = np.where(masks, y, 0.0)
+        for idx in groups.values():
+            if not isinstance(idx, slice):
+                idx = np.array(idx)
+            G = self.gains_for(masks[idx][0])
             if free is None:
                 free = p.x0_um * G.a_pow  # eq. 8: the initial estimate's free decay
-            yy = np.where(masks[idx], y[idx], 0.0)
+            yy = y0[idx]
             if p.beta_correction:
                 beta[idx], passes[idx], g_notes = self._beta_search(G, u[idx], yy, s[idx], free, beta[idx])
-                for j, note in zip(idx, g_notes):
+                for j, note in zip(np.arange(n)[idx], g_notes):
                     notes[j] = note
             fp = forward(G, free + beta[idx, None] * s[idx], yy)
             xf[idx] = fp.x_filt
             xs[idx] = smooth(G, fp)
             mean_res[idx] = fp.residual.mean(axis=1) if len(G.meas) else np.nan
             if len(G.meas) == 0:
-                for j in idx:
+                for j in np.arange(n)[idx]:
                     notes[j] = "no measurements: open-loop estimate"
         return EstimateResult(xs, xf, beta, mean_res, passes, notes)
 
@@ -311,16 +316,15 @@ class Estimator:
         meas = G.meas
         y_m = y[:, meas]
         # residual is affine in beta: ybar(beta) = a - b beta (two recursions give a and b)
-        res_y, _ = _frame_recursion(G, y_m, free[meas])
-        res_s, _ = _frame_recursion(G, np.zeros_like(y_m), -s[:, meas])
-        a = res_y.mean(axis=1)
-        b = res_s.mean(axis=1)
-        u_avg = u.mean(axis=1)
-        g_avg = gain(u_avg)
-        active = np.ones(g_cnt, bool)
-        for i in range(g_cnt):
-            if abs(g_avg[i]) < p.g_min_um_per_v:
-                active[i] = False
+        # one recursion for both: rows of (y - free) give a, rows of s give b
+        p_m = np.vstack([np.broadcast_to(free[meas], y_m.shape), -s[:, meas]])
+        res, _ = _frame_recursion(G, np.vstack([y_m, np.zeros_like(y_m)]), p_m)
+        ab = res.mean(axis=1)
+        a, b = ab[:g_cnt], ab[g_cnt:]
+        g_avg = gain(u.mean(axis=1))
+        active = np.abs(g_avg) >= p.g_min_um_per_v
+        if not active.all():
+            for i in np.flatnonzero(~active):
                 notes[i] = f"beta search skipped: |g(u_avg)| = {abs(g_avg[i]):.3g} < {p.g_min_um_per_v} um/V"
         paper = p.beta_update == "paper"
         # eq. 21 divides by g(u_avg); "newton" divides by the exact slope b of the mean residual

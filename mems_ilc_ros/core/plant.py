@@ -32,7 +32,12 @@ def gain(u):
 def static_map(u):
     """h(u) = g(u) u, the static displacement (eq. 4 with beta = 1), um."""
     u = np.asarray(u, dtype=float)
-    return np.polyval(GAIN_POLY, u) * u
+    out = np.full(u.shape, GAIN_POLY[0])
+    for c in GAIN_POLY[1:]:  # Horner, in place
+        out *= u
+        out += c
+    out *= u
+    return out
 
 
 def static_slope(u):
