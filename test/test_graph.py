@@ -31,6 +31,15 @@ def test_graph_equals_core_for_the_paper_experiments(exp, experiments_dir, tmp_p
     assert_same(run_core(params), run_graph(path, params, run_dir=str(tmp_path)))
 
 
+@pytest.mark.parametrize("exp", EXPERIMENTS, ids=[e.key for e in EXPERIMENTS])
+def test_graph_in_processes_equals_core_for_the_paper_experiments(exp, experiments_dir, tmp_path):
+    path = os.path.join(experiments_dir, exp.config)
+    params = load_experiment(path, {"seed": 2})
+    g = run_graph(path, params, processes=True, run_dir=str(tmp_path), record=False)
+    assert g["processes"] is True
+    assert_same(run_core(params), g)
+
+
 def test_graph_in_processes_equals_core(tmp_path):
     p = small_params(mode="estimator", trials=3, seed=4)
     g = run_graph(None, p, processes=True, run_dir=str(tmp_path))
