@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 JOBS   ?= 2
 
-.PHONY: setup demo demo-core test bench clean
+.PHONY: setup demo demo-core test bench faults clean
 
 setup: $(STAMP)
 
@@ -29,6 +29,9 @@ test: setup
 
 bench: setup
 	$(PY) -m mems_ilc_ros.bench
+
+faults: setup
+	$(VENV)/bin/mems-ilc faults --out runs/faults
 
 clean:
 	rm -rf $(VENV) build install log runs .pytest_cache

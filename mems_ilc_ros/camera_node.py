@@ -78,11 +78,14 @@ class CameraNode(ExperimentNode):
         except wire.WireError as exc:
             self.get_logger().error(f"bad exposure message: {exc}")
             return
-        img, match = self.camera.measure(x_um, trial, frame)
+        attempt = int(meta.get("attempt", 1))
+        img, match = self.camera.measure(x_um, trial, frame, attempt)
+        if img is None:
+            self.get_logger().warn(f"trial {trial} frame {frame}: frame lost (drop_rate {self.p['drop_rate']})")
+            return
         if self.p["publish_images"]:
             self.pub_image.publish(image_msg(img, t_ns))
-        self._publish({"run": meta["run"], "trial": trial, "attempt": meta.get("attempt", "1"), "frame": frame},
-                      t_ns, match)
+        self._publish({"run": meta["run"], "trial": trial, "attempt": attempt, "frame": frame}, t_ns, match)
 
     def _on_trigger(self, msg: Header):
         self._triggers[wire.stamp_ns(msg.stamp)] = msg.frame_id

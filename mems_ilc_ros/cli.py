@@ -121,6 +121,29 @@ def cmd_paper(ns) -> int:
     return 0 if ok or not ns.strict else 1
 
 
+def cmd_faults(ns) -> int:
+    from .faults import run_faults
+    res = run_faults(ns.out, seed=ns.seed)
+    print()
+    print(res["table"])
+    print(f"\nwrote {os.path.join(ns.out, 'faults.md')}")
+    return 0 if res["ok"] else 1
+
+
+def cmd_soak(ns) -> int:
+    from .faults import run_soak
+    res = run_soak(ns.trials, ns.seed)
+    s = res["samples"]
+    mib = [rss / 2**20 for _, rss in s]
+    first = next((m for (n, _), m in zip(s, mib) if n >= 50), mib[0])
+    print(f"RSS at start {mib[0]:.1f} MiB, after trial 50 {first:.1f} MiB, at the end ({s[-1][0]} trials) "
+          f"{mib[-1]:.1f} MiB: {mib[-1] - first:+.1f} MiB over the last {s[-1][0] - 50} trials")
+    w = res["summary"]["wall_s"]["trials"]
+    print(f"{len(res['summary']['trials'])} trials, {w:.1f} s wall, real-time factor "
+          f"{len(res['summary']['trials']) * 2.0 / w:.1f}x")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="mems-ilc", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -145,6 +168,14 @@ def main(argv=None) -> int:
     p.add_argument("--no-record", action="store_true", help="graph: do not record bags")
     p.add_argument("--strict", action="store_true", help="exit 1 when a figure is off by more than 35 %%")
     p.set_defaults(func=cmd_paper)
+    fa = sub.add_parser("faults", help="experiment D with faults injected, beside a fault-free run")
+    fa.add_argument("--out", default="runs/faults")
+    fa.add_argument("--seed", type=int, default=0)
+    fa.set_defaults(func=cmd_faults)
+    so = sub.add_parser("soak", help="many trials of experiment D in one process, RSS along the way")
+    so.add_argument("--trials", type=int, default=500)
+    so.add_argument("--seed", type=int, default=0)
+    so.set_defaults(func=cmd_soak)
     ns = ap.parse_args(argv)
     if getattr(ns, "processes", False) and ns.backend != "graph":
         ap.error("--processes needs --backend graph")

@@ -120,6 +120,7 @@ class Driver(Node):
         self.state = None
         self.status = ""
         self.errors = []
+        self.notes = []
         self.last_progress = time.monotonic()
         self.create_subscription(DiagnosticStatus, "ilc/metrics", self._on_metrics, wire.STREAM_QOS)
         self.create_subscription(DiagnosticStatus, "ilc/status", self._on_status, wire.STATUS_QOS)
@@ -148,8 +149,10 @@ class Driver(Node):
         self.recorded_metrics = int(wire.status_values(msg).get("ilc_metrics", 0))
 
     def _on_other(self, msg):
+        # the other nodes' errors (a refused feedforward, a trial without its input) are for the
+        # ILC to handle; it reports on ilc/status what makes the experiment fail
         if wire.level_of(msg) >= 2:
-            self.errors.append(f"{msg.name}: {msg.message}")
+            self.notes.append(f"{msg.name}: {msg.message}")
 
     def missing_connections(self):
         out = []
@@ -184,7 +187,8 @@ def _summary(ip, processes, driver, t_launch, t_start) -> dict:
 
 
 def run_graph(config: str, params: dict, processes: bool = False, progress=None, domain_id=None,
-              run_dir: str | None = None, startup_timeout_s: float = 30.0, record: bool | None = None) -> dict:
+              run_dir: str | None = None, startup_timeout_s: float = 30.0, record: bool | None = None,
+              on_spin=None) -> dict:
     """Run every trial through the graph; returns the same summary dict as the core runner.
 
     With recording (the trial_recorder's `record` parameter, unless `record` says otherwise) the
@@ -275,9 +279,11 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
             if stop.signum:
                 raise GraphInterrupted(stop.signum, _summary(ip, processes, driver, t_launch, t_start))
             executor.spin_once(timeout_sec=0.05)
+            if on_spin:
+                on_spin(driver, executor)
             check_children()
             if driver.errors:
-                raise GraphError("; ".join(dict.fromkeys(driver.errors)))
+                raise GraphError("; ".join(dict.fromkeys(driver.errors + driver.notes[-3:])))
             if time.monotonic() - driver.last_progress > stall:
                 raise GraphError(f"no trial completed for {stall:.0f} s; ilc_node says: {driver.status!r}")
         if record:  # the bag holds every trial before the graph goes down

@@ -26,7 +26,7 @@ from .node_common import ExperimentNode, run_node
 
 def metrics_msg(run: int, summary: dict) -> DiagnosticStatus:
     """A trial's summary (um) as SI key/values: <metric>_m, beta, and s<i>/<metric>_m per stage."""
-    values = {"run": run, "trial": summary["trial"]}
+    values = {"run": run, "trial": summary["trial"], "attempts": summary["attempts"], "learning": summary["learning"]}
 
     def put(prefix, d):
         for key in METRIC_KEYS:
@@ -52,7 +52,7 @@ def summary_from_metrics(msg: DiagnosticStatus) -> dict:
         out["beta"] = None if v[prefix + "beta"] == "none" else float(v[prefix + "beta"])
         return out
 
-    out = {"trial": int(v["trial"])}
+    out = {"trial": int(v["trial"]), "attempts": int(v["attempts"]), "learning": v["learning"]}
     out.update(get(""))
     stages = []
     while f"s{len(stages)}/beta" in v:
@@ -78,6 +78,7 @@ class IlcNode(ExperimentNode):
         self.create_subscription(Float64MultiArray, "estimator/estimate", self._on_estimate, wire.STREAM_QOS)
         self.create_subscription(Float64MultiArray, "estimator/beta", self._on_beta, wire.STREAM_QOS)
         self.create_subscription(DiagnosticStatus, "stage/trial_done", self._on_done, wire.STREAM_QOS)
+        self.create_subscription(DiagnosticStatus, "stage/status", self._on_stage_status, wire.STATUS_QOS)
         self.create_service(Trigger, "ilc/start", self._srv_start)
         self.create_service(Trigger, "ilc/reset", self._srv_reset)
         self.create_timer(0.05, self._check, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -162,6 +163,11 @@ class IlcNode(ExperimentNode):
         self.pub_ref.publish(wire.series_msg(meta, self.learner.reference, wire.UM))
 
     def _send(self, trial, u, attempt=1):
+        n, steps = self.p["n_stages"], self.learner.rates.steps
+        if (u.shape != (n, steps) or not np.all(np.isfinite(u)) or u.min() < 0 or u.max() > self.p["v_max_v"]):
+            # never publish what the stage would refuse; the last good feedforward stays
+            return self._error(f"trial {trial}: computed feedforward is invalid (shape {u.shape}, "
+                               f"finite {bool(np.all(np.isfinite(u)))}); kept the last good one")
         self.trial = trial
         self.attempt = attempt
         self.u = u
@@ -211,9 +217,22 @@ class IlcNode(ExperimentNode):
         def do():
             meta, b = wire.parse_series(msg)
             if self._mine(meta):
-                self.beta = (b[:, 0].copy(), meta.get("correction") == "1")
+                self.beta = (b[:, 0].copy(), meta.get("correction") == "1", meta.get("clamped") == "1")
         self._guard("beta", do)
         self._check()
+
+    def _on_stage_status(self, msg):
+        if wire.level_of(msg) < 2:
+            return
+        values = wire.status_values(msg)
+        try:
+            mine = self._mine(values)
+        except (wire.WireError, ValueError):
+            mine = False
+        if mine and self.buf is not None and self.buf.done_at is None:
+            # the stage refused a feedforward with this trial's id (ours never leaves [0, v_max] and is
+            # checked before it is sent, so it was someone else's): send ours again as a new attempt
+            self._repeat(f"stage_node refused a feedforward with this id: {msg.message}")
 
     def _on_done(self, msg):
         values = wire.status_values(msg)
@@ -241,26 +260,47 @@ class IlcNode(ExperimentNode):
         if not buf.frames_complete and waited < wait:
             return
         estimator = self.learner.mode == "estimator"
-        if estimator and (self.est is None or self.beta is None) and waited < 2 * wait:
-            return
         if buf.frames_received == 0:
-            return self._error(f"trial {self.trial}: no camera frames arrived (is camera_node running?)")
+            return self._repeat("no camera frames arrived (is camera_node running?)")
         if not buf.truth_complete:
             return self._error(f"trial {self.trial}: ground truth incomplete (stage_node)")
-        if estimator and self.est is None:
-            return self._error(f"trial {self.trial}: no estimate arrived (is estimator_node running?)")
+        if self.learner.needs_repeat(buf.frames):
+            return self._repeat(f"{self.learner.good_fraction(buf.frames):.0%} good frames, "
+                                f"fewer than min_good_frames {self.p['min_good_frames']:.0%}")
+        if estimator and (self.est is None or self.beta is None):
+            if waited < 2 * wait:
+                return
+            return self._repeat("no estimate arrived (is estimator_node running?)")
         if buf.frames_received < buf.frames_expected:
             self.get_logger().warn(f"trial {self.trial}: {buf.frames_expected - buf.frames_received} frames "
                                    f"missing {buf.missing_frames()}; learning from the rest")
         self._learn()
 
+    def _repeat(self, why):
+        """Play the same input again as a new attempt of the same trial, up to max_repeats."""
+        if self.attempt > self.p["max_repeats"]:
+            return self._error(f"trial {self.trial}: {why}; gave up after {self.attempt} attempts")
+        self.get_logger().warn(f"trial {self.trial} attempt {self.attempt}: {why}: repeating with the same input")
+        self.pub_status.publish(wire.status_msg("ilc_node", wire.WARN, f"repeating trial {self.trial}: {why}", {
+            "run": self.run, "trial": self.trial, "attempt": self.attempt}))
+        self._send(self.trial, self.u, self.attempt + 1)
+
     def _learn(self):
         x_est = self.est if self.learner.mode == "estimator" else None
         beta = None
-        if x_est is not None and self.beta is not None and self.beta[1]:
-            beta = self.beta[0]
-        upd = self.learner.learn(self.u, self.buf.frames, x_est)
-        rec = TrialRecord(self.trial, self.learner.score(self.buf.truth, self.buf.frames, x_est), beta, upd.clipped)
+        clamped = False
+        if x_est is not None and self.beta is not None:
+            clamped = self.beta[2]
+            if self.beta[1]:
+                beta = self.beta[0]
+        was_frozen = self.learner.frozen
+        upd = self.learner.step(self.u, self.buf.frames, x_est, clamped)
+        if self.learner.frozen and not was_frozen:
+            self.get_logger().error(f"trial {self.trial}: learning stopped: {self.learner.frozen}; "
+                                    "the best feedforward so far is replayed")
+            self._status(wire.WARN, f"learning stopped: {self.learner.frozen}")
+        rec = TrialRecord(self.trial, self.learner.score(self.buf.truth, self.buf.frames, x_est), beta, upd.clipped,
+                          self.attempt, self.learner.frozen or "on")
         self.records.append(rec)
         self.pub_metrics.publish(metrics_msg(self.run, rec.summary()))
         if upd.clipped:

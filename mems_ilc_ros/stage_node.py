@@ -16,6 +16,7 @@ from std_msgs.msg import Float64MultiArray, Header
 
 from . import wire
 from .core.experiment import StageSim
+from .core.plant import InputError
 from .node_common import ExperimentNode, run_node
 
 REST_NS = 1_000_000_000  # sim time between trials (the stage rests at 0 V)
@@ -40,10 +41,11 @@ class StageNode(ExperimentNode):
         self.pub_exposure = self.create_publisher(Float64MultiArray, "sim/exposure", wire.STREAM_QOS)
         self.pub_done = self.create_publisher(DiagnosticStatus, "stage/trial_done", wire.STREAM_QOS)
         self.pub_status = self.create_publisher(DiagnosticStatus, "stage/status", wire.STATUS_QOS)
-        self.create_subscription(Float64MultiArray, "ilc/feedforward", self._on_feedforward, wire.LATCHED_QOS)
+        self.create_subscription(Float64MultiArray, "ilc/feedforward", self._on_feedforward, wire.LATCHED_SUB_QOS)
         self._pending = None        # (meta, u) waiting to be played
         self._played = set()        # (run, trial, attempt) already played
         self._trial = None          # the trial being played
+        self._last = None           # (run, trial, attempt) last played
         rtf = self.p["real_time_factor"]
         period = self.p["tick_s"] / rtf if rtf > 0 else 1e-4
         self._timer = self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -59,7 +61,7 @@ class StageNode(ExperimentNode):
     def _reject(self, reason: str, meta: dict):
         self.get_logger().error(f"feedforward rejected: {reason}")
         self._status(wire.ERROR, f"feedforward rejected: {reason}",
-                     {"run": meta.get("run", "?"), "trial": meta.get("trial", "?")})
+                     {"run": meta.get("run", "?"), "trial": meta.get("trial", "?"), "attempt": meta.get("attempt", "?")})
 
     def _on_feedforward(self, msg: Float64MultiArray):
         try:
@@ -77,12 +79,38 @@ class StageNode(ExperimentNode):
             return self._reject(f"shape {u.shape}, expected {(self.p['n_stages'], rates.steps)}", meta)
         if trial < 1:
             return self._reject(f"trial index {trial} < 1", meta)
+        bad = int(np.count_nonzero(~np.isfinite(u)))
+        if bad:
+            return self._reject(f"{bad} non-finite samples", meta)
+        if self.p["interlock_policy"] == "reject":
+            out = int(np.count_nonzero((u < 0) | (u > self.p["v_max_v"])))
+            if out:
+                return self._reject(f"{out} samples outside [0, {self.p['v_max_v']}] V (interlock_policy reject)", meta)
         if (run, trial, attempt) in self._played:
             return  # a latched copy of what was already played
+        reason = self._out_of_sequence(run, trial, attempt)
+        if reason:
+            return self._reject(reason, meta)
         self._pending = (run, trial, attempt, u)
 
+    def _out_of_sequence(self, run, trial, attempt):
+        """Trials come in order: the next trial, a new attempt of the last one, or trial 1 of a new run."""
+        if self._last is None:
+            return None  # first feedforward since start-up (the ILC may be resuming a run)
+        last_run, last_trial, last_attempt = self._last
+        if run != last_run:
+            return None if trial == 1 else f"trial {trial} of a new run {run} (a run starts at trial 1)"
+        if trial == last_trial + 1 or (trial == last_trial and attempt > last_attempt):
+            return None
+        return (f"trial {trial} attempt {attempt} out of sequence (last played: trial {last_trial} "
+                f"attempt {last_attempt})")
+
     def _start_trial(self, run: int, trial: int, attempt: int, u: np.ndarray):
-        truth = self.sim.run(u, trial)
+        try:
+            truth = self.sim.run(u, trial)
+        except InputError as exc:  # nothing reaches the stage; the last good trial stays the last played
+            self._reject(str(exc), {"run": run, "trial": trial, "attempt": attempt})
+            return False
         if truth.clip.total:
             rep = truth.clip.as_dict()
             self.get_logger().error(f"interlock: trial {trial}: {rep['total']} samples out of [0, "
@@ -91,7 +119,9 @@ class StageNode(ExperimentNode):
         t0 = trial_t0_ns(trial, self.p["duration_s"])
         self._trial = {"run": run, "trial": trial, "attempt": attempt, "truth": truth, "t0": t0, "k": 0}
         self._played.add((run, trial, attempt))
+        self._last = (run, trial, attempt)
         self._status(wire.OK, "playing", {"run": run, "trial": trial})
+        return True
 
     def _tick(self):
         if self._trial is None:
@@ -99,7 +129,8 @@ class StageNode(ExperimentNode):
                 return
             run, trial, attempt, u = self._pending
             self._pending = None
-            self._start_trial(run, trial, attempt, u)
+            if not self._start_trial(run, trial, attempt, u):
+                return
         tr = self._trial
         rates = self.sim.rates
         dt_ns = int(round(1e9 / self.p["control_rate_hz"]))
@@ -130,7 +161,7 @@ class StageNode(ExperimentNode):
                 t = tr["t0"] + int(k) * dt_ns
                 self.pub_exposure.publish(wire.series_msg(
                     dict(meta, t0_ns=tr["t0"], rate_hz=self.p["camera_rate_hz"], start=f),
-                    self.sim.exposure(truth, tr["trial"], f), wire.UM))
+                    self.sim.exposure(truth, tr["trial"], f, tr["attempt"]), wire.UM))
                 hdr = Header(frame_id=wire.encode_meta(meta))
                 wire.set_stamp(hdr.stamp, t)
                 self.pub_trigger.publish(hdr)

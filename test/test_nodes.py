@@ -41,14 +41,14 @@ def test_stage_plays_a_trial_and_never_applies_unsafe_voltages(ros):
     clock = collect(ros, "/clock", Clock)
     pub = peer.create_publisher(Float64MultiArray, "ilc/feedforward", wire.LATCHED_QOS)
     u = np.full((1, rates.steps), 4.0)
-    u[0, :5] = [np.nan, -1.0, 50.0, np.inf, 4.0]
+    u[0, :5] = [-3.0, -1.0, 50.0, 10.5, 4.0]
     pub.publish(ff_msg(sp, u))
     n_truth = len(rates.truth_steps)
     assert ros.spin_until(lambda: len(done) == 1 and len(trig) == len(rates.frame_steps)
                           and sum(m.layout.dim[2].size for m in truth) == n_truth
                           and sum(m.layout.dim[2].size for m in applied) == rates.steps)
     v = wire.status_values(done[0])
-    assert (v["trial"], v["clipped"], v["clipped_nonfinite"], v["clipped_above"]) == ("1", "4", "2", "1")
+    assert (v["trial"], v["clipped"], v["clipped_below"], v["clipped_above"]) == ("1", "4", "2", "2")
     got_u = np.hstack([wire.parse_series(m)[1] for m in applied])
     assert got_u.shape == (1, rates.steps) and got_u.min() >= 0.0 and got_u.max() <= sp["v_max_v"]
     expect = StageSim.from_params(sp).run(u, 1)
@@ -60,11 +60,20 @@ def test_stage_plays_a_trial_and_never_applies_unsafe_voltages(ros):
     assert stamps == [t0 + f * 100_000_000 for f in range(len(rates.frame_steps))]
     assert wire.decode_meta(trig[3].frame_id)["frame"] == "3"
     assert clock and wire.stamp_ns(clock[-1].clock) == t0 + rates.steps * 1_000_000
-    # the latched copy of the same trial is not played twice; a malformed one is rejected
+    # the latched copy of the same trial is not played twice; malformed ones are rejected
     status = collect(ros, "stage/status", DiagnosticStatus, wire.STATUS_QOS)
     pub.publish(ff_msg(sp, u[:, :10], trial=2))
-    assert ros.spin_until(lambda: any("rejected" in s.message for s in status))
-    assert len(done) == 1
+    assert ros.spin_until(lambda: any("shape" in s.message for s in status))
+    bad = u.copy()
+    bad[0, 7] = np.nan
+    pub.publish(ff_msg(sp, bad, trial=2))
+    assert ros.spin_until(lambda: any("non-finite" in s.message for s in status))
+    # policy reject: an out-of-range sample refuses the whole trial
+    assert stage.set_parameters([Parameter("interlock_policy", value="reject")])[0].successful
+    pub.publish(ff_msg(sp, u, trial=2))
+    assert ros.spin_until(lambda: any("interlock_policy reject" in s.message for s in status))
+    ros.spin_until(lambda: False, 0.3)
+    assert len(done) == 1  # nothing of the rejected trials was played
 
 
 # ---------------------------------------------------------------- camera_node

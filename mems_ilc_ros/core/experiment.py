@@ -14,11 +14,16 @@ from . import ilc as ilc_mod
 from .estimator import Estimator, EstimatorParams
 from .metrics import trial_metrics
 from .params import load_experiment
-from .plant import TrialTruth, TrueStage, TrueStageParams, exposure_times
+from .plant import InputError, TrialTruth, TrueStage, TrueStageParams, exposure_times
+from .rng import stream
 from .references import TimeGrid, build
 from .vision import Camera, CameraParams
 
 METRIC_KEYS = ("rms_10hz_um", "rms_100hz_um", "max_abs_100hz_um", "rms_estimator_um")
+
+
+class TrialError(RuntimeError):
+    """A trial that could not be completed (too few good frames after every repeat)."""
 
 
 @dataclass
@@ -57,6 +62,9 @@ class StageSim:
     stage: TrueStage
     exposure_s: float
     exposure_samples: int
+    trigger_jitter_s: float = 0.0
+    seed: int = 0
+    interlock_policy: str = "clip"
 
     @classmethod
     def from_params(cls, p: dict):
@@ -67,14 +75,26 @@ class StageSim:
                              stage_gain_spread=p["stage_gain_spread"],
                              stage_shape_spread_per_v=p["stage_shape_spread_per_v"])
         stage = TrueStage(rates.grid.dt, tp, p["n_stages"], p["seed"], p["v_max_v"])
-        return cls(rates, stage, p["exposure_s"], p["exposure_samples"])
+        return cls(rates, stage, p["exposure_s"], p["exposure_samples"], p["trigger_jitter_s"], p["seed"],
+                   p["interlock_policy"])
 
     def run(self, u, trial: int) -> TrialTruth:
+        """The interlock first: with policy reject, any sample outside [0, v_max] refuses the trial."""
+        u = np.atleast_2d(np.asarray(u, dtype=float))
+        if not np.all(np.isfinite(u)):
+            raise InputError(f"{int(np.count_nonzero(~np.isfinite(u)))} non-finite samples: trial refused")
+        if self.interlock_policy == "reject":
+            bad = int(np.count_nonzero((u < 0) | (u > self.stage.v_max)))
+            if bad:
+                raise InputError(f"{bad} samples outside [0, {self.stage.v_max}] V: trial refused (policy reject)")
         return self.stage.run(u, trial)
 
-    def exposure(self, truth: TrialTruth, trial: int, frame: int) -> np.ndarray:
-        """(n, M) positions over the exposure of frame `frame` (um)."""
+    def exposure(self, truth: TrialTruth, trial: int, frame: int, attempt: int = 1) -> np.ndarray:
+        """(n, M) positions over the exposure of frame `frame` (um); the exposure may start late (jitter)."""
         t = self.rates.frame_steps[frame] * self.rates.grid.dt
+        if self.trigger_jitter_s > 0:
+            key = (trial, frame) if attempt == 1 else (trial, frame, attempt)
+            t += abs(stream(self.seed, "trigger-jitter", *key).standard_normal()) * self.trigger_jitter_s
         return self.stage.position_at(truth, exposure_times(t, self.exposure_s, self.exposure_samples), trial)
 
 
@@ -84,7 +104,8 @@ def camera_from_params(p: dict) -> Camera:
                       pattern_dn=p["pattern_dn"], shot_noise_gain=p["shot_noise_gain"],
                       read_noise_dn=p["read_noise_dn"], jitter_um=p["jitter_um"],
                       score_threshold=p["score_threshold"], travel_min_um=p["travel_min_um"],
-                      travel_max_um=p["travel_max_um"], search_margin_um=p["search_margin_um"])
+                      travel_max_um=p["travel_max_um"], search_margin_um=p["search_margin_um"],
+                      drop_rate=p["drop_rate"], occlusion_rate=p["occlusion_rate"])
     return Camera(cp, p["n_stages"], p["seed"])
 
 
@@ -99,9 +120,11 @@ class TrialRecord:
     metrics: list            # per stage dicts of METRIC_KEYS
     beta: np.ndarray | None  # per stage, estimator mode with beta correction
     clipped: int             # samples the learner held at a limit for the next trial
+    attempts: int = 1        # 1 + repeats for too few good frames
+    learning: str = "on"     # "on", or why learning stopped (the best input so far is replayed)
 
     def summary(self) -> dict:
-        out = {"trial": self.trial}
+        out = {"trial": self.trial, "attempts": self.attempts, "learning": self.learning}
         for key in METRIC_KEYS:
             vals = [m[key] for m in self.metrics]
             out[key] = None if vals[0] is None else float(np.mean(vals))
@@ -123,7 +146,13 @@ class Learner:
     first: str
     v_max: float
     bound: ilc_mod.ConvergenceReport
+    min_good_frames: float = 0.5
+    divergence_trials: int = 3
+    divergence_factor: float = 1.1
     records: list = field(default_factory=list)
+    frozen: str = ""                 # why learning stopped, "" while it goes on
+    best: tuple = (float("inf"), None)   # (measured RMS, input) of the best trial so far
+    measured: list = field(default_factory=list)
 
     @classmethod
     def from_params(cls, p: dict, warn=print):
@@ -137,7 +166,8 @@ class Learner:
             if p["bound_policy"] == "error":
                 raise ilc_mod.ConvergenceError(bound.text() + "; lower gamma or set bound_policy: warn")
             warn("warning: " + bound.text())
-        return cls(rates, r, p["gamma"], p["mode"], p["first_input"], p["v_max_v"], bound)
+        return cls(rates, r, p["gamma"], p["mode"], p["first_input"], p["v_max_v"], bound,
+                   p["min_good_frames"], p["divergence_trials"], p["divergence_factor"])
 
     def first_input(self) -> np.ndarray:
         return ilc_mod.first_input(self.reference, self.first, self.v_max, self.mode, self.rates.n_per_frame)
@@ -148,6 +178,39 @@ class Learner:
             return ilc_mod.update_estimator(u, self.reference - x_est, self.gamma, self.v_max)
         e = self.reference[:, self.rates.frame_steps] - y_frames
         return ilc_mod.update_measurement(u, e, self.rates.n_per_frame, self.gamma, self.v_max)
+
+    def good_fraction(self, y_frames) -> float:
+        """Smallest fraction, over the stages, of accepted frames after k = 0."""
+        return float(np.isfinite(y_frames[:, 1:]).mean(axis=1).min())
+
+    def needs_repeat(self, y_frames) -> bool:
+        """Too few good frames to learn from: play the same input again."""
+        return self.good_fraction(y_frames) < self.min_good_frames
+
+    def measured_rms(self, y_frames) -> float:
+        """RMS of r - y at the accepted frames (what the controller can see; no ground truth)."""
+        e = self.reference[:, self.rates.frame_steps][:, 1:] - y_frames[:, 1:]
+        e = e[np.isfinite(e)]
+        return float(np.sqrt(np.mean(e * e))) if e.size else float("inf")
+
+    def step(self, u, y_frames, x_est, beta_clamped: bool = False) -> ilc_mod.Update:
+        """Learn the next input, unless learning has stopped (divergence guard): then the best so far."""
+        rms = self.measured_rms(y_frames)
+        if rms < self.best[0]:
+            self.best = (rms, u.copy())
+        self.measured.append(rms)
+        if not self.frozen:
+            n = self.divergence_trials
+            if beta_clamped:
+                self.frozen = "beta left its bounds"
+            elif (n and len(self.measured) > n
+                  and all(self.measured[-i] > self.measured[-i - 1] for i in range(1, n + 1))
+                  and rms > self.divergence_factor * self.measured[-n - 1]):
+                self.frozen = (f"measured RMS grew for {n} trials in a row, {rms / self.measured[-n - 1]:.1f}x "
+                               f"over them")
+        if self.frozen:
+            return ilc_mod.Update(self.best[1].copy(), 0)
+        return self.learn(u, y_frames, x_est)
 
     def score(self, x_true, y_frames, x_est):
         return trial_metrics(self.reference, x_true, y_frames, self.rates.n_per_frame,
@@ -179,27 +242,40 @@ def run_core(params: dict, progress=None) -> dict:
     beta = np.ones(n)
     u = learner.first_input()
     records = []
-    for trial in range(1, ip["trials"] + 1):
+    trial, attempt = 1, 1
+    while trial <= ip["trials"]:
         t0 = time.perf_counter()
         truth = sim.run(u, trial)
         y_frames = np.full((n, len(rates.frame_steps)), np.nan)
         for f in range(len(rates.frame_steps)):
-            _, m = cam.measure(sim.exposure(truth, trial, f), trial, f)
-            y_frames[:, f] = np.where(m.accepted, m.x_um, np.nan)
+            _, m = cam.measure(sim.exposure(truth, trial, f, attempt), trial, f, attempt)
+            if m is not None:
+                y_frames[:, f] = np.where(m.accepted, m.x_um, np.nan)
+        if learner.needs_repeat(y_frames):
+            if attempt > ip["max_repeats"]:
+                raise TrialError(f"trial {trial}: too few good frames in {attempt} attempts")
+            if progress:
+                progress(f"trial {trial:3d}: {learner.good_fraction(y_frames):.0%} good frames: repeating")
+            attempt += 1
+            continue
         x_est = None
         beta_out = None
+        clamped = False
         if est is not None:
             er = est.run(truth.u_applied, frames_to_samples(y_frames, rates), beta)
             x_est = er.x_smooth
+            clamped = any("clamped" in note for note in er.notes)
             if ep["beta_correction"]:
                 beta = er.beta
                 beta_out = beta.copy()
-        upd = learner.learn(u, y_frames, x_est)
-        rec = TrialRecord(trial, learner.score(truth.x, y_frames, x_est), beta_out, upd.clipped)
+        upd = learner.step(u, y_frames, x_est, clamped)
+        rec = TrialRecord(trial, learner.score(truth.x, y_frames, x_est), beta_out, upd.clipped, attempt,
+                          learner.frozen or "on")
         records.append(rec)
         if progress:
             progress(progress_line(rec, ip["trials"], time.perf_counter() - t0))
         u = upd.u_next
+        trial, attempt = trial + 1, 1
     return summary_dict(ip["experiment"], ip["seed"], "core", records)
 
 
@@ -211,6 +287,10 @@ def progress_line(rec: TrialRecord, total: int, seconds: float) -> str:
         parts.append(f"est {s['rms_estimator_um']:.3f} um")
     if s["beta"] is not None:
         parts.append(f"beta {s['beta']:.4f}")
+    if rec.attempts > 1:
+        parts.append(f"attempts {rec.attempts}")
+    if rec.learning != "on":
+        parts.append(f"learning stopped: {rec.learning}")
     parts.append(f"{seconds * 1e3:.0f} ms")
     return "  ".join(parts)
 

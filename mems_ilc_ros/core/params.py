@@ -87,6 +87,9 @@ STAGE = [
     _p("stage_shape_spread_per_v", 0.0, "std of the per-stage shape slope (arrays)", min=0.0, max=0.1),
     _p("exposure_s", 1e-3, "camera exposure, starting at the trigger instant", min=0.0, max=0.1),
     _p("exposure_samples", 5, "sub-instants of the exposure sent for motion blur", min=1, max=100),
+    _p("trigger_jitter_s", 0.0, "std of the delay between trigger stamp and exposure start", min=0.0, max=0.01),
+    _p("interlock_policy", "clip", "samples outside [0, v_max_v]: clip (and report) or reject the trial",
+       choices=("clip", "reject")),
     _p("real_time_factor", 0.0, "sim seconds per wall second; 0 runs as fast as the graph allows", min=0.0),
     _p("tick_s", 0.1, "sim time advanced per tick (one /clock message and one chunk per topic)", positive=True),
 ]
@@ -105,6 +108,8 @@ CAMERA = [
     _p("travel_min_um", -5.0, "matcher search range along x, from the rest position"),
     _p("travel_max_um", 75.0, "matcher search range along x, from the rest position"),
     _p("search_margin_um", 4.0, "extra search margin along x and lateral window", positive=True),
+    _p("drop_rate", 0.0, "fault injection: fraction of frames lost", min=0.0, max=1.0),
+    _p("occlusion_rate", 0.0, "fault injection: fraction of frames with the tips hidden", min=0.0, max=1.0),
     _p("render", True, "render synthetic frames from the stage's exposure positions"),
     _p("publish_images", True, "publish rendered frames on camera/image_raw"),
     _p("image_topic", "camera/image_raw", "frames to match when render is false"),
@@ -144,6 +149,13 @@ ILC = [
     _p("reference_frequency_hz", 4.0, "reference frequency (offset_sine)", min=0.0),
     _p("reference_phase_step_rad", 0.0, "phase shift between consecutive stages (arrays)"),
     _p("reference_csv", "", "CSV file with columns t_s, r_um (reference_kind csv)"),
+    _p("min_good_frames", 0.5, "a trial with a smaller fraction of accepted frames is repeated, not learned from",
+       min=0.0, max=1.0),
+    _p("max_repeats", 3, "repeats of one trial before the experiment stops with an error", min=0, max=100),
+    _p("divergence_trials", 3, "stop learning after this many trials in a row with a growing measured error "
+       "(0: never)", min=0, max=1000),
+    _p("divergence_factor", 2.0, "... and grew by this factor over those trials (noise alone does not stop "
+       "learning)", min=1.0, max=100.0),
     _p("wait_timeout_s", 10.0, "wall time to wait for a trial's data before declaring what is missing",
        positive=True),
 ]

@@ -36,6 +36,8 @@ class CameraParams:
     travel_min_um: float = -5.0         # where the matcher looks for a tip along x
     travel_max_um: float = 75.0
     search_margin_um: float = 4.0       # extra search margin (x) and lateral window (y)
+    drop_rate: float = 0.0              # fraction of frames lost (never delivered)
+    occlusion_rate: float = 0.0         # fraction of frames with the tips hidden (dust, glare)
 
     def validate(self):
         checks = [
@@ -47,6 +49,7 @@ class CameraParams:
             (0 < self.score_threshold < 1, "score_threshold must be in (0, 1)"),
             (self.travel_max_um > self.travel_min_um, "travel_max_um must exceed travel_min_um"),
             (self.search_margin_um > 0, "search_margin_um must be > 0"),
+            (0 <= self.drop_rate <= 1 and 0 <= self.occlusion_rate <= 1, "drop_rate, occlusion_rate must be in [0, 1]"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -326,11 +329,42 @@ class Camera:
         self.renderer = Renderer(self.params, self.rest_px)
         self.matcher = Matcher(self.params, self.rest_px)
 
-    def frame(self, exposure_um, trial: int, frame_index: int):
-        rng = stream(self.seed, "camera", trial, frame_index)
-        return self.renderer.render(exposure_um, rng, noise=self.render_noise)[0]
+    @staticmethod
+    def _key(trial, frame_index, attempt):
+        # a repeated trial (attempt > 1) sees new noise and new faults
+        return (trial, frame_index) if attempt == 1 else (trial, frame_index, attempt)
 
-    def measure(self, exposure_um, trial: int, frame_index: int):
-        """Render and match one frame. Returns (frame, MatchResult)."""
-        img = self.frame(exposure_um, trial, frame_index)
+    def frame(self, exposure_um, trial: int, frame_index: int, attempt: int = 1):
+        rng = stream(self.seed, "camera", *self._key(trial, frame_index, attempt))
+        img = self.renderer.render(exposure_um, rng, noise=self.render_noise)[0]
+        if self.occluded(trial, frame_index, attempt):
+            self._occlude(img, np.atleast_2d(exposure_um), rng)
+        return img
+
+    def _faults(self, trial, frame_index, attempt):
+        return stream(self.seed, "camera-faults", *self._key(trial, frame_index, attempt)).random(2)
+
+    def dropped(self, trial: int, frame_index: int, attempt: int = 1) -> bool:
+        return bool(self._faults(trial, frame_index, attempt)[0] < self.params.drop_rate)
+
+    def occluded(self, trial: int, frame_index: int, attempt: int = 1) -> bool:
+        return bool(self._faults(trial, frame_index, attempt)[1] < self.params.occlusion_rate)
+
+    def _occlude(self, img, exposure_um, rng):
+        """Cover every tip with a flat, noisy blob at background level (the matcher must reject it)."""
+        p = self.params
+        x0, x1, y0, y1 = TipPattern().extent_um()
+        for (rx, ry), xs in zip(self.rest_px, exposure_um):
+            c0 = max(int(rx + (xs.min() + x0) / p.um_per_px) - 12, 0)
+            c1 = min(int(rx + (xs.max() + x1) / p.um_per_px) + 12, p.width_px)
+            r0 = max(int(ry + y0 / p.um_per_px) - 12, 0)
+            r1 = min(int(ry + y1 / p.um_per_px) + 12, p.height_px)
+            patch = p.background_dn + 4.0 * rng.standard_normal((r1 - r0, c1 - c0))
+            img[r0:r1, c0:c1] = np.clip(np.rint(patch), 0, 255).astype(np.uint8)
+
+    def measure(self, exposure_um, trial: int, frame_index: int, attempt: int = 1):
+        """Render and match one frame. Returns (frame, MatchResult), or (None, None) for a lost frame."""
+        if self.dropped(trial, frame_index, attempt):
+            return None, None
+        img = self.frame(exposure_um, trial, frame_index, attempt)
         return img, self.matcher.match(img)
