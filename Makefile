@@ -31,7 +31,7 @@ bench: setup
 	$(PY) -m mems_ilc_ros.bench
 
 faults: setup
-	$(VENV)/bin/mems-ilc faults --out runs/faults
+	$(VENV)/bin/mems-ilc faults --out runs/faults --kill-each
 
 clean:
 	rm -rf $(VENV) build install log runs .pytest_cache

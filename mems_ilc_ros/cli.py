@@ -123,7 +123,7 @@ def cmd_paper(ns) -> int:
 
 def cmd_faults(ns) -> int:
     from .faults import run_faults
-    res = run_faults(ns.out, seed=ns.seed)
+    res = run_faults(ns.out, seed=ns.seed, kill=None if ns.kill == "none" else ns.kill, kill_each=ns.kill_each)
     print()
     print(res["table"])
     print(f"\nwrote {os.path.join(ns.out, 'faults.md')}")
@@ -133,11 +133,12 @@ def cmd_faults(ns) -> int:
 def cmd_soak(ns) -> int:
     from .faults import run_soak
     res = run_soak(ns.trials, ns.seed)
-    s = res["samples"]
+    s = res["samples"][:-1]  # taken while the graph ran (the last one is after it shut down)
     mib = [rss / 2**20 for _, rss in s]
     first = next((m for (n, _), m in zip(s, mib) if n >= 50), mib[0])
-    print(f"RSS at start {mib[0]:.1f} MiB, after trial 50 {first:.1f} MiB, at the end ({s[-1][0]} trials) "
-          f"{mib[-1]:.1f} MiB: {mib[-1] - first:+.1f} MiB over the last {s[-1][0] - 50} trials")
+    print(f"RSS before start {mib[0]:.1f} MiB, after trial {s[1][0] if len(s) > 1 else 0} {first:.1f} MiB, "
+          f"after trial {s[-1][0]} {mib[-1]:.1f} MiB: {mib[-1] - first:+.1f} MiB over "
+          f"{s[-1][0] - (s[1][0] if len(s) > 1 else 0)} trials (max {max(mib):.1f} MiB)")
     w = res["summary"]["wall_s"]["trials"]
     print(f"{len(res['summary']['trials'])} trials, {w:.1f} s wall, real-time factor "
           f"{len(res['summary']['trials']) * 2.0 / w:.1f}x")
@@ -171,6 +172,9 @@ def main(argv=None) -> int:
     fa = sub.add_parser("faults", help="experiment D with faults injected, beside a fault-free run")
     fa.add_argument("--out", default="runs/faults")
     fa.add_argument("--seed", type=int, default=0)
+    fa.add_argument("--kill", default="ilc_node", choices=("stage_node", "camera_node", "estimator_node", "ilc_node",
+                                                         "none"), help="node to SIGKILL and restart mid-run")
+    fa.add_argument("--kill-each", action="store_true", help="also kill and restart each node in a run of its own")
     fa.set_defaults(func=cmd_faults)
     so = sub.add_parser("soak", help="many trials of experiment D in one process, RSS along the way")
     so.add_argument("--trials", type=int, default=500)

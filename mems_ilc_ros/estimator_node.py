@@ -37,6 +37,8 @@ class EstimatorNode(ExperimentNode):
         self.create_subscription(Float64MultiArray, "stage/applied_voltage", self._on_applied, wire.STREAM_QOS)
         self.create_subscription(JointState, "camera/measurement", self._on_measurement, wire.STREAM_QOS)
         self.create_subscription(DiagnosticStatus, "stage/trial_done", self._on_done, wire.STREAM_QOS)
+        self.create_subscription(Float64MultiArray, "ilc/feedforward", self._on_feedforward, wire.LATCHED_SUB_QOS)
+        self._prior = {}     # (run, trial) -> beta the ILC says trial j-1 ended with (for a restart)
         self._buffers = {}   # (run, trial) -> TrialBuffer
         self._beta = {}      # run -> {trial: beta after it}
         self.create_timer(0.02, self._check, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -57,6 +59,15 @@ class EstimatorNode(ExperimentNode):
             buf.add_applied(wire.meta_int(meta, "start"), u)
         except (wire.WireError, AssemblyError) as exc:
             self.get_logger().error(f"applied voltage dropped: {exc}")
+
+    def _on_feedforward(self, msg):
+        try:
+            meta = wire.decode_meta(msg.layout.dim[0].label) if msg.layout.dim else {}
+            if "beta_prior" in meta:
+                key = (wire.meta_int(meta, "run"), wire.meta_int(meta, "trial"))
+                self._prior[key] = np.array([float(b) for b in meta["beta_prior"].split(",")])
+        except (wire.WireError, ValueError) as exc:
+            self.get_logger().warn(f"feedforward meta unreadable: {exc}")
 
     def _on_measurement(self, msg):
         try:
@@ -105,7 +116,9 @@ class EstimatorNode(ExperimentNode):
         history = self._beta.setdefault(run, {})
         n = self.p["n_stages"]
         # beta_1 = 1; trial j starts from the beta that trial j-1 ended with
-        beta_prev = history.get(trial - 1, np.ones(n))
+        beta_prev = history.get(trial - 1)
+        if beta_prev is None:  # after a restart: what the ILC says trial j-1 ended with
+            beta_prev = self._prior.get((run, trial), np.ones(n)) if trial > 1 else np.ones(n)
         if buf.frames_received < buf.frames_expected:
             self.get_logger().warn(f"trial {trial}: estimating with {buf.frames_received} of "
                                    f"{buf.frames_expected} frames (missing {buf.missing_frames()})")

@@ -75,65 +75,111 @@ def _bag_counts(bag: str, v_max: float, frames_expected: int):
     return lost, rejected_frames, refused, unsafe, len(frames), played
 
 
+def _kill_hook(node, after_trial, down_s, events, progress):
+    """An on_spin hook: SIGKILL `node` while the stage plays trial after_trial + 1, restart it down_s later."""
+    import time
+
+    def chaos(handle):
+        done = len(handle.driver.records)
+        message, values = handle.driver.stage_state
+        playing = message == "playing" and values.get("trial") == str(after_trial + 1)
+        if not events and done >= after_trial and playing:
+            # "mid-trial" when the stage said "playing" moments ago (a trial lasts longer than that)
+            fresh = time.monotonic() - handle.driver.stage_state_at < 0.1
+            handle.kill(node)
+            events.append(("killed", node, after_trial + 1, time.monotonic(), fresh))
+            progress(f"SIGKILL {node} during trial {after_trial + 1}")
+        elif len(events) == 1 and time.monotonic() - events[0][3] > down_s:
+            handle.restart(node)
+            events.append(("restarted", node, len(handle.driver.records), time.monotonic()))
+            progress(f"restarted {node}")
+    return chaos
+
+
+def _resilient(params: dict, out: str):
+    """Timeouts for a run with faults: lost frames never come, a restarted process takes seconds."""
+    params["estimator_node"]["trial_timeout_s"] = 0.5
+    params["ilc_node"]["wait_timeout_s"] = 5.0
+    params["ilc_node"]["max_repeats"] = 10
+    params["ilc_node"]["state_file"] = os.path.abspath(os.path.join(out, "ilc_state.json"))
+    return params
+
+
 def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jitter_s=5e-4, burst_trial=3,
-               progress=print) -> dict:
-    from .graph import run_graph
+               kill="ilc_node", kill_after=7, kill_each=False, progress=print) -> dict:
+    """Experiment D, one process per node, with every fault at once; beside a fault-free run."""
     from .core.experiment import Rates
+    from .graph import run_graph
 
     path = os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")
-    clean = load_experiment(path, {"seed": seed})
-    faulty = load_experiment(path, {"seed": seed})
-    faulty["camera_node"].update(drop_rate=drop_rate, occlusion_rate=occlusion_rate)
-    faulty["stage_node"]["trigger_jitter_s"] = jitter_s
-    faulty["estimator_node"]["trial_timeout_s"] = 0.5  # lost frames never come: do not wait long for them
-    faulty["ilc_node"]["wait_timeout_s"] = 1.0
     if os.path.exists(out):
         shutil.rmtree(out)
     os.makedirs(out)
+    clean = load_experiment(path, {"seed": seed})
+    run_dir = os.path.join(out, "faulty")
+    os.makedirs(run_dir)
+    faulty = _resilient(load_experiment(path, {"seed": seed}), run_dir)
+    faulty["camera_node"].update(drop_rate=drop_rate, occlusion_rate=occlusion_rate)
+    faulty["stage_node"]["trigger_jitter_s"] = jitter_s
     progress("fault-free run of experiment D ...")
     ref = run_graph(path, clean, run_dir=os.path.join(out, "fault_free"), record=False)
     burst = malformed_feedforwards(faulty["ilc_node"], 1, burst_trial)
-    sent = []
+    sent, events = [], []
+    chaos = _kill_hook(kill, kill_after, 1.0, events, progress) if kill else None
 
-    def inject(driver, executor):
-        """When trial `burst_trial` is under way, publish the malformed messages."""
-        if sent or not driver.records or max(driver.records) < burst_trial - 1:
-            return
-        pub = driver.create_publisher(Float64MultiArray, "ilc/feedforward", wire.LATCHED_QOS)
-        for what, msg in burst:
-            pub.publish(msg)
-            sent.append(what)
-    progress(f"faulty run: {drop_rate:.0%} lost frames, {occlusion_rate:.0%} occluded, trigger jitter "
-             f"{jitter_s * 1e3:.1f} ms, {len(burst)} malformed feedforward messages during trial {burst_trial} ...")
-    run_dir = os.path.join(out, "faulty")
-    res = run_graph(path, faulty, run_dir=run_dir, record=True, on_spin=inject)
+    def inject(handle):
+        driver = handle.driver
+        if not sent and driver.records and max(driver.records) >= burst_trial - 1:
+            pub = driver.create_publisher(Float64MultiArray, "ilc/feedforward", wire.LATCHED_QOS)
+            for what, msg in burst:  # during trial `burst_trial`
+                pub.publish(msg)
+                sent.append(what)
+        if chaos:
+            chaos(handle)
+    progress(f"faulty run (one process per node): {drop_rate:.0%} lost frames, {occlusion_rate:.0%} occluded, "
+             f"trigger jitter {jitter_s * 1e3:.1f} ms, {len(burst)} malformed feedforward messages during trial "
+             f"{burst_trial}, {kill or 'no node'} killed during trial {kill_after + 1} ...")
+    res = run_graph(path, faulty, processes=True, run_dir=run_dir, record=True, on_spin=inject)
     rates = Rates.from_params(faulty["ilc_node"])
-    lost, rejected, refused, unsafe, attempts, played = _bag_counts(os.path.join(run_dir, "bag"), faulty["ilc_node"]["v_max_v"],
-                                                           len(rates.frame_steps))
+    lost, rejected, refused, unsafe, attempts, played = _bag_counts(
+        os.path.join(run_dir, "bag"), faulty["ilc_node"]["v_max_v"], len(rates.frame_steps))
+    from .report import read_bag, summary_from_bag
+    bag_trials = [t["trial"] for t in summary_from_bag(read_bag(os.path.join(run_dir, "bag")))["trials"]]
     trials = faulty["ilc_node"]["trials"]
     done = [t["trial"] for t in res["trials"]]
+    once = done == bag_trials == list(range(1, trials + 1))
     f, g = res["final"], ref["final"]
     rows = [
         ("frames lost (never arrived)", lost, "estimator and ILC ran with the frames they had"),
         ("frames occluded -> rejected by the matcher", rejected, "published as rejected, never as positions"),
         ("malformed feedforward messages", len(sent),
-         f"refused by stage_node: {refused}, the rest ignored as copies of played trials; trials played: "
-         f"{played} (= {trials} trials + repeats, none of the malformed ones)"),
-        ("trials repeated (too few good frames)", attempts - trials, "same input played again"),
-        ("trials lost", trials - len(set(done)), "goal 0"),
+         f"refused by stage_node: {refused}, the rest ignored as copies of played trials"),
+        ("node killed (SIGKILL) and restarted", kill or "none",
+         f"during trial {kill_after + 1}; " + ", ".join(f"{e[0]} {e[1]}" for e in events)),
+        ("trial attempts played beyond one per trial", played - trials,
+         "re-runs of a trial cut short or with too few good frames, same input"),
+        ("trials lost", trials - len(set(done)), f"goal 0; every trial once in summary.json and in the bag: {once}"),
         ("samples applied outside [0, v_max]", unsafe, "must be 0"),
         ("final total RMS (um)", round(f["rms_100hz_um"], 3), f"fault-free {g['rms_100hz_um']:.3f}"),
         ("final estimator RMS (um)", round(f["rms_estimator_um"], 3), f"fault-free {g['rms_estimator_um']:.3f}"),
-        ("node killed mid-run", "not run", "crash and resume of a killed node is not implemented yet"),
     ]
+    kills = []
+    if kill_each:
+        for node in ("stage_node", "camera_node", "estimator_node", "ilc_node"):
+            progress(f"kill run: {node} ...")
+            kr = run_kill(os.path.join(out, f"kill_{node}"), node, seed=seed, progress=progress)
+            ok_k = kr["bag_trials"] == [t["trial"] for t in kr["summary"]["trials"]] == list(range(1, trials + 1))
+            rerun = [j for j, a in kr["attempts"].items() if a > 1]
+            kills.append(ok_k)
+            rows.append((f"{node} killed and restarted (no other fault)", "15/15" if ok_k else "LOST",
+                         f"re-run: trials {rerun}; final total RMS {kr['summary']['final']['rms_100hz_um']:.3f} um"))
     lines = ["| fault / outcome | count | note |", "|---|---|---|"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
     text = "\n".join(lines)
     with open(os.path.join(out, "faults.md"), "w") as fh:
         fh.write("# Experiment D with faults injected\n\n" + text + "\n")
-    ok = unsafe == 0 and trials == len(set(done)) and played == attempts
-    return {"table": text, "ok": ok, "faulty": res, "fault_free": ref}
-
+    ok = unsafe == 0 and once and all(kills) and len(events) == (2 if kill else 0)
+    return {"table": text, "ok": ok, "faulty": res, "fault_free": ref, "events": events}
 
 
 def run_soak(trials: int = 500, seed: int = 0, every: int = 50, progress=print) -> dict:
@@ -148,7 +194,8 @@ def run_soak(trials: int = 500, seed: int = 0, every: int = 50, progress=print) 
     proc = psutil.Process()
     samples = [(0, proc.memory_info().rss)]
 
-    def sample(driver, _executor):
+    def sample(handle):
+        driver = handle.driver
         done = len(driver.records)
         if done and done % every == 0 and samples[-1][0] != done:
             samples.append((done, proc.memory_info().rss))
@@ -157,3 +204,30 @@ def run_soak(trials: int = 500, seed: int = 0, every: int = 50, progress=print) 
     res = run_graph(path, params, record=False, on_spin=sample)
     samples.append((len(res["trials"]), proc.memory_info().rss))
     return {"samples": samples, "summary": res}
+
+
+def run_kill(out: str, node: str, seed: int = 0, after_trial: int = 5, down_s: float = 1.0, progress=print,
+             stage_rtf: float = 2.0) -> dict:
+    """Experiment D with one node per process; SIGKILL `node` during trial after_trial + 1 and restart it.
+
+    ilc_node keeps its state in RUN/ilc_state.json and resumes from it; a trial the kill cut short
+    is re-run as a new attempt. Returns the summary, the bag's completed trials and the attempts.
+    """
+    from .graph import run_graph
+    from .report import read_bag, summary_from_bag
+
+    path = os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")
+    if os.path.exists(out):
+        shutil.rmtree(out)
+    os.makedirs(out)
+    params = _resilient(load_experiment(path, {"seed": seed}), out)
+    params["stage_node"]["real_time_factor"] = stage_rtf  # a trial lasts long enough to be cut in the middle
+    events = []
+    res = run_graph(path, params, processes=True, run_dir=out, record=True,
+                    on_spin=_kill_hook(node, after_trial, down_s, events, progress))
+    bag = read_bag(os.path.join(out, "bag"))
+    from_bag = summary_from_bag(bag)
+    attempts = {j: td.attempt for j, td in bag.trials.items()}
+    return {"summary": res, "bag_trials": [t["trial"] for t in from_bag["trials"]], "attempts": attempts,
+            "events": [e[:3] for e in events], "from_bag": from_bag,
+            "mid_trial": bool(events and events[0][4])}

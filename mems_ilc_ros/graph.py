@@ -13,6 +13,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
+from typing import Callable
 
 import rclpy
 import yaml
@@ -121,8 +123,10 @@ class Driver(Node):
         self.status = ""
         self.errors = []
         self.notes = []
+        self.stage_state = ("", {})
+        self.stage_state_at = 0.0
         self.last_progress = time.monotonic()
-        self.create_subscription(DiagnosticStatus, "ilc/metrics", self._on_metrics, wire.STREAM_QOS)
+        self.create_subscription(DiagnosticStatus, "ilc/metrics", self._on_metrics, wire.RESULTS_QOS)
         self.create_subscription(DiagnosticStatus, "ilc/status", self._on_status, wire.STATUS_QOS)
         for topic in ("stage/status", "estimator/status"):
             self.create_subscription(DiagnosticStatus, topic, self._on_other, wire.STATUS_QOS)
@@ -149,6 +153,9 @@ class Driver(Node):
         self.recorded_metrics = int(wire.status_values(msg).get("ilc_metrics", 0))
 
     def _on_other(self, msg):
+        if msg.name == "stage_node":
+            self.stage_state = (msg.message, wire.status_values(msg))
+            self.stage_state_at = time.monotonic()
         # the other nodes' errors (a refused feedforward, a trial without its input) are for the
         # ILC to handle; it reports on ilc/status what makes the experiment fail
         if wire.level_of(msg) >= 2:
@@ -177,6 +184,16 @@ def _progress_printer(total, progress):
             parts.append(f"beta {s['beta']:.4f}")
         progress("  ".join(parts))
     return show
+
+
+@dataclass
+class GraphHandle:
+    """What an on_spin hook gets: the driver, the executor, and (processes mode) kill / restart a node."""
+
+    driver: "Driver"
+    executor: SingleThreadedExecutor
+    kill: Callable[[str], None]
+    restart: Callable[[str], None]
 
 
 def _summary(ip, processes, driver, t_launch, t_start) -> dict:
@@ -222,14 +239,18 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
     executor = SingleThreadedExecutor(context=ctx)
     stop = _StopFlag().__enter__()
     try:
+        killed = set()
+
+        def launch(name, mode="w"):
+            log = open(os.path.join(run_dir, "logs", f"{name}.log"), mode)
+            children[name] = (subprocess.Popen([find_executable(name), "--ros-args", "--params-file", pfile],
+                                               env=dict(os.environ, ROS_DOMAIN_ID=str(domain_id)), stdout=log,
+                                               stderr=subprocess.STDOUT), log)
+
         if processes:
-            env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-            logs = os.path.join(run_dir, "logs")
-            os.makedirs(logs, exist_ok=True)
+            os.makedirs(os.path.join(run_dir, "logs"), exist_ok=True)
             for name in names:
-                log = open(os.path.join(logs, f"{name}.log"), "w")
-                children[name] = (subprocess.Popen([find_executable(name), "--ros-args", "--params-file", pfile],
-                                                   env=env, stdout=log, stderr=subprocess.STDOUT), log)
+                launch(name)
         else:
             from .camera_node import CameraNode
             from .estimator_node import EstimatorNode
@@ -248,7 +269,7 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
 
         def check_children():
             for name, (proc, _log) in children.items():
-                if proc.poll() is not None:
+                if name not in killed and proc.poll() is not None:
                     raise GraphError(f"{name} exited with code {proc.returncode} "
                                      f"(log: {os.path.join(run_dir, 'logs', name + '.log')})")
 
@@ -268,6 +289,19 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
         settle = time.monotonic() + (0.5 if processes else 0.05)
         while time.monotonic() < settle:  # let the publishers see the subscribers too
             executor.spin_once(timeout_sec=0.02)
+        def kill(name):
+            """SIGKILL one node's process (processes mode): nothing of it gets to clean up."""
+            proc, log = children[name]
+            killed.add(name)
+            proc.kill()
+            proc.wait()
+            log.close()
+
+        def restart(name):
+            launch(name, "a")
+            killed.discard(name)
+
+        handle = GraphHandle(driver, executor, kill, restart)
         t_start = time.monotonic()
         fut = driver.start.call_async(Trigger.Request())
         executor.spin_until_future_complete(fut, timeout_sec=10.0)
@@ -280,7 +314,7 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
                 raise GraphInterrupted(stop.signum, _summary(ip, processes, driver, t_launch, t_start))
             executor.spin_once(timeout_sec=0.05)
             if on_spin:
-                on_spin(driver, executor)
+                on_spin(handle)
             check_children()
             if driver.errors:
                 raise GraphError("; ".join(dict.fromkeys(driver.errors + driver.notes[-3:])))
@@ -312,6 +346,7 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-            log.close()
+            if not log.closed:
+                log.close()
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)

@@ -8,6 +8,8 @@ Per-trial metrics go to ilc/metrics, the node's state to ilc/status.
 """
 from __future__ import annotations
 
+import json
+import os
 import time
 
 import numpy as np
@@ -70,7 +72,7 @@ class IlcNode(ExperimentNode):
         self.learner = Learner.from_params(self.p, warn=self.get_logger().warn)
         self.get_logger().info(self.learner.bound.text())
         self.pub_ff = self.create_publisher(Float64MultiArray, "ilc/feedforward", wire.LATCHED_QOS)
-        self.pub_metrics = self.create_publisher(DiagnosticStatus, "ilc/metrics", wire.STREAM_QOS)
+        self.pub_metrics = self.create_publisher(DiagnosticStatus, "ilc/metrics", wire.RESULTS_QOS)
         self.pub_status = self.create_publisher(DiagnosticStatus, "ilc/status", wire.STATUS_QOS)
         self.pub_ref = self.create_publisher(Float64MultiArray, "ilc/reference", wire.LATCHED_QOS)
         self.create_subscription(Float64MultiArray, "stage/ground_truth", self._on_truth, wire.STREAM_QOS)
@@ -84,8 +86,69 @@ class IlcNode(ExperimentNode):
         self.create_timer(0.05, self._check, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.run = 0
         self.state = "idle"
+        self.stage_boot = None
+        self.beta_last = None
+        self._resume_pending = None
         self._clear()
-        self._status(wire.OK, "idle")
+        if self.p["state_file"] and os.path.exists(self.p["state_file"]):
+            self._resume()
+        else:
+            self._status(wire.OK, "idle")
+
+    # ---- state kept across a crash
+    def _save_state(self, pending_metrics=None):
+        path = self.p["state_file"]
+        if not path:
+            return
+        lr = self.learner
+        state = {"version": 1, "run": self.run, "state": self.state, "trial": self.trial, "attempt": self.attempt,
+                 "u": None if self.u is None else self.u.tolist(), "records": len(self.records),
+                 "pending_metrics": pending_metrics,
+                 "beta_last": None if self.beta_last is None else self.beta_last.tolist(),
+                 "learner": {"best_rms": lr.best[0] if np.isfinite(lr.best[0]) else None,
+                             "best_u": None if lr.best[1] is None else lr.best[1].tolist(),
+                             "measured": lr.measured, "frozen": lr.frozen}}
+        tmp = f"{path}.tmp"
+        with open(tmp, "w") as fh:
+            json.dump(state, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)  # atomic: a crash leaves the old state or the new one, never half of one
+
+    def _resume(self):
+        with open(self.p["state_file"]) as fh:
+            st = json.load(fh)
+        self.run = st["run"]
+        lr = self.learner
+        lr.measured = list(st["learner"]["measured"])
+        lr.frozen = st["learner"]["frozen"]
+        if st["learner"]["best_u"] is not None:
+            lr.best = (st["learner"]["best_rms"], np.array(st["learner"]["best_u"]))
+        self.records = [None] * st["records"]
+        self.beta_last = None if st["beta_last"] is None else np.array(st["beta_last"])
+        u = None if st["u"] is None else np.array(st["u"])
+        if st["pending_metrics"] is not None:  # published or not before the crash: publish (again)
+            self.pub_metrics.publish(metrics_msg(self.run, st["pending_metrics"]))
+        self._publish_reference()
+        if st["state"] == "done":
+            self.state, self.trial, self.u = "done", st["trial"], u
+            self._status(wire.OK, f"resumed: done: {len(self.records)} trials")
+            return
+        self.state = "running"
+        self.get_logger().warn(f"resumed run {self.run}: trial {st['trial']} attempt {st['attempt']} was under way; "
+                               f"it is re-run as attempt {st['attempt'] + 1}")
+        self.pub_status.publish(wire.status_msg("ilc_node", wire.WARN, f"resumed: trial {st['trial']} attempt "
+                                                f"{st['attempt']} interrupted, re-run", {
+                                                    "run": self.run, "trial": st["trial"], "attempt": st["attempt"]}))
+        # send once this new process is connected again (messages sent before discovery are lost)
+        self._resume_pending = (st["trial"], u, st["attempt"] + 1)
+        self._started_at = time.monotonic()
+
+    def _connected(self) -> bool:
+        needed = ["camera/measurement", "stage/ground_truth", "stage/trial_done"]
+        if self.learner.mode == "estimator":
+            needed.append("estimator/estimate")
+        return all(self.count_publishers(t) > 0 for t in needed) and self.count_subscribers("ilc/feedforward") > 0
 
     # ---- parameters
     def validate_params(self, values):
@@ -175,7 +238,11 @@ class IlcNode(ExperimentNode):
         self.est = None
         self.beta = None
         self.sent_at = time.monotonic()
-        meta = {"run": self.run, "trial": trial, "attempt": attempt, "t0_ns": 0, "rate_hz": self.p["control_rate_hz"], "start": 0}
+        meta = {"run": self.run, "trial": trial, "attempt": attempt, "t0_ns": 0, "rate_hz": self.p["control_rate_hz"],
+                "start": 0}
+        if self.beta_last is not None:  # the estimator restarts from it after a crash
+            meta["beta_prior"] = ",".join(repr(float(b)) for b in self.beta_last)
+        self._save_state()
         self.pub_ff.publish(wire.series_msg(meta, u))
         self._status(wire.OK, f"running trial {trial}")
 
@@ -202,6 +269,7 @@ class IlcNode(ExperimentNode):
             meta, _, x, score = wire.parse_measurement(msg)
             if self._mine(meta):
                 self.buf.add_frame(wire.meta_int(meta, "frame"), x, score)
+
         self._guard("measurement", do)
         self._check()
 
@@ -222,9 +290,15 @@ class IlcNode(ExperimentNode):
         self._check()
 
     def _on_stage_status(self, msg):
+        values = wire.status_values(msg)
+        boot = values.get("boot")
+        if boot is not None:
+            restarted = self.stage_boot is not None and boot != self.stage_boot
+            self.stage_boot = boot
+            if restarted and self.state == "running" and self.buf is not None and self.buf.done_at is None:
+                return self._repeat("stage_node restarted during the trial")
         if wire.level_of(msg) < 2:
             return
-        values = wire.status_values(msg)
         try:
             mine = self._mine(values)
         except (wire.WireError, ValueError):
@@ -245,6 +319,13 @@ class IlcNode(ExperimentNode):
         self._check()
 
     def _check(self):
+        if self._resume_pending is not None:
+            if not self._connected() or time.monotonic() - self._started_at < 1.0:
+                return
+            trial, u, attempt = self._resume_pending
+            self._resume_pending = None
+            self._send(trial, u, attempt)
+            return
         if self.state != "running" or self.buf is None:
             return
         now = time.monotonic()
@@ -302,15 +383,20 @@ class IlcNode(ExperimentNode):
         rec = TrialRecord(self.trial, self.learner.score(self.buf.truth, self.buf.frames, x_est), beta, upd.clipped,
                           self.attempt, self.learner.frozen or "on")
         self.records.append(rec)
-        self.pub_metrics.publish(metrics_msg(self.run, rec.summary()))
+        if self.beta is not None:
+            self.beta_last = self.beta[0]
+        summary = rec.summary()
+        self.u = upd.u_next  # the state file says: trial done, its metrics due, the next input
+        self.state = "running" if len(self.records) < self.p["trials"] else "done"
+        self._save_state(pending_metrics=summary)
+        self.pub_metrics.publish(metrics_msg(self.run, summary))
         if upd.clipped:
             self.get_logger().debug(f"trial {self.trial}: {upd.clipped} samples of the next input held at a limit")
         if len(self.records) < self.p["trials"]:
             self._send(self.trial + 1, upd.u_next)
         else:
-            self.u = upd.u_next
             self.buf = None
-            self.state = "done"
+            self._save_state()
             self._status(wire.OK, f"done: {len(self.records)} trials")
 
 

@@ -8,6 +8,9 @@ exposure positions for the camera renderer, and finally stage/trial_done.
 """
 from __future__ import annotations
 
+import os
+import time
+
 import numpy as np
 from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -34,6 +37,7 @@ class StageNode(ExperimentNode):
     def __init__(self, **kwargs):
         super().__init__("stage_node", **kwargs)
         self.sim = StageSim.from_params(self.p)
+        self._boot = f"{os.getpid()}-{time.time_ns()}"
         self.pub_clock = self.create_publisher(ClockMsg, "/clock", wire.STREAM_QOS)
         self.pub_applied = self.create_publisher(Float64MultiArray, "stage/applied_voltage", wire.STREAM_QOS)
         self.pub_truth = self.create_publisher(Float64MultiArray, "stage/ground_truth", wire.STREAM_QOS)
@@ -46,6 +50,8 @@ class StageNode(ExperimentNode):
         self._played = set()        # (run, trial, attempt) already played
         self._trial = None          # the trial being played
         self._last = None           # (run, trial, attempt) last played
+        self._ready = False         # readers matched since start-up
+        self._seen_readers = None
         rtf = self.p["real_time_factor"]
         period = self.p["tick_s"] / rtf if rtf > 0 else 1e-4
         self._timer = self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -56,7 +62,8 @@ class StageNode(ExperimentNode):
             self.sim = StageSim.from_params(self.p)
 
     def _status(self, level, message, values):
-        self.pub_status.publish(wire.status_msg("stage_node", level, message, values))
+        # `boot` tells one start of this node from the next (the ILC re-runs a trial a restart cut short)
+        self.pub_status.publish(wire.status_msg("stage_node", level, message, dict(values, boot=self._boot)))
 
     def _reject(self, reason: str, meta: dict):
         self.get_logger().error(f"feedforward rejected: {reason}")
@@ -123,9 +130,19 @@ class StageNode(ExperimentNode):
         self._status(wire.OK, "playing", {"run": run, "trial": trial})
         return True
 
+    def _connected(self) -> bool:
+        """Readers of every output are there: a (re)started stage must not play into the void."""
+        if self._ready:
+            return True
+        topics = ("stage/applied_voltage", "stage/ground_truth", "stage/trial_done", "sim/exposure")
+        if all(self.count_subscribers(t) > 0 for t in topics):
+            self._seen_readers = self._seen_readers or time.monotonic()
+            self._ready = time.monotonic() - self._seen_readers > 0.3
+        return self._ready
+
     def _tick(self):
         if self._trial is None:
-            if self._pending is None:
+            if self._pending is None or not self._connected():
                 return
             run, trial, attempt, u = self._pending
             self._pending = None

@@ -42,7 +42,7 @@ TOPICS = (
     ("estimator/beta", Float64MultiArray, wire.STREAM_QOS),
     ("estimator/mean_residual", Float64MultiArray, wire.STREAM_QOS),
     ("estimator/status", DiagnosticStatus, wire.STATUS_QOS),
-    ("ilc/metrics", DiagnosticStatus, wire.STREAM_QOS),
+    ("ilc/metrics", DiagnosticStatus, wire.RESULTS_QOS),
     ("ilc/status", DiagnosticStatus, wire.STATUS_QOS),
     ("/clock", Clock, wire.STREAM_QOS),
 )

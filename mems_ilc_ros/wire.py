@@ -39,6 +39,10 @@ LATCHED_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliabi
 # Streams inside a trial: nothing may be lost or reordered.
 STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
+# Per-trial results: kept for late joiners (a restarted ILC's first metrics reach the driver and
+# the recorder even if it published them before discovery had matched them).
+RESULTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Status: latched so a driver that subscribes late sees the current state.
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -111,13 +111,25 @@ def test_divergence_guard_stops_learning_and_replays_the_best_input():
 
 
 def test_fault_injection_run_loses_nothing_and_applies_nothing_unsafe(tmp_path):
+    """Lost and occluded frames, jitter, a malformed burst and ilc_node SIGKILLed and resumed, in one run."""
     from mems_ilc_ros.faults import run_faults
     res = run_faults(str(tmp_path / "faults"), seed=1, progress=lambda _line: None)
     table = res["table"]
     assert res["ok"], table
     assert "| trials lost | 0 |" in table and "| samples applied outside [0, v_max] | 0 |" in table
-    assert len(res["faulty"]["trials"]) == 15
+    assert [e[0] for e in res["events"]] == ["killed", "restarted"]
+    assert [t["trial"] for t in res["faulty"]["trials"]] == list(range(1, 16))
     # the faults cost little: final error within 50 % of the fault-free run
     f, g = res["faulty"]["final"], res["fault_free"]["final"]
     assert f["rms_100hz_um"] < 1.5 * g["rms_100hz_um"]
     assert (tmp_path / "faults" / "faults.md").exists()
+
+
+def test_stage_killed_mid_trial_and_restarted_reruns_that_trial(tmp_path):
+    from mems_ilc_ros.faults import run_kill
+    r = run_kill(str(tmp_path / "kill"), "stage_node", seed=3, after_trial=3, progress=lambda _line: None)
+    assert [e[0] for e in r["events"]] == ["killed", "restarted"]
+    assert [t["trial"] for t in r["summary"]["trials"]] == list(range(1, 16)) == r["bag_trials"]
+    assert r["mid_trial"]  # the stage was playing trial 4 (each trial lasts 1 s of wall time here)
+    # the trial the kill cut short was re-run as a new attempt, not merged
+    assert r["attempts"][4] >= 2 and r["summary"]["trials"][3]["attempts"] >= 2

@@ -39,6 +39,7 @@ def test_stage_plays_a_trial_and_never_applies_unsafe_voltages(ros):
     trig = collect(ros, "stage/camera_trigger", Header)
     done = collect(ros, "stage/trial_done", DiagnosticStatus)
     clock = collect(ros, "/clock", Clock)
+    collect(ros, "sim/exposure", Float64MultiArray)  # the stage plays only once every output has a reader
     pub = peer.create_publisher(Float64MultiArray, "ilc/feedforward", wire.LATCHED_QOS)
     u = np.full((1, rates.steps), 4.0)
     u[0, :5] = [-3.0, -1.0, 50.0, 10.5, 4.0]

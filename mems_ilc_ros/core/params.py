@@ -158,6 +158,8 @@ ILC = [
        "learning)", min=1.0, max=100.0),
     _p("wait_timeout_s", 10.0, "wall time to wait for a trial's data before declaring what is missing",
        positive=True),
+    _p("state_file", "", "where ilc_node keeps its state after every trial (atomically); on start-up an existing "
+       "file resumes the experiment. Empty: no state kept"),
 ]
 
 RECORDER = [
