@@ -148,8 +148,7 @@ class Learner:
     bound: ilc_mod.ConvergenceReport
     min_good_frames: float = 0.5
     divergence_trials: int = 3
-    divergence_factor: float = 1.1
-    records: list = field(default_factory=list)
+    divergence_factor: float = 2.0
     frozen: str = ""                 # why learning stopped, "" while it goes on
     best: tuple = (float("inf"), None)   # (measured RMS, input) of the best trial so far
     measured: list = field(default_factory=list)

@@ -8,7 +8,7 @@ and on-set checks built from the same entries); the core runner reads the same f
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import yaml
 
