@@ -227,7 +227,7 @@ def run_kill(out: str, node: str, seed: int = 0, after_trial: int = 5, down_s: f
                     on_spin=_kill_hook(node, after_trial, down_s, events, progress))
     bag = read_bag(os.path.join(out, "bag"))
     from_bag = summary_from_bag(bag)
-    attempts = {j: td.attempt for j, td in bag.trials.items()}
+    attempts = {td.trial: td.attempt for td in bag.completed}
     return {"summary": res, "bag_trials": [t["trial"] for t in from_bag["trials"]], "attempts": attempts,
             "events": [e[:3] for e in events], "from_bag": from_bag,
             "mid_trial": bool(events and events[0][4])}

@@ -28,7 +28,8 @@ from .node_common import ExperimentNode, run_node
 
 def metrics_msg(run: int, summary: dict) -> DiagnosticStatus:
     """A trial's summary (um) as SI key/values: <metric>_m, beta, and s<i>/<metric>_m per stage."""
-    values = {"run": run, "trial": summary["trial"], "attempts": summary["attempts"], "learning": summary["learning"]}
+    values = {"run": run, "trial": summary["trial"], "attempts": summary["attempts"], "learning": summary["learning"],
+              "interlock_clipped": summary["interlock_clipped"]}
 
     def put(prefix, d):
         for key in METRIC_KEYS:
@@ -54,7 +55,8 @@ def summary_from_metrics(msg: DiagnosticStatus) -> dict:
         out["beta"] = None if v[prefix + "beta"] == "none" else float(v[prefix + "beta"])
         return out
 
-    out = {"trial": int(v["trial"]), "attempts": int(v["attempts"]), "learning": v["learning"]}
+    out = {"trial": int(v["trial"]), "attempts": int(v["attempts"]), "learning": v["learning"],
+           "interlock_clipped": int(v["interlock_clipped"])}
     out.update(get(""))
     stages = []
     while f"s{len(stages)}/beta" in v:
@@ -381,7 +383,7 @@ class IlcNode(ExperimentNode):
                                     "the best feedforward so far is replayed")
             self._status(wire.WARN, f"learning stopped: {self.learner.frozen}")
         rec = TrialRecord(self.trial, self.learner.score(self.buf.truth, self.buf.frames, x_est), beta, upd.clipped,
-                          self.attempt, self.learner.frozen or "on")
+                          self.attempt, self.learner.frozen or "on", int(self.buf.stage_report.get("clipped", 0)))
         self.records.append(rec)
         if self.beta is not None:
             self.beta_last = self.beta[0]

@@ -37,12 +37,14 @@ class BagRun:
     run: int
     rates: Rates
     reference: np.ndarray            # (n, K+1) um
-    trials: dict = field(default_factory=dict)   # trial -> TrialData (highest attempt)
+    trials: dict = field(default_factory=dict)   # (trial, attempt) -> TrialData
     counts: dict = field(default_factory=dict)   # topic -> messages in the bag (all runs)
+    malformed: int = 0                           # recorded messages that belong to no trial
 
     @property
     def completed(self):
-        return [self.trials[j] for j in sorted(self.trials) if self.trials[j].completed]
+        """The attempt that completed each trial (the one ilc/metrics reports), in trial order."""
+        return sorted((td for td in self.trials.values() if td.completed), key=lambda td: td.trial)
 
 
 def read_bag(path: str) -> BagRun:
@@ -74,41 +76,49 @@ def read_bag(path: str) -> BagRun:
     def trial_of(m) -> TrialData | None:
         if int(m.get("run", -1)) != run:
             return None
-        j, a = int(m["trial"]), int(m.get("attempt", 1))
-        cur = out.trials.get(j)
-        if cur is None or a > cur.attempt:
-            cur = out.trials[j] = TrialData(j, a, TrialBuffer(n, rates))
-        return cur if a == cur.attempt else None
+        key = (int(m["trial"]), int(m.get("attempt", 1)))
+        if key not in out.trials:
+            out.trials[key] = TrialData(key[0], key[1], TrialBuffer(n, rates))
+        return out.trials[key]
 
     for topic, m in msgs:
-        if topic == "/camera/measurement":
-            meta, _t, x, score = wire.parse_measurement(m)
-            td = trial_of(meta)
-            if td:
-                td.buffer.add_frame(int(meta["frame"]), x, score)
-        elif topic in ("/stage/trial_done", "/ilc/metrics"):
-            continue  # below, once every trial's data is in (bag order is receipt order, not causal)
-        elif topic != "/ilc/reference":
-            meta, x = wire.parse_series(m)
-            td = trial_of(meta)
-            if td is None:
-                continue
-            if topic == "/ilc/feedforward":
-                td.feedforward = x
-            elif topic == "/stage/ground_truth":
-                td.buffer.add_truth(int(meta["start"]), x / wire.UM)
-            elif topic == "/stage/applied_voltage":
-                td.buffer.add_applied(int(meta["start"]), x)
-            elif topic == "/estimator/estimate":
-                td.estimate = x / wire.UM
-            elif topic == "/estimator/beta":
-                td.beta, td.beta_correction = x[:, 0], meta.get("correction") == "1"
+        try:
+            _take(out, topic, m, trial_of)
+        except (wire.WireError, ValueError, KeyError):
+            out.malformed += 1  # recorded as it was sent (say, a malformed feedforward): not part of a trial
     for topic, m in msgs:
         if topic == "/ilc/metrics":
             values = wire.status_values(m)
-            if int(values.get("run", -1)) == run and int(values["trial"]) in out.trials:
-                out.trials[int(values["trial"])].completed = True
+            key = (int(values["trial"]), int(values.get("attempts", 1)))
+            if int(values.get("run", -1)) == run and key in out.trials:
+                out.trials[key].completed = True
     return out
+
+
+def _take(out: BagRun, topic: str, m, trial_of):
+    """File one recorded message into its trial (metrics are read afterwards: bag order is receipt order)."""
+    if topic in ("/stage/trial_done", "/ilc/metrics", "/ilc/reference"):
+        return
+    if topic == "/camera/measurement":
+        meta, _t, x, score = wire.parse_measurement(m)
+        td = trial_of(meta)
+        if td:
+            td.buffer.add_frame(int(meta["frame"]), x, score)
+        return
+    meta, x = wire.parse_series(m)
+    td = trial_of(meta)
+    if td is None:
+        return
+    if topic == "/ilc/feedforward":
+        td.feedforward = x
+    elif topic == "/stage/ground_truth":
+        td.buffer.add_truth(int(meta["start"]), x / wire.UM)
+    elif topic == "/stage/applied_voltage":
+        td.buffer.add_applied(int(meta["start"]), x)
+    elif topic == "/estimator/estimate":
+        td.estimate = x / wire.UM
+    elif topic == "/estimator/beta":
+        td.beta, td.beta_correction = x[:, 0], meta.get("correction") == "1"
 
 
 def summary_from_bag(run: BagRun) -> dict:

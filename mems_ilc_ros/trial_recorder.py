@@ -29,8 +29,8 @@ from .node_common import ExperimentNode, run_node
 
 # topic, message class, rosbags type name, QoS of the subscription
 TOPICS = (
-    ("ilc/reference", Float64MultiArray, wire.LATCHED_QOS),
-    ("ilc/feedforward", Float64MultiArray, wire.LATCHED_QOS),
+    ("ilc/reference", Float64MultiArray, wire.LATCHED_SUB_QOS),
+    ("ilc/feedforward", Float64MultiArray, wire.LATCHED_SUB_QOS),
     ("stage/applied_voltage", Float64MultiArray, wire.STREAM_QOS),
     ("stage/ground_truth", Float64MultiArray, wire.STREAM_QOS),
     ("stage/camera_trigger", Header, wire.STREAM_QOS),

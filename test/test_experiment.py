@@ -54,7 +54,7 @@ def test_cli_run_writes_summary(tmp_path, experiments_dir, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert s["seed"] == 3 and s["backend"] == "core" and len(s["trials"]) == 2
     assert set(s["final"]) == {"trial", "rms_10hz_um", "rms_100hz_um", "max_abs_100hz_um", "rms_estimator_um", "beta",
-                               "attempts", "learning"}
+                               "attempts", "learning", "interlock_clipped"}
     assert (out / "params.yaml").exists()
     printed = capsys.readouterr().out
     assert printed.count("trial ") >= 2

@@ -10,13 +10,15 @@ from mems_ilc_ros.core.params import load_experiment
 from mems_ilc_ros.graph import GraphError, run_graph
 from mems_ilc_ros.paper import EXPERIMENTS
 
-FIELDS = ("rms_10hz_um", "rms_100hz_um", "max_abs_100hz_um", "rms_estimator_um", "beta")
+FIELDS = ("rms_10hz_um", "rms_100hz_um", "max_abs_100hz_um", "rms_estimator_um", "beta", "attempts",
+          "interlock_clipped")
 
 
 def assert_same(core, graph, tol=1e-9):
     assert len(core["trials"]) == len(graph["trials"])
     for a, b in zip(core["trials"], graph["trials"]):
         assert a["trial"] == b["trial"]
+        assert a["learning"] == b["learning"]
         for f in FIELDS:
             if a[f] is None:
                 assert b[f] is None, (a["trial"], f)

@@ -122,9 +122,11 @@ class TrialRecord:
     clipped: int             # samples the learner held at a limit for the next trial
     attempts: int = 1        # 1 + repeats for too few good frames
     learning: str = "on"     # "on", or why learning stopped (the best input so far is replayed)
+    interlock_clipped: int = 0  # samples of this trial's input the stage's interlock changed
 
     def summary(self) -> dict:
-        out = {"trial": self.trial, "attempts": self.attempts, "learning": self.learning}
+        out = {"trial": self.trial, "attempts": self.attempts, "learning": self.learning,
+               "interlock_clipped": self.interlock_clipped}
         for key in METRIC_KEYS:
             vals = [m[key] for m in self.metrics]
             out[key] = None if vals[0] is None else float(np.mean(vals))
@@ -269,7 +271,7 @@ def run_core(params: dict, progress=None) -> dict:
                 beta_out = beta.copy()
         upd = learner.step(u, y_frames, x_est, clamped)
         rec = TrialRecord(trial, learner.score(truth.x, y_frames, x_est), beta_out, upd.clipped, attempt,
-                          learner.frozen or "on")
+                          learner.frozen or "on", truth.clip.total)
         records.append(rec)
         if progress:
             progress(progress_line(rec, ip["trials"], time.perf_counter() - t0))
