@@ -99,6 +99,7 @@ class StageNode(ExperimentNode):
         if reason:
             return self._reject(reason, meta)
         self._pending = (run, trial, attempt, u)
+        self._timer.reset()  # wake the player
 
     def _out_of_sequence(self, run, trial, attempt):
         """Trials come in order: the next trial, a new attempt of the last one, or trial 1 of a new run."""
@@ -142,7 +143,10 @@ class StageNode(ExperimentNode):
 
     def _tick(self):
         if self._trial is None:
-            if self._pending is None or not self._connected():
+            if self._pending is None:
+                self._timer.cancel()  # idle: sleep until the next feedforward arrives
+                return
+            if not self._connected():
                 return
             run, trial, attempt, u = self._pending
             self._pending = None
