@@ -116,16 +116,17 @@ class EstimatorNode(ExperimentNode):
         history = self._beta.setdefault(run, {})
         n = self.p["n_stages"]
         # beta_1 = 1; trial j starts from the beta that trial j-1 ended with
-        beta_prev = history.get(trial - 1)
-        if beta_prev is None:  # after a restart: what the ILC says trial j-1 ended with
-            beta_prev = self._prior.get((run, trial), np.ones(n)) if trial > 1 else np.ones(n)
+        prev = history.get(trial - 1)  # (beta, slope, acc) after trial j-1
+        if prev is None:  # first trial, or after a restart: what the ILC says trial j-1 ended with
+            prev = (self._prior.get((run, trial), np.ones(n)) if trial > 1 else np.ones(n), None, None)
+        beta_prev, slope_prev, acc_prev = prev
         if buf.frames_received < buf.frames_expected:
             self.get_logger().warn(f"trial {trial}: estimating with {buf.frames_received} of "
                                    f"{buf.frames_expected} frames (missing {buf.missing_frames()})")
-        res = self.estimator.run(buf.u, frames_to_samples(buf.frames, self.rates), beta_prev)
+        res = self.estimator.run(buf.u, frames_to_samples(buf.frames, self.rates), beta_prev, slope_prev, acc_prev)
         correction = bool(self.p["beta_correction"])
         beta = res.beta if correction else beta_prev
-        history[trial] = beta
+        history[trial] = (beta, res.beta_slope, res.acc) if correction else (beta, None, None)
         base = {"run": run, "trial": trial, "attempt": attempt, "t0_ns": buf.stage_report.get("t0_ns", 0)}
         self.pub_est.publish(wire.series_msg(dict(base, rate_hz=self.p["control_rate_hz"], start=0),
                                              res.x_smooth, wire.UM))

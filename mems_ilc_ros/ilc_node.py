@@ -171,6 +171,7 @@ class IlcNode(ExperimentNode):
     def _clear(self):
         self.trial = 0
         self.attempt = 1
+        self.play_boot = None
         self.u = None
         self.records = []
         self.buf = None
@@ -240,6 +241,7 @@ class IlcNode(ExperimentNode):
         self.est = None
         self.beta = None
         self.sent_at = time.monotonic()
+        self.play_boot = None  # the stage start (boot) that began playing this attempt
         meta = {"run": self.run, "trial": trial, "attempt": attempt, "t0_ns": 0, "rate_hz": self.p["control_rate_hz"],
                 "start": 0}
         if self.beta_last is not None:  # the estimator restarts from it after a crash
@@ -294,6 +296,12 @@ class IlcNode(ExperimentNode):
     def _on_stage_status(self, msg):
         values = wire.status_values(msg)
         boot = values.get("boot")
+        if msg.message == "playing" and self.buf is not None and self.play_boot is None:
+            try:
+                if self._mine(values):
+                    self.play_boot = boot
+            except (wire.WireError, ValueError):
+                pass
         if boot is not None:
             restarted = self.stage_boot is not None and boot != self.stage_boot
             self.stage_boot = boot
@@ -314,6 +322,9 @@ class IlcNode(ExperimentNode):
         values = wire.status_values(msg)
         try:
             if self._mine(values):
+                if self.play_boot is not None and values.get("boot") not in (None, self.play_boot):
+                    # begun by one start of stage_node, finished by the next: never merge the halves
+                    return self._repeat("stage_node restarted during the trial")
                 self.buf.done_at = time.monotonic()
                 self.buf.stage_report = values
         except wire.WireError as exc:

@@ -26,6 +26,13 @@ EXPERIMENTS = (
                     (("rms_100hz_um", "total RMS", 0.252), ("rms_estimator_um", "estimator RMS", 0.176))),
 )
 
+# Beyond the paper: extra rows of the table, each beside the paper experiment it improves on.
+BEYOND = (
+    PaperExperiment("D+beta(u)", "beyond_d_sine4hz_kf_betau.yaml",
+                    (("rms_100hz_um", "total RMS (goal <= 0.12)", 0.252),
+                     ("rms_estimator_um", "estimator RMS (goal <= 0.08)", 0.176))),
+)
+
 TOLERANCE = 0.35  # each figure within +-35 % of the paper's
 
 
@@ -70,6 +77,17 @@ def table(results: dict, seeds: list) -> tuple[str, bool]:
         all_ok &= ok
         lines.append(f"| C->D | estimator RMS reduction by beta | 72 % | {100 * gain:.0f} % | | "
                      f"{'yes' if ok else 'NO'} (goal >= 50 %) | |")
+    beyond = [e for e in BEYOND if e.key in results]
+    if beyond:
+        lines += ["", "Beyond the paper (compared with the paper's figure of the experiment it improves on):", "",
+                  "| exp | figure | paper (um) | this project, mean (um) | ratio to paper | per seed (um) |",
+                  "|---|---|---|---|---|---|"]
+        for exp in beyond:
+            finals = [s["final"] for s in results[exp.key]]
+            for field, label, paper in exp.figures:
+                vals = np.array([f[field] for f in finals], dtype=float)
+                lines.append(f"| {exp.key} | {label} | {paper:.3f} | {vals.mean():.3f} | {vals.mean() / paper:.2f} | "
+                             + " / ".join(f"{v:.3f}" for v in vals) + " |")
     lines.append("")
     lines.append(f"Seeds: {', '.join(map(str, seeds))}. Scored samples: metrics.py (k = 0 is never scored).")
     return "\n".join(lines), all_ok

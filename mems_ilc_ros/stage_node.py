@@ -128,7 +128,7 @@ class StageNode(ExperimentNode):
         self._trial = {"run": run, "trial": trial, "attempt": attempt, "truth": truth, "t0": t0, "k": 0}
         self._played.add((run, trial, attempt))
         self._last = (run, trial, attempt)
-        self._status(wire.OK, "playing", {"run": run, "trial": trial})
+        self._status(wire.OK, "playing", {"run": run, "trial": trial, "attempt": attempt})
         return True
 
     def _connected(self) -> bool:
@@ -189,7 +189,7 @@ class StageNode(ExperimentNode):
         tr["k"] = k1
         if final:
             rep = truth.clip.as_dict()
-            values = dict(run=tr["run"], trial=tr["trial"], attempt=tr["attempt"], t0_ns=tr["t0"], samples=steps,
+            values = dict(run=tr["run"], trial=tr["trial"], attempt=tr["attempt"], boot=self._boot, t0_ns=tr["t0"], samples=steps,
                           frames=len(rates.frame_steps), clipped=rep["total"], clipped_nonfinite=rep["nonfinite"],
                           clipped_below=rep["below_zero"], clipped_above=rep["above_v_max"])
             self.pub_done.publish(wire.status_msg("stage_node", wire.OK, f"trial {tr['trial']} done", values))

@@ -133,3 +133,22 @@ def test_bad_input_is_a_clear_error():
         est.run(np.full((1, 10), np.nan), np.zeros((1, 11)), 1.0)
     with pytest.raises(EstimatorError, match="q_um2"):
         EstimatorParams(q_um2=0).validate()
+
+
+def test_affine_beta_recovers_a_voltage_dependent_gain_error():
+    """beta(u) = beta + slope (u - 4.5): a true stage c h(u) (1 + s (u - 4.5)) is fitted exactly."""
+    st = TrueStage(1e-3, TrueStageParams(gain=0.97, shape_slope_per_v=0.03), seed=0)
+    t = np.arange(2000) * 1e-3
+    u = (4.5 + 0.8 * np.sin(2 * np.pi * 4 * t))[None, :]
+    tr = st.run(u, 1)
+    y = np.full((1, 2001), np.nan)
+    y[0, ::100] = tr.x[0, ::100] + 0.02 * np.random.default_rng(1).standard_normal(21)
+    p = EstimatorParams(beta_correction=True, beta_model="affine", r_um2=0.01)
+    res = Estimator(p).run(u, y, 1.0)
+    assert res.beta[0] == pytest.approx(0.97, abs=0.01)
+    assert res.beta_slope[0] == pytest.approx(0.97 * 0.03, abs=0.01)
+    scalar = Estimator(EstimatorParams(beta_correction=True, r_um2=0.01)).run(u, y, 1.0)
+    err = lambda r: np.sqrt(np.mean((r.x_smooth[0, 10::10] - tr.x[0, 10::10]) ** 2))  # noqa: E731
+    assert err(res) < 0.5 * err(scalar)
+    again = Estimator(p).run(u, y, res.beta, res.beta_slope, res.acc)  # carried to the next trial
+    assert again.acc[0][0, 0, 0] > res.acc[0][0, 0, 0]

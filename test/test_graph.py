@@ -69,3 +69,10 @@ def test_missing_node_is_named(tmp_path, monkeypatch):
         run_graph(None, p, processes=True, run_dir=str(tmp_path), startup_timeout_s=8.0)
     assert time.monotonic() - t0 < 40
 
+
+
+def test_graph_equals_core_with_the_affine_gain_correction(experiments_dir, tmp_path):
+    path = os.path.join(experiments_dir, "beyond_d_sine4hz_kf_betau.yaml")
+    params = load_experiment(path, {"seed": 0})
+    params["ilc_node"]["trials"] = 6
+    assert_same(run_core(params), run_graph(path, params, run_dir=str(tmp_path), record=False))

@@ -48,6 +48,9 @@ class EstimatorParams:
     beta_max: float = 2.0
     g_min_um_per_v: float = 0.5   # guard: eq. 21 divides by g(u_avg); skip when it is smaller
     use_first_frame: bool = False  # the frame at k = 0 is exposed while the first input already acts
+    beta_model: str = "scalar"    # "scalar": eq. 21's one factor; "affine": beta(u) = beta + slope (u - pivot)
+    beta_pivot_v: float = 4.5
+    beta_forgetting: float = 0.8  # affine: weight of the earlier trials' residual equations per trial
 
     def validate(self):
         checks = [
@@ -62,6 +65,8 @@ class EstimatorParams:
             (self.beta_max_passes >= 1, "beta_max_passes must be >= 1"),
             (0 < self.beta_min < 1 < self.beta_max, "need 0 < beta_min < 1 < beta_max"),
             (self.g_min_um_per_v > 0, "g_min_um_per_v must be > 0"),
+            (self.beta_model in ("scalar", "affine"), "beta_model must be 'scalar' or 'affine'"),
+            (0 <= self.beta_forgetting <= 1, "beta_forgetting must be in [0, 1]"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -239,6 +244,8 @@ class EstimateResult:
     mean_residual: np.ndarray  # (n,) um, mean of eq. 20 at the final beta
     passes: np.ndarray         # (n,) beta search passes
     notes: list                # per stage: why the search stopped ("" when it converged)
+    beta_slope: np.ndarray | None = None  # (n,) 1/V, beta_model affine
+    acc: tuple | None = None   # affine: accumulated residual normal equations (N (n,2,2), q (n,2))
 
 
 class Estimator:
@@ -257,8 +264,11 @@ class Estimator:
         """s(k): model response to v = h(u) from rest with beta = 1, (n, K+1)."""
         return simulate_first_order(static_map(u), self.a_d, self.b_unit, 0.0)
 
-    def run(self, u, y, beta_prev) -> EstimateResult:
-        """u: (n, K) applied volts; y: (n, K+1) measured um, NaN where there is no frame."""
+    def run(self, u, y, beta_prev, slope_prev=None, acc=None) -> EstimateResult:
+        """u: (n, K) applied volts; y: (n, K+1) measured um, NaN where there is no frame.
+
+        beta_model affine also takes and returns the slope and the accumulated equations (acc).
+        """
         p = self.params
         u = np.atleast_2d(np.asarray(u, dtype=float))
         y = np.atleast_2d(np.asarray(y, dtype=float))
@@ -269,6 +279,12 @@ class Estimator:
             raise EstimatorError("applied input has non-finite values")
         beta = np.broadcast_to(np.asarray(beta_prev, dtype=float), (n,)).copy()
         s = self.open_loop_unit(u)
+        affine = p.beta_model == "affine"
+        if affine:
+            slope = np.zeros(n) if slope_prev is None else np.array(slope_prev, dtype=float)
+            acc_n = np.zeros((n, 2, 2)) if acc is None else np.array(acc[0], dtype=float)
+            acc_q = np.zeros((n, 2)) if acc is None else np.array(acc[1], dtype=float)
+            s1 = simulate_first_order(static_map(u) * (u - p.beta_pivot_v), self.a_d, self.b_unit, 0.0)
         free = None
         xs = np.empty((n, steps + 1))
         xf = np.empty((n, steps + 1))
@@ -292,18 +308,58 @@ class Estimator:
             if free is None:
                 free = p.x0_um * G.a_pow  # eq. 8: the initial estimate's free decay
             yy = y0[idx]
-            if p.beta_correction:
+            if p.beta_correction and affine:
+                beta[idx], slope[idx], acc_n[idx], acc_q[idx], g_notes = self._beta_affine(
+                    G, yy, s[idx], s1[idx], free, beta[idx], slope[idx], acc_n[idx], acc_q[idx])
+            elif p.beta_correction:
                 beta[idx], passes[idx], g_notes = self._beta_search(G, u[idx], yy, s[idx], free, beta[idx])
-                for j, note in zip(np.arange(n)[idx], g_notes):
-                    notes[j] = note
-            fp = forward(G, free + beta[idx, None] * s[idx], yy)
+            else:
+                g_notes = None
+            for j, note in zip(np.arange(n)[idx], g_notes or ()):
+                notes[j] = note
+            p_open = free + beta[idx, None] * s[idx]
+            if affine:
+                p_open = p_open + slope[idx, None] * s1[idx]
+            fp = forward(G, p_open, yy)
             xf[idx] = fp.x_filt
             xs[idx] = smooth(G, fp)
             mean_res[idx] = fp.residual.mean(axis=1) if len(G.meas) else np.nan
             if len(G.meas) == 0:
                 for j in np.arange(n)[idx]:
                     notes[j] = "no measurements: open-loop estimate"
+        if affine:
+            return EstimateResult(xs, xf, beta, mean_res, passes, notes, slope, (acc_n, acc_q))
         return EstimateResult(xs, xf, beta, mean_res, passes, notes)
+
+    def _beta_affine(self, G: Gains, y, s0, s1, free, beta, slope, acc_n, acc_q):
+        """beta(u) = beta + slope (u - pivot), fitted to the residuals (eq. 20) of this and earlier trials.
+
+        The residuals are affine in (beta, slope): res = a - beta r0 - slope r1, so each trial adds
+        the normal equations of min ||res||^2; earlier trials count with beta_forgetting per trial,
+        and a light pull towards the previous values keeps the fit defined.
+        """
+        p = self.params
+        g = len(beta)
+        notes = [""] * g
+        meas = G.meas
+        if len(meas) < 3:
+            return beta, slope, acc_n, acc_q, ["too few frames: beta(u) kept"] * g
+        y_m = y[:, meas]
+        zero = np.zeros_like(y_m)
+        res, _ = _frame_recursion(G, np.vstack([y_m, zero, zero]),
+                                  np.vstack([np.broadcast_to(free[meas], y_m.shape), -s0[:, meas], -s1[:, meas]]))
+        a, r0, r1 = res[:g], res[g:2 * g], res[2 * g:]
+        R = np.stack([r0, r1], axis=1)                                   # (g, 2, n)
+        acc_n = p.beta_forgetting * acc_n + R @ R.transpose(0, 2, 1)
+        acc_q = p.beta_forgetting * acc_q + (R @ a[:, :, None])[:, :, 0]
+        prev = np.stack([beta, slope], axis=1)
+        lam = 1e-6 * np.trace(acc_n, axis1=1, axis2=2)[:, None, None] * np.eye(2) + 1e-12 * np.eye(2)
+        theta = np.linalg.solve(acc_n + lam, (acc_q + (lam @ prev[:, :, None])[:, :, 0])[:, :, None])[:, :, 0]
+        beta_new, slope_new = theta[:, 0], theta[:, 1]
+        out = (beta_new < p.beta_min) | (beta_new > p.beta_max)
+        for i in np.flatnonzero(out):
+            notes[i] = f"beta {beta_new[i]:.4g} left [{p.beta_min}, {p.beta_max}]: clamped"
+        return np.clip(beta_new, p.beta_min, p.beta_max), slope_new, acc_n, acc_q, notes
 
     def _beta_search(self, G: Gains, u, y, s, free, beta):
         """eq. 21 iterated: beta_{n+1} = beta_n + alpha ybar_n / g(u_avg), per stage."""

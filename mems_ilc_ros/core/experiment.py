@@ -241,6 +241,7 @@ def run_core(params: dict, progress=None) -> dict:
     rates = learner.rates
     n = ip["n_stages"]
     beta = np.ones(n)
+    slope, acc = None, None  # beta_model affine
     u = learner.first_input()
     records = []
     trial, attempt = 1, 1
@@ -263,8 +264,10 @@ def run_core(params: dict, progress=None) -> dict:
         beta_out = None
         clamped = False
         if est is not None:
-            er = est.run(truth.u_applied, frames_to_samples(y_frames, rates), beta)
+            er = est.run(truth.u_applied, frames_to_samples(y_frames, rates), beta, slope, acc)
             x_est = er.x_smooth
+            if ep["beta_correction"] and er.acc is not None:
+                slope, acc = er.beta_slope, er.acc
             clamped = any("clamped" in note for note in er.notes)
             if ep["beta_correction"]:
                 beta = er.beta

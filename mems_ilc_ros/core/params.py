@@ -124,6 +124,10 @@ ESTIMATOR = [
     _p("beta_correction", False, "adaptive gain correction, eq. 20-21"),
     _p("beta_update", "paper", "paper: eq. 21 as printed; newton: exact step on the affine residual",
        choices=("paper", "newton")),
+    _p("beta_model", "scalar", "scalar: one factor beta (eq. 21); affine: beta(u) = beta + slope (u - pivot), "
+       "fitted to the residuals over trials", choices=("scalar", "affine")),
+    _p("beta_pivot_v", 4.5, "affine beta(u): the voltage where beta applies", min=0.0),
+    _p("beta_forgetting", 0.8, "affine beta(u): weight per trial of the earlier trials' residuals", min=0.0, max=1.0),
     _p("beta_alpha", 0.2, "learning gain alpha of eq. 21", positive=True, max=2.0),
     _p("beta_tol_um", 0.005, "stop when |mean residual| < tol", positive=True),
     _p("beta_max_passes", 50, "maximum search passes per trial", min=1, max=10000),
