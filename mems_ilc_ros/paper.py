@@ -26,12 +26,25 @@ EXPERIMENTS = (
                     (("rms_100hz_um", "total RMS", 0.252), ("rms_estimator_um", "estimator RMS", 0.176))),
 )
 
-# Beyond the paper: extra rows of the table, each beside the paper experiment it improves on.
+# Beyond the paper: experiment D with a better model correction and designed ILC laws.
 BEYOND = (
-    PaperExperiment("D+beta(u)", "beyond_d_sine4hz_kf_betau.yaml",
-                    (("rms_100hz_um", "total RMS (goal <= 0.12)", 0.252),
-                     ("rms_estimator_um", "estimator RMS (goal <= 0.08)", 0.176))),
+    PaperExperiment("D+q", "beyond_d_sine4hz_kf_qilc.yaml", ("scalar beta", "Q-filtered P-type")),
+    PaperExperiment("D+no", "beyond_d_sine4hz_kf_noilc.yaml", ("scalar beta", "norm-optimal")),
+    PaperExperiment("D+beta(u)", "beyond_d_sine4hz_kf_betau.yaml", ("beta(u)", "P-type")),
+    PaperExperiment("D+beta(u)+no", "beyond_d_sine4hz_kf_betau_noilc.yaml", ("beta(u)", "norm-optimal")),
 )
+GOALS = {"rms_100hz_um": 0.12, "rms_estimator_um": 0.08}  # for beta(u): total and estimator RMS
+
+
+def trials_to_final(summary: dict, within: float = 0.10) -> int:
+    """First trial whose total RMS is within `within` of the final trial's (and stays there)."""
+    rms = [t["rms_100hz_um"] for t in summary["trials"]]
+    final = rms[-1]
+    for j in range(len(rms)):
+        if all(r <= (1 + within) * final for r in rms[j:]):
+            return summary["trials"][j]["trial"]
+    return summary["trials"][-1]["trial"]
+
 
 TOLERANCE = 0.35  # each figure within +-35 % of the paper's
 
@@ -77,17 +90,20 @@ def table(results: dict, seeds: list) -> tuple[str, bool]:
         all_ok &= ok
         lines.append(f"| C->D | estimator RMS reduction by beta | 72 % | {100 * gain:.0f} % | | "
                      f"{'yes' if ok else 'NO'} (goal >= 50 %) | |")
-    beyond = [e for e in BEYOND if e.key in results]
-    if beyond:
-        lines += ["", "Beyond the paper (compared with the paper's figure of the experiment it improves on):", "",
-                  "| exp | figure | paper (um) | this project, mean (um) | ratio to paper | per seed (um) |",
-                  "|---|---|---|---|---|---|"]
-        for exp in beyond:
-            finals = [s["final"] for s in results[exp.key]]
-            for field, label, paper in exp.figures:
-                vals = np.array([f[field] for f in finals], dtype=float)
-                lines.append(f"| {exp.key} | {label} | {paper:.3f} | {vals.mean():.3f} | {vals.mean() / paper:.2f} | "
-                             + " / ".join(f"{v:.3f}" for v in vals) + " |")
+    rows = [e for e in ((EXPERIMENTS[3],) + BEYOND) if e.key in results]
+    if any(e.key != "D" for e in rows):
+        lines += ["", "Beyond the paper, on experiment D's stage and seeds (paper, D: total 0.252 um, estimator "
+                  "0.176 um; goals for beta(u): total <= 0.12 um, estimator <= 0.08 um):", "",
+                  "| exp | gain correction | ILC | total RMS (um) | estimator RMS (um) | trials to within 10 % of "
+                  "final | total RMS per seed (um) |", "|---|---|---|---|---|---|---|"]
+        for exp in rows:
+            runs = results[exp.key]
+            tot = np.array([r["final"]["rms_100hz_um"] for r in runs])
+            est = np.array([r["final"]["rms_estimator_um"] for r in runs])
+            to10 = np.mean([trials_to_final(r) for r in runs])
+            model, law = ("scalar beta", "P-type (paper)") if exp.key == "D" else exp.figures
+            lines.append(f"| {exp.key} | {model} | {law} | {tot.mean():.3f} | {est.mean():.3f} | {to10:.1f} | "
+                         + " / ".join(f"{v:.3f}" for v in tot) + " |")
     lines.append("")
     lines.append(f"Seeds: {', '.join(map(str, seeds))}. Scored samples: metrics.py (k = 0 is never scored).")
     return "\n".join(lines), all_ok

@@ -66,3 +66,11 @@ def test_cli_reports_bad_config(tmp_path, capsys):
     assert cli.main(["run", str(cfg), "--out", str(tmp_path / "o"), "--backend", "core"]) == 2
     assert "gama" in capsys.readouterr().err
     assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_beta_u_and_norm_optimal_ilc_reach_the_goals_seed0(experiments_dir):
+    """Beyond the paper: estimator RMS <= 0.08 um and total RMS <= 0.12 um on D's stage (paper 0.176 / 0.252)."""
+    from mems_ilc_ros.core.params import load_experiment
+    f = run_core(load_experiment(os.path.join(experiments_dir, "beyond_d_sine4hz_kf_betau_noilc.yaml"),
+                                 {"seed": 0}))["final"]
+    assert f["rms_estimator_um"] <= 0.08 and f["rms_100hz_um"] <= 0.12

@@ -71,8 +71,10 @@ def test_missing_node_is_named(tmp_path, monkeypatch):
 
 
 
-def test_graph_equals_core_with_the_affine_gain_correction(experiments_dir, tmp_path):
-    path = os.path.join(experiments_dir, "beyond_d_sine4hz_kf_betau.yaml")
+@pytest.mark.parametrize("name", ["beyond_d_sine4hz_kf_betau", "beyond_d_sine4hz_kf_betau_noilc",
+                                  "beyond_d_sine4hz_kf_qilc"])
+def test_graph_equals_core_beyond_the_paper(name, experiments_dir, tmp_path):
+    path = os.path.join(experiments_dir, name + ".yaml")
     params = load_experiment(path, {"seed": 0})
     params["ilc_node"]["trials"] = 6
     assert_same(run_core(params), run_graph(path, params, run_dir=str(tmp_path), record=False))

@@ -65,3 +65,33 @@ def test_metrics_never_score_k0_and_skip_rejected_frames():
     assert m["rms_10hz_um"] == 0.0
     assert m["rms_100hz_um"] == pytest.approx(np.sqrt(1 / 20))
     assert m["max_abs_100hz_um"] == 1.0 and m["rms_estimator_um"] is None
+
+
+def test_norm_optimal_step_solves_the_lifted_least_squares():
+    from mems_ilc_ros.core.plant import discretize
+    a, b = discretize(1e-3)
+    k = 120
+    T = np.array([[b * a ** (i - m) if i >= m else 0.0 for m in range(k)] for i in range(k)])
+    e = np.random.default_rng(0).standard_normal(k)
+    lam = 0.05
+    dense = np.linalg.solve(T.T @ T + lam * np.eye(k), T.T @ e)
+    np.testing.assert_allclose(ilc.norm_optimal_step(e, a, b, lam), dense, atol=1e-8)
+
+
+def test_norm_optimal_ilc_converges_fast_on_the_model_and_q_filter_smooths():
+    from mems_ilc_ros.core.plant import NominalModel, discretize
+    m = NominalModel(1e-3)
+    a, b = discretize(1e-3)
+    t = np.arange(1001) * 1e-3
+    r = (25 + 9.5 * np.sin(2 * np.pi * 4 * t))[None, :]
+    u = np.full((1, 1000), 4.5)
+    errs = []
+    for _ in range(4):
+        e = r - m.simulate(u)
+        errs.append(np.sqrt(np.mean(e[0, 20:] ** 2)))
+        u = ilc.update_norm_optimal(u, e, a, b, 0.01, 10.0).u_next
+    assert errs[1] < 0.05 * errs[0] and errs[3] < errs[1]
+    noisy = np.full((1, 1000), 4.0) + 0.2 * np.random.default_rng(1).standard_normal((1, 1000))
+    q = ilc.update_q_filtered(noisy, np.zeros((1, 1001)), 0.07, 10.0, 50.0, 1000.0).u_next
+    assert np.std(np.diff(q)) < 0.1 * np.std(np.diff(noisy))
+    assert "monotonic" in ilc.norm_optimal_report(a, b, 0.1)

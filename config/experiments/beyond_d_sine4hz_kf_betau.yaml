@@ -1,5 +1,5 @@
 # Beyond the paper: experiment D with a voltage-dependent gain correction, beta(u) = beta + slope (u - 4.5 V),
-# fitted to the Kalman residuals (eq. 20) of this and the earlier trials, instead of one scalar beta.
+# fitted to the Kalman residuals (eq. 20) of this and the earlier trials, instead of one scalar beta; P-type ILC.
 # Compare with paper_d_sine4hz_kf_beta.yaml (paper: total 0.252 um, estimator 0.176 um).
 /**:
   ros__parameters:
@@ -33,6 +33,7 @@ estimator_node:
 ilc_node:
   ros__parameters:
     mode: estimator
+    ilc_law: p_type
     gamma: 0.07
     trials: 15
     first_input: zero

@@ -151,6 +151,9 @@ class Learner:
     min_good_frames: float = 0.5
     divergence_trials: int = 3
     divergence_factor: float = 2.0
+    law: str = "p_type"              # eq. 5, or a designed law (beyond the paper)
+    q_cutoff_hz: float = 50.0
+    norm_lambda: float = 0.01
     frozen: str = ""                 # why learning stopped, "" while it goes on
     best: tuple = (float("inf"), None)   # (measured RMS, input) of the best trial so far
     measured: list = field(default_factory=list)
@@ -167,8 +170,16 @@ class Learner:
             if p["bound_policy"] == "error":
                 raise ilc_mod.ConvergenceError(bound.text() + "; lower gamma or set bound_policy: warn")
             warn("warning: " + bound.text())
-        return cls(rates, r, p["gamma"], p["mode"], p["first_input"], p["v_max_v"], bound,
-                   p["min_good_frames"], p["divergence_trials"], p["divergence_factor"])
+        learner = cls(rates, r, p["gamma"], p["mode"], p["first_input"], p["v_max_v"], bound,
+                      p["min_good_frames"], p["divergence_trials"], p["divergence_factor"], p["ilc_law"],
+                      p["q_cutoff_hz"], p["norm_lambda"])
+        if learner.law == "norm_optimal":
+            warn(ilc_mod.norm_optimal_report(*learner._model(), learner.norm_lambda))
+        return learner
+
+    def _model(self):
+        from .plant import discretize
+        return discretize(self.rates.grid.dt)
 
     def first_input(self) -> np.ndarray:
         return ilc_mod.first_input(self.reference, self.first, self.v_max, self.mode, self.rates.n_per_frame)
@@ -176,7 +187,13 @@ class Learner:
     def learn(self, u, y_frames, x_est) -> ilc_mod.Update:
         """Next trial's input from this trial's frames (measurement) or estimate (estimator)."""
         if self.mode == "estimator":
-            return ilc_mod.update_estimator(u, self.reference - x_est, self.gamma, self.v_max)
+            e = self.reference - x_est
+            if self.law == "norm_optimal":
+                return ilc_mod.update_norm_optimal(u, e, *self._model(), self.norm_lambda, self.v_max)
+            if self.law == "q_filtered":
+                return ilc_mod.update_q_filtered(u, e, self.gamma, self.v_max, self.q_cutoff_hz,
+                                                 self.rates.grid.control_rate_hz)
+            return ilc_mod.update_estimator(u, e, self.gamma, self.v_max)
         e = self.reference[:, self.rates.frame_steps] - y_frames
         return ilc_mod.update_measurement(u, e, self.rates.n_per_frame, self.gamma, self.v_max)
 

@@ -88,3 +88,72 @@ def update_measurement(u: np.ndarray, e_frames: np.ndarray, n_per_frame: int, ga
         out[ok, k0:k0 + n_per_frame] = u[ok, k0:k0 + n_per_frame] + gamma * e[ok, None]
     clipped = np.clip(out, 0.0, v_max)
     return Update(clipped, int(np.count_nonzero(clipped != out)))
+
+
+def _lower_toeplitz_ops(a_d: float, b_d: float):
+    """x(k+1) = a x(k) + b v(k): T v (the response at k = 1..K) and its transpose, both O(K)."""
+    from scipy.signal import lfilter
+
+    def t(v):
+        return lfilter([b_d], [1.0, -a_d], v)
+
+    def tt(w):
+        return lfilter([b_d], [1.0, -a_d], w[::-1])[::-1]
+    return t, tt
+
+
+def norm_optimal_step(e_shift: np.ndarray, a_d: float, b_d: float, lam: float, iters: int = 400) -> np.ndarray:
+    """dv = argmin ||e - T dv||^2 + lam ||dv||^2 (lifted, norm-optimal ILC), by conjugate gradients."""
+    t, tt = _lower_toeplitz_ops(a_d, b_d)
+    rhs = tt(e_shift)
+    x = np.zeros_like(rhs)
+    r = rhs.copy()
+    p = r.copy()
+    rr = r @ r
+    stop = 1e-20 * max(rhs @ rhs, 1e-300)
+    for _ in range(iters):
+        if rr <= stop:
+            break
+        ap = tt(t(p)) + lam * p
+        alpha = rr / (p @ ap)
+        x += alpha * p
+        r -= alpha * ap
+        rr_new = r @ r
+        p = r + (rr_new / rr) * p
+        rr = rr_new
+    return x
+
+
+def update_norm_optimal(u: np.ndarray, e_full: np.ndarray, a_d: float, b_d: float, lam: float,
+                        v_max: float) -> Update:
+    """Lifted norm-optimal ILC on the model's linear part: v = h(u) is the model input, so
+    v_{j+1} = h(u_j) + argmin ||e_j - T dv||^2 + lam ||dv||^2, and u_{j+1} = h^-1(v_{j+1})."""
+    from .plant import static_map
+    out = np.empty_like(u)
+    clipped = 0
+    for i in range(u.shape[0]):
+        v = static_map(u[i]) + norm_optimal_step(e_full[i, 1:], a_d, b_d, lam)
+        lo, hi = static_map(U_MONOTONIC), static_map(v_max)
+        clipped += int(np.count_nonzero((v < lo) | (v > hi)))
+        out[i] = inverse_static_map(np.clip(v, lo, hi), v_max)
+        out[i][v <= lo] = 0.0  # below the increasing branch: the actuator is off
+    return Update(out, clipped)
+
+
+def update_q_filtered(u: np.ndarray, e_full: np.ndarray, gamma: float, v_max: float, cutoff_hz: float,
+                      rate_hz: float) -> Update:
+    """Q-filtered P-type: u_{j+1} = Q (u_j + gamma e_j(k+1)), Q a zero-phase 2nd-order low-pass."""
+    from scipy.signal import butter, filtfilt
+    b, a = butter(2, cutoff_hz / (0.5 * rate_hz))
+    raw = filtfilt(b, a, u + gamma * e_full[:, 1:], axis=1)
+    out = np.clip(raw, 0.0, v_max)
+    return Update(out, int(np.count_nonzero(out != raw)))
+
+
+def norm_optimal_report(a_d: float, b_d: float, lam: float) -> str:
+    """Per-frequency contraction of the error for the model: lam / (|T(w)|^2 + lam), always < 1."""
+    w = np.linspace(0, np.pi, 512)
+    t2 = np.abs(b_d / (np.exp(1j * w) - a_d)) ** 2
+    c = lam / (t2 + lam)
+    return (f"norm-optimal ILC (lambda {lam:g}): monotonic for the model; error contraction per trial "
+            f"from {c.min():.3f} (low frequencies) to {c.max():.3f} (Nyquist)")

@@ -147,6 +147,10 @@ ILC = [
        choices=("zero", "inverse")),
     _p("bound_policy", "error", "when 0 < gamma h'(u) < 2 fails over the reference: error or warn",
        choices=("error", "warn")),
+    _p("ilc_law", "p_type", "estimator mode: p_type (eq. 5), q_filtered (zero-phase low-pass Q on eq. 5) or "
+       "norm_optimal (lifted, from the estimator's model)", choices=("p_type", "q_filtered", "norm_optimal")),
+    _p("q_cutoff_hz", 50.0, "q_filtered: cut-off of Q", positive=True),
+    _p("norm_lambda", 0.01, "norm_optimal: weight of the input change (larger: slower, less noise)", positive=True),
     _p("reference_kind", "offset_sine", "half_sine, offset_sine or csv", choices=("half_sine", "offset_sine", "csv")),
     _p("reference_amplitude_um", 9.5, "reference amplitude", min=0.0),
     _p("reference_offset_um", 25.0, "reference offset (offset_sine)"),

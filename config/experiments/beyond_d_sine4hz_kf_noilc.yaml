@@ -1,0 +1,43 @@
+# Beyond the paper: experiment D (scalar beta) with a lifted norm-optimal ILC built from the estimator's model
+# (lambda 0.1). Compare with paper_d_sine4hz_kf_beta.yaml.
+/**:
+  ros__parameters:
+    experiment: beyond_d_sine4hz_kf_noilc
+    seed: 0
+    n_stages: 1
+    control_rate_hz: 1000.0
+    camera_rate_hz: 10.0
+    ground_truth_rate_hz: 100.0
+    duration_s: 2.0
+    v_max_v: 10.0
+stage_node:
+  ros__parameters:
+    true_gain: 0.978
+    true_shape_slope_per_v: 0.015
+    wear_per_trial: 0.0002
+    contact_spread: 0.001
+camera_node:
+  ros__parameters:
+    um_per_px: 0.35
+    jitter_um: 0.22
+estimator_node:
+  ros__parameters:
+    q_um2: 0.0001
+    r_um2: 0.0625
+    beta_correction: true
+    beta_model: scalar
+    beta_update: paper
+    beta_alpha: 0.2
+    beta_tol_um: 0.005
+ilc_node:
+  ros__parameters:
+    mode: estimator
+    ilc_law: norm_optimal
+    norm_lambda: 0.1
+    gamma: 0.07
+    trials: 15
+    first_input: zero
+    reference_kind: offset_sine
+    reference_offset_um: 25.0
+    reference_amplitude_um: 9.5
+    reference_frequency_hz: 4.0
