@@ -93,7 +93,7 @@ def cmd_paper(ns) -> int:
     jobs = []
     for i, exp in enumerate(paper_mod.EXPERIMENTS + paper_mod.BEYOND):
         for s in seeds:
-            out = os.path.join(ns.out, f"{exp.key}_seed{s}")
+            out = os.path.join(ns.out, f"{os.path.splitext(exp.config)[0]}_seed{s}")
             if ns.backend == "graph" and os.path.exists(os.path.join(out, "bag")):
                 shutil.rmtree(out)  # `paper` owns its run directories and starts them afresh
             jobs.append((exp.key, os.path.join(cdir, exp.config), s, ns.backend, ns.processes, out,
