@@ -6,6 +6,8 @@
 * experiment D: wall time with the core backend, through the graph in one process and with
   one process per node; real-time factor = simulated seconds / wall seconds (goal: >= 20x in
   one process)
+* arrays of 1, 4, 16, 64 stages in one frame: matching per frame (goal <= 50 ms at 64), estimator
+  + ILC per trial, graph real-time factor (goal: 64 stages within real time)
 """
 from __future__ import annotations
 
@@ -113,12 +115,53 @@ def bench_experiment_d(processes: bool):
     return rows
 
 
+def bench_scaling(sizes=(1, 4, 16, 64)):
+    """Arrays of stages in one frame: matching per frame, estimator + ILC per trial, graph RTF."""
+    from .core.estimator import Estimator, EstimatorParams
+    from .core.experiment import Learner
+    from .core.params import load_experiment
+    from .core.rng import stream
+    from .core.vision import Camera, CameraParams
+    from .graph import run_graph
+    from .paper import config_dir
+
+    path = os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")
+    rows = []
+    for n in sizes:
+        cam = Camera(CameraParams(), n, seed=0)
+        frame = cam.renderer.render(np.full((n, 5), 25.0), stream(0, "bench"))[0]
+        match = _best(lambda: cam.matcher.match(frame), repeat=3, number=3)
+        params = load_experiment(path, {"seed": 0})
+        for node in params.values():
+            node["n_stages"] = n
+        params["ilc_node"]["trials"] = 3
+        est = Estimator(EstimatorParams(beta_correction=True))
+        learner = Learner.from_params(params["ilc_node"], warn=lambda _m: None)
+        u = np.full((n, 2000), 4.4)
+        y = np.full((n, 2001), np.nan)
+        y[:, 100::100] = 25.0 + 0.1 * np.random.default_rng(0).standard_normal((n, 20))
+        def trial():
+            er = est.run(u, y, np.ones(n))
+            learner.learn(u, y[:, ::100], er.x_smooth)
+        per_trial = _best(trial, repeat=3, number=3)
+        wall = run_graph(path, params, record=False)["wall_s"]["trials"]
+        rows.append((f"{n:3d} stages: matching one 1280x1024 frame", match * 1e3, "ms",
+                     "[goal <= 50 ms at 64]" if n == 64 else ""))
+        rows.append((f"{n:3d} stages: estimator + ILC per 2-s trial", per_trial * 1e3, "ms", ""))
+        rows.append((f"{n:3d} stages: graph, 3 trials of D", wall, "s",
+                     f"RTF {6.0 / wall:.1f}x" + (" [goal >= 1x at 64]" if n == 64 else "")))
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m mems_ilc_ros.bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--no-processes", action="store_true", help="skip the one-process-per-node run")
+    ap.add_argument("--no-scaling", action="store_true", help="skip the arrays-of-stages table")
     ns = ap.parse_args(argv)
     rows = bench_estimator() + bench_vision() + bench_experiment_d(not ns.no_processes)
+    if not ns.no_scaling:
+        rows += bench_scaling()
     width = max(len(r[0]) for r in rows)
     print(f"{'what':<{width}}  {'time':>10}  ratio / note")
     for name, value, unit, note in rows:
