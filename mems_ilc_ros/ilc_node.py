@@ -161,11 +161,13 @@ class IlcNode(ExperimentNode):
         return None
 
     def params_changed(self):
-        # gamma, trials, ... take effect from the next update; the reference only after a reset
-        old_ref = self.learner.reference
+        # gamma, trials, ... take effect from the next update; the reference only after a reset, and
+        # what the run has learnt (best input, measured errors, a stop of learning) is kept
+        old = self.learner
         self.learner = Learner.from_params(self.p, warn=self.get_logger().warn)
         if self.state != "idle":
-            self.learner.reference = old_ref
+            self.learner.reference = old.reference
+            self.learner.best, self.learner.measured, self.learner.frozen = old.best, old.measured, old.frozen
 
     # ---- state
     def _clear(self):
