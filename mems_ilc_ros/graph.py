@@ -64,7 +64,7 @@ class _StopFlag:
         self.signum = None
         self._old = {}
 
-    def __enter__(self):
+    def install(self):
         import threading
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -74,10 +74,9 @@ class _StopFlag:
     def _set(self, signum, _frame):
         self.signum = signum
 
-    def __exit__(self, *exc):
+    def restore(self):
         for sig, old in self._old.items():
             signal.signal(sig, old)
-        return False
 
 
 def write_param_file(params: dict, path: str) -> str:
@@ -237,7 +236,7 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
     nodes, children = [], {}
     driver = None
     executor = SingleThreadedExecutor(context=ctx)
-    stop = _StopFlag().__enter__()
+    stop = _StopFlag().install()
     try:
         killed = set()
 
@@ -328,7 +327,7 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
                 raise GraphError(f"trial_recorder wrote {driver.recorded_metrics} of {len(driver.records)} trials")
         return _summary(ip, processes, driver, t_launch, t_start)
     finally:
-        stop.__exit__()
+        stop.restore()
         if record and driver is not None and not processes:
             end = time.monotonic() + 2.0  # let the recorder write every trial the driver has seen
             while driver.recorded_metrics < len(driver.records) and time.monotonic() < end:

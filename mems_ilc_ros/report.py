@@ -23,7 +23,6 @@ class TrialData:
     trial: int
     attempt: int
     buffer: TrialBuffer
-    feedforward: np.ndarray | None = None
     estimate: np.ndarray | None = None
     beta: np.ndarray | None = None
     beta_correction: bool = False
@@ -109,9 +108,7 @@ def _take(out: BagRun, topic: str, m, trial_of):
     td = trial_of(meta)
     if td is None:
         return
-    if topic == "/ilc/feedforward":
-        td.feedforward = x
-    elif topic == "/stage/ground_truth":
+    if topic == "/stage/ground_truth":
         td.buffer.add_truth(int(meta["start"]), x / wire.UM)
     elif topic == "/stage/applied_voltage":
         td.buffer.add_applied(int(meta["start"]), x)

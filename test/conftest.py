@@ -69,6 +69,13 @@ class RosHarness:
             self.executor.spin_once(timeout_sec=0.01)
         return cond()
 
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
     def close(self):
         import rclpy
         self.executor.shutdown()

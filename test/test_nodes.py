@@ -104,11 +104,8 @@ def test_camera_renders_matches_and_stamps_with_the_trigger(ros):
 
 def test_camera_matches_frames_from_another_driver(tmp_path):
     from mems_ilc_ros.camera_node import CameraNode, image_msg
-    p = small_params()
-    p["camera_node"]["render"] = False
-    p["camera_node"]["image_topic"] = "driver/image"
-    h = RosHarness(tmp_path, p)
-    try:
+    p = small_params(camera_node__render=False, camera_node__image_topic="driver/image")
+    with RosHarness(tmp_path, p) as h:
         h.add(CameraNode(context=h.context))
         peer = h.node("peer")
         meas = collect(h, "camera/measurement", JointState)
@@ -127,8 +124,6 @@ def test_camera_matches_frames_from_another_driver(tmp_path):
         assert len(meas) == 1
         m, t, x, _ = wire.parse_measurement(meas[0])
         assert m["frame"] == "2" and t == 1_200_000_000 and abs(x[0] - 33.0) < 1.0
-    finally:
-        h.close()
 
 
 # ---------------------------------------------------------------- estimator_node
@@ -165,10 +160,8 @@ def test_estimator_node_equals_the_core_estimator(ros):
 
 def test_estimator_waits_for_missing_frames_then_runs_with_what_it_has(tmp_path):
     from mems_ilc_ros.estimator_node import EstimatorNode
-    p = small_params()
-    p["estimator_node"]["trial_timeout_s"] = 0.5
-    h = RosHarness(tmp_path, p)
-    try:
+    p = small_params(estimator_node__trial_timeout_s=0.5)
+    with RosHarness(tmp_path, p) as h:
         h.add(EstimatorNode(context=h.context))
         peer = h.node("peer")
         rates = Rates.from_params(p["estimator_node"])
@@ -183,8 +176,6 @@ def test_estimator_waits_for_missing_frames_then_runs_with_what_it_has(tmp_path)
         pd.publish(wire.status_msg("stage_node", wire.OK, "done", dict(base)))
         assert not h.spin_until(lambda: out, 0.3)  # still waiting for the other frames
         assert h.spin_until(lambda: out, 3.0)
-    finally:
-        h.close()
 
 
 # ---------------------------------------------------------------- ilc_node
@@ -255,10 +246,8 @@ def test_ilc_node_runs_a_trial_cycle_like_the_core(ros):
 
 def test_ilc_reports_a_missing_stage_instead_of_hanging(tmp_path):
     from mems_ilc_ros.ilc_node import IlcNode
-    p = small_params()
-    p["ilc_node"]["wait_timeout_s"] = 0.3
-    h = RosHarness(tmp_path, p)
-    try:
+    p = small_params(ilc_node__wait_timeout_s=0.3)
+    with RosHarness(tmp_path, p) as h:
         h.add(IlcNode(context=h.context))
         peer = h.node("peer")
         status = collect(h, "ilc/status", DiagnosticStatus, wire.STATUS_QOS)
@@ -268,8 +257,6 @@ def test_ilc_reports_a_missing_stage_instead_of_hanging(tmp_path):
         assert h.spin_until(lambda: any(wire.level_of(s) == 2 for s in status), 5)
         err = [s.message for s in status if wire.level_of(s) == 2][0]
         assert "stage_node" in err
-    finally:
-        h.close()
 
 
 # ---------------------------------------------------------------- parameters

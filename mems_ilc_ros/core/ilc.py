@@ -131,9 +131,9 @@ def update_norm_optimal(u: np.ndarray, e_full: np.ndarray, a_d: float, b_d: floa
     from .plant import static_map
     out = np.empty_like(u)
     clipped = 0
+    lo, hi = static_map(U_MONOTONIC), static_map(v_max)  # the increasing branch of h
     for i in range(u.shape[0]):
         v = static_map(u[i]) + norm_optimal_step(e_full[i, 1:], a_d, b_d, lam)
-        lo, hi = static_map(U_MONOTONIC), static_map(v_max)
         clipped += int(np.count_nonzero((v < lo) | (v > hi)))
         out[i] = inverse_static_map(np.clip(v, lo, hi), v_max)
         out[i][v <= lo] = 0.0  # below the increasing branch: the actuator is off
