@@ -91,7 +91,7 @@ def cmd_paper(ns) -> int:
     seeds = [int(s) for s in ns.seeds.split(",")]
     cdir = paper_mod.config_dir()
     jobs = []
-    for i, exp in enumerate(paper_mod.EXPERIMENTS + paper_mod.BEYOND):
+    for i, exp in enumerate(paper_mod.EXPERIMENTS + paper_mod.BEYOND + paper_mod.ARRAYS):
         for s in seeds:
             out = os.path.join(ns.out, f"{os.path.splitext(exp.config)[0]}_seed{s}")
             if ns.backend == "graph" and os.path.exists(os.path.join(out, "bag")):
@@ -119,6 +119,50 @@ def cmd_paper(ns) -> int:
     fig = paper_figure(results, os.path.join(ns.out, "paper_comparison.png"))
     print(f"\nwrote {os.path.join(ns.out, 'table.md')} and {fig}")
     return 0 if ok or not ns.strict else 1
+
+
+def cmd_arrays(ns) -> int:
+    """An array against its devices run alone: equal with the noise off, within the noise with it on."""
+    from .arrays import agreement_table, compare, max_difference, noise_off, single_stage
+    from .core.experiment import run_core
+    seeds = [int(s) for s in ns.seeds.split(",")]
+    params = load_experiment(ns.config)
+    n = params["ilc_node"]["n_stages"]
+    if n < 2:
+        raise ValueError(f"{ns.config}: n_stages is {n}; an array has 2 or more")
+    if ns.backend == "core":
+        def run(p):
+            return run_core(p, progress=lambda _line: None)
+    else:
+        from .graph import run_graph
+
+        def run(p):
+            return run_graph(ns.config, p, record=False)
+    quiet = noise_off(params)
+    print(f"{params['ilc_node']['experiment']}: {n} devices, backend {ns.backend}", flush=True)
+    t0 = time.perf_counter()
+    worst = max_difference(
+        run(quiet), [run(single_stage(quiet, i)) for i in range(n)])
+    print(f"noise off (pixel noise, scene jitter, trigger jitter, faults): largest |array - alone| over devices, "
+          f"trials and figures {worst:.2e} um ({time.perf_counter() - t0:.1f} s)", flush=True)
+    cmp = compare(params, seeds, run)
+    tables = []
+    for field, label in (("rms_100hz_um", "final total RMS"), ("rms_estimator_um", "final estimator RMS")):
+        text, ok = agreement_table(cmp, field)
+        tables.append((label, text, ok))
+    lines = [f"# {params['ilc_node']['experiment']}: the array against its devices run alone", "",
+             f"Noise off: largest difference {worst:.2e} um (goal <= 1e-6 um).", "",
+             f"Noise on, seeds {ns.seeds} (backend {ns.backend}):"]
+    for label, text, ok in tables:
+        lines += ["", f"{label}:", "", text]
+    out = "\n".join(lines)
+    print(out)
+    if ns.out:
+        os.makedirs(ns.out, exist_ok=True)
+        with open(os.path.join(ns.out, "arrays.md"), "w") as fh:
+            fh.write(out + "\n")
+        print(f"\nwrote {os.path.join(ns.out, 'arrays.md')}")
+    return 0 if worst <= 1e-6 and all(ok for *_x, ok in tables) else 1
 
 
 def cmd_faults(ns) -> int:
@@ -169,6 +213,12 @@ def main(argv=None) -> int:
     p.add_argument("--no-record", action="store_true", help="graph: do not record bags")
     p.add_argument("--strict", action="store_true", help="exit 1 when a figure is off by more than 35 %%")
     p.set_defaults(func=cmd_paper)
+    ar = sub.add_parser("arrays", help="an array of stages against each device run alone (noise off and on)")
+    ar.add_argument("config", nargs="?", default=os.path.join("config", "experiments", "array_d_4stages_beta.yaml"))
+    ar.add_argument("--seeds", default="0,1,2,3,4")
+    ar.add_argument("--backend", choices=("core", "graph"), default="core")
+    ar.add_argument("--out", default="runs/arrays")
+    ar.set_defaults(func=cmd_arrays)
     fa = sub.add_parser("faults", help="experiment D with faults injected, beside a fault-free run")
     fa.add_argument("--out", default="runs/faults")
     fa.add_argument("--seed", type=int, default=0)

@@ -130,8 +130,8 @@ class EstimatorNode(ExperimentNode):
         base = {"run": run, "trial": trial, "attempt": attempt, "t0_ns": buf.stage_report.get("t0_ns", 0)}
         self.pub_est.publish(wire.series_msg(dict(base, rate_hz=self.p["control_rate_hz"], start=0),
                                              res.x_smooth, wire.UM))
-        clamped = any("clamped" in note for note in res.notes)
-        self.pub_beta.publish(wire.series_msg(dict(base, correction=int(correction), clamped=int(clamped)),
+        clamped = ",".join(str(int("clamped" in note)) for note in res.notes)  # per stage
+        self.pub_beta.publish(wire.series_msg(dict(base, correction=int(correction), clamped=clamped),
                                               beta[:, None]))
         self.pub_res.publish(wire.series_msg(base, res.mean_residual[:, None], wire.UM))
         notes = "; ".join(f"stage{i}: {t}" for i, t in enumerate(res.notes) if t)

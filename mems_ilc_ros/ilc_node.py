@@ -66,6 +66,9 @@ def summary_from_metrics(msg: DiagnosticStatus) -> dict:
     return out
 
 
+STATE_VERSION = 2  # 2: the learner's guard state per stage
+
+
 class IlcNode(ExperimentNode):
     schema_name = "ilc_node"
 
@@ -103,13 +106,11 @@ class IlcNode(ExperimentNode):
         if not path:
             return
         lr = self.learner
-        state = {"version": 1, "run": self.run, "state": self.state, "trial": self.trial, "attempt": self.attempt,
+        state = {"version": STATE_VERSION, "run": self.run, "state": self.state, "trial": self.trial, "attempt": self.attempt,
                  "u": None if self.u is None else self.u.tolist(), "records": len(self.records),
                  "pending_metrics": pending_metrics,
                  "beta_last": None if self.beta_last is None else self.beta_last.tolist(),
-                 "learner": {"best_rms": lr.best[0] if np.isfinite(lr.best[0]) else None,
-                             "best_u": None if lr.best[1] is None else lr.best[1].tolist(),
-                             "measured": lr.measured, "frozen": lr.frozen}}
+                 "learner": lr.state()}
         tmp = f"{path}.tmp"
         with open(tmp, "w") as fh:
             json.dump(state, fh)
@@ -120,12 +121,11 @@ class IlcNode(ExperimentNode):
     def _resume(self):
         with open(self.p["state_file"]) as fh:
             st = json.load(fh)
+        if st.get("version") != STATE_VERSION:
+            raise ValueError(f"state file {self.p['state_file']} has version {st.get('version')}, this ilc_node "
+                             f"reads version {STATE_VERSION}: move it away to start afresh")
         self.run = st["run"]
-        lr = self.learner
-        lr.measured = list(st["learner"]["measured"])
-        lr.frozen = st["learner"]["frozen"]
-        if st["learner"]["best_u"] is not None:
-            lr.best = (st["learner"]["best_rms"], np.array(st["learner"]["best_u"]))
+        self.learner.restore(st["learner"])
         self.records = [None] * st["records"]
         self.beta_last = None if st["beta_last"] is None else np.array(st["beta_last"])
         u = None if st["u"] is None else np.array(st["u"])
@@ -154,6 +154,8 @@ class IlcNode(ExperimentNode):
 
     # ---- parameters
     def validate_params(self, values):
+        if self.state != "idle" and values["n_stages"] != self.p["n_stages"]:
+            return "n_stages cannot change during a run (call ilc/reset first)"
         try:
             Learner.from_params(values, warn=lambda _msg: None)
         except (ConvergenceError, ValueError) as exc:
@@ -167,7 +169,7 @@ class IlcNode(ExperimentNode):
         self.learner = Learner.from_params(self.p, warn=self.get_logger().warn)
         if self.state != "idle":
             self.learner.reference = old.reference
-            self.learner.best, self.learner.measured, self.learner.frozen = old.best, old.measured, old.frozen
+            self.learner.restore(old.state())
 
     # ---- state
     def _clear(self):
@@ -291,7 +293,8 @@ class IlcNode(ExperimentNode):
         def do():
             meta, b = wire.parse_series(msg)
             if self._mine(meta):
-                self.beta = (b[:, 0].copy(), meta.get("correction") == "1", meta.get("clamped") == "1")
+                clamped = np.array([c == "1" for c in str(meta.get("clamped", "0")).split(",")])
+                self.beta = (b[:, 0].copy(), meta.get("correction") == "1", clamped)
         self._guard("beta", do)
         self._check()
 

@@ -33,6 +33,12 @@ BEYOND = (
     PaperExperiment("D+beta(u)", "beyond_d_sine4hz_kf_betau.yaml", ("beta(u)", "P-type")),
     PaperExperiment("D+beta(u)+no", "beyond_d_sine4hz_kf_betau_noilc.yaml", ("beta(u)", "norm-optimal")),
 )
+# Beyond the paper: arrays of stages in one camera frame, each device with its own errors and reference phase.
+ARRAYS = (
+    PaperExperiment("4x D", "array_d_4stages_beta.yaml", ("scalar beta", "P-type (paper)")),
+    PaperExperiment("4x D+beta(u)+no", "array_d_4stages_betau_noilc.yaml", ("beta(u)", "norm-optimal")),
+    PaperExperiment("16x D+beta(u)+no", "array_d_16stages_betau_noilc.yaml", ("beta(u)", "norm-optimal")),
+)
 GOALS = {"rms_100hz_um": 0.12, "rms_estimator_um": 0.08}  # for beta(u): total and estimator RMS
 
 
@@ -104,6 +110,20 @@ def table(results: dict, seeds: list) -> tuple[str, bool]:
             model, law = ("scalar beta", "P-type (paper)") if exp.key == "D" else exp.figures
             lines.append(f"| {exp.key} | {model} | {law} | {tot.mean():.3f} | {est.mean():.3f} | {to10:.1f} | "
                          + " / ".join(f"{v:.3f}" for v in tot) + " |")
+    arrays = [e for e in ARRAYS if e.key in results]
+    if arrays:
+        lines += ["", "Arrays of stages in one 1280x1024 frame (devices with their own gain, shape error, wear and "
+                  "reference phase; figures per device, over the devices and seeds):", "",
+                  "| exp | devices | gain correction | ILC | total RMS, mean (um) | worst device, mean over seeds (um) | "
+                  "estimator RMS, mean (um) | trials to within 10 % of final |", "|---|---|---|---|---|---|---|---|"]
+        for exp in arrays:
+            runs = results[exp.key]
+            per = np.array([[st["rms_100hz_um"] for st in r["final"]["stages"]] for r in runs])  # (seeds, n)
+            est = np.array([[st["rms_estimator_um"] for st in r["final"]["stages"]] for r in runs])
+            to10 = np.mean([trials_to_final(r) for r in runs])
+            model, law = exp.figures
+            lines.append(f"| {exp.key} | {per.shape[1]} | {model} | {law} | {per.mean():.3f} | "
+                         f"{per.mean(axis=0).max():.3f} | {est.mean():.3f} | {to10:.1f} |")
     lines.append("")
     lines.append(f"Seeds: {', '.join(map(str, seeds))}. Scored samples: metrics.py (k = 0 is never scored).")
     return "\n".join(lines), all_ok

@@ -104,7 +104,7 @@ def test_divergence_guard_stops_learning_and_replays_the_best_input():
         outs.append(learner.step(u, r - e, None).u_next)
     assert learner.frozen.startswith("measured RMS grew for 2 trials in a row")
     np.testing.assert_array_equal(outs[-1], inputs[1])
-    assert learner.best[0] == pytest.approx(0.5)
+    assert learner.best_rms[0] == pytest.approx(0.5)
     learner2 = Learner.from_params(p)
     learner2.step(u0, r - 0.3, None, beta_clamped=True)
     assert learner2.frozen == "beta left its bounds"

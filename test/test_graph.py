@@ -24,6 +24,13 @@ def assert_same(core, graph, tol=1e-9):
                 assert b[f] is None, (a["trial"], f)
             else:
                 assert abs(a[f] - b[f]) <= tol, (a["trial"], f, a[f], b[f])
+        assert ("stages" in a) == ("stages" in b)
+        for i, (sa, sb) in enumerate(zip(a.get("stages", []), b.get("stages", []), strict=True)):
+            for f in sa:
+                if sa[f] is None:
+                    assert sb[f] is None, (a["trial"], i, f)
+                else:
+                    assert abs(sa[f] - sb[f]) <= tol, (a["trial"], i, f, sa[f], sb[f])
 
 
 @pytest.mark.parametrize("exp", EXPERIMENTS, ids=[e.key for e in EXPERIMENTS])
@@ -51,13 +58,16 @@ def test_graph_in_processes_equals_core(tmp_path):
 
 
 def test_array_of_stages_through_the_graph(tmp_path):
-    p = small_params(trials=2)
-    for node in p:
-        p[node]["n_stages"] = 3
-    p["camera_node"]["height_px"] = 320
-    g = run_graph(None, p, run_dir=str(tmp_path))
+    from test_arrays import array_params
+    from mems_ilc_ros.arrays import noise_off, per_stage, single_stage
+    p = noise_off(array_params(n=3, trials=2))
+    g = run_graph(None, p, run_dir=str(tmp_path / "array"))
     assert len(g["final"]["stages"]) == 3
     assert_same(run_core(p), g)
+    # device 2 alone (first_stage_index 2) through the graph is device 2 of the array
+    alone = run_graph(None, single_stage(p, 2), run_dir=str(tmp_path / "alone"), record=False)
+    for a, b in zip(per_stage(g, 2), per_stage(alone, 0), strict=True):
+        assert all(abs(a[k] - b[k]) <= 1e-6 for k in a), (a, b)
 
 
 def test_missing_node_is_named(tmp_path, monkeypatch):

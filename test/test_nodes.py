@@ -231,9 +231,10 @@ def test_ilc_node_runs_a_trial_cycle_like_the_core(ros):
         assert not f2.result().results[0].successful and f2.result().results[0].reason
         assert ilc.get_parameter("gamma").value == ip["gamma"]
     # an accepted change keeps what the run has learnt
-    ilc.learner.frozen = "test"
+    ilc.learner.frozen_stages = ["test"]
     assert ilc.set_parameters([Parameter("gamma", value=0.05)])[0].successful
     assert ilc.learner.gamma == 0.05 and ilc.learner.frozen == "test" and len(ilc.learner.measured) == 1
+    assert not ilc.set_parameters([Parameter("n_stages", value=2)])[0].successful  # not during a run
     # reset: a new run starts from the first input again
     reset = peer.create_client(Trigger, "ilc/reset")
     assert ros.spin_until(reset.service_is_ready, 5)

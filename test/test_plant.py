@@ -84,3 +84,14 @@ def test_nominal_model_simulates_eq3():
     u = np.full((1, 2000), 5.0)
     x = m.simulate(u, beta=1.0)
     assert x[0, -1] == pytest.approx(plant.static_map(5.0), rel=1e-6)  # settles to h(u)
+
+
+def test_array_devices_have_their_own_errors_and_each_is_itself_alone():
+    p = plant.TrueStageParams(wear_per_trial=0.01, contact_spread=0.01, stage_gain_spread=0.05,
+                              stage_shape_spread_per_v=0.01, stage_wear_spread=0.5)
+    arr = plant.TrueStage(1e-3, p, n_stages=4, seed=5)
+    assert len(set(arr.stage_gain)) == 4 and len(set(arr.stage_slope)) == 4 and len(set(arr.stage_wear)) == 4
+    for i in range(4):
+        alone = plant.TrueStage(1e-3, p, n_stages=1, seed=5, first_index=i)
+        assert alone.stage_gain[0] == arr.stage_gain[i] and alone.stage_slope[0] == arr.stage_slope[i]
+        assert alone.trial_gain(7)[0] == arr.trial_gain(7)[i]

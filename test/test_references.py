@@ -23,6 +23,10 @@ def test_half_sine_and_offset_sine():
                    phase_step_rad=np.pi / 2)
     assert r4.shape == (3, 2001)
     assert r4[1, 0] == pytest.approx(25 + 9.5)
+    # device 1 run on its own (first_index 1) has the phase it has in the array
+    r1 = ref.build(g2, "offset_sine", offset_um=25, amplitude_um=9.5, frequency_hz=4, n_stages=1,
+                   phase_step_rad=np.pi / 2, first_index=1)
+    np.testing.assert_array_equal(r1[0], r4[1])
 
 
 def test_csv_reference(tmp_path):

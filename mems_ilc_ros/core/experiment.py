@@ -73,8 +73,9 @@ class StageSim:
                              shape_pivot_v=p["true_shape_pivot_v"], pole_rad_s=p["true_pole_rad_s"],
                              wear_per_trial=p["wear_per_trial"], contact_spread=p["contact_spread"],
                              stage_gain_spread=p["stage_gain_spread"],
-                             stage_shape_spread_per_v=p["stage_shape_spread_per_v"])
-        stage = TrueStage(rates.grid.dt, tp, p["n_stages"], p["seed"], p["v_max_v"])
+                             stage_shape_spread_per_v=p["stage_shape_spread_per_v"],
+                             stage_wear_spread=p["stage_wear_spread"])
+        stage = TrueStage(rates.grid.dt, tp, p["n_stages"], p["seed"], p["v_max_v"], p["first_stage_index"])
         return cls(rates, stage, p["exposure_s"], p["exposure_samples"], p["trigger_jitter_s"], p["seed"],
                    p["interlock_policy"])
 
@@ -154,9 +155,42 @@ class Learner:
     law: str = "p_type"              # eq. 5, or a designed law (beyond the paper)
     q_cutoff_hz: float = 50.0
     norm_lambda: float = 0.01
-    frozen: str = ""                 # why learning stopped, "" while it goes on
-    best: tuple = (float("inf"), None)   # (measured RMS, input) of the best trial so far
-    measured: list = field(default_factory=list)
+    # the divergence guard works per stage: a stage that diverges stops learning and replays its
+    # best input, the others go on (an array's stages are separate devices)
+    frozen_stages: list = field(default_factory=list)   # per stage: why its learning stopped, "" while it goes on
+    best_rms: np.ndarray | None = None   # (n,) measured RMS of each stage's best trial so far
+    best_u: np.ndarray | None = None     # (n, K) the input of that trial
+    measured: list = field(default_factory=list)        # per trial: (n,) measured RMS
+
+    def __post_init__(self):
+        n = self.reference.shape[0]
+        if not self.frozen_stages:
+            self.frozen_stages = [""] * n
+        if self.best_rms is None:
+            self.best_rms = np.full(n, np.inf)
+
+    @property
+    def frozen(self) -> str:
+        """Why learning stopped ("" while every stage learns); stages named in an array."""
+        if len(self.frozen_stages) == 1:
+            return self.frozen_stages[0]
+        return "; ".join(f"stage {i}: {why}" for i, why in enumerate(self.frozen_stages) if why)
+
+    def state(self) -> dict:
+        """What the learner has learnt, as JSON-able values (the ILC node's state file)."""
+        return {"best_rms": [None if not np.isfinite(b) else float(b) for b in self.best_rms],
+                "best_u": None if self.best_u is None else self.best_u.tolist(),
+                "measured": [list(map(float, m)) for m in self.measured], "frozen": list(self.frozen_stages)}
+
+    def restore(self, state: dict):
+        """The inverse of state(); a state of another shape (number of stages) is refused."""
+        n = self.reference.shape[0]
+        if len(state["frozen"]) != n or len(state["best_rms"]) != n:
+            raise ValueError(f"learner state holds {len(state['frozen'])} stages, the experiment has {n}")
+        self.best_rms = np.array([np.inf if b is None else b for b in state["best_rms"]], dtype=float)
+        self.best_u = None if state["best_u"] is None else np.array(state["best_u"], dtype=float)
+        self.measured = [np.array(m, dtype=float) for m in state["measured"]]
+        self.frozen_stages = list(state["frozen"])
 
     @classmethod
     def from_params(cls, p: dict, warn=print):
@@ -164,7 +198,7 @@ class Learner:
         r = build(rates.grid, p["reference_kind"], amplitude_um=p["reference_amplitude_um"],
                   offset_um=p["reference_offset_um"], frequency_hz=p["reference_frequency_hz"],
                   csv_path=p["reference_csv"], n_stages=p["n_stages"],
-                  phase_step_rad=p["reference_phase_step_rad"])
+                  phase_step_rad=p["reference_phase_step_rad"], first_index=p["first_stage_index"])
         bound = ilc_mod.convergence_check(p["gamma"], r, p["v_max_v"])
         if not bound.ok:
             if p["bound_policy"] == "error":
@@ -205,30 +239,46 @@ class Learner:
         """Too few good frames to learn from: play the same input again."""
         return self.good_fraction(y_frames) < self.min_good_frames
 
-    def measured_rms(self, y_frames) -> float:
-        """RMS of r - y at the accepted frames (what the controller can see; no ground truth)."""
+    def measured_rms(self, y_frames) -> np.ndarray:
+        """Per stage, RMS of r - y at the accepted frames (what the controller can see; no ground truth)."""
         e = self.reference[:, self.rates.frame_steps][:, 1:] - y_frames[:, 1:]
-        e = e[np.isfinite(e)]
-        return float(np.sqrt(np.mean(e * e))) if e.size else float("inf")
+        good = np.isfinite(e)
+        count = good.sum(axis=1)
+        ss = np.where(good, e, 0.0) ** 2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(count > 0, np.sqrt(ss.sum(axis=1) / np.maximum(count, 1)), np.inf)
 
-    def step(self, u, y_frames, x_est, beta_clamped: bool = False) -> ilc_mod.Update:
-        """Learn the next input, unless learning has stopped (divergence guard): then the best so far."""
+    def step(self, u, y_frames, x_est, beta_clamped=False) -> ilc_mod.Update:
+        """Learn the next input; a stage whose learning stopped (divergence guard) replays its best input.
+
+        beta_clamped: per stage (or one flag for all), beta left its bounds in this trial.
+        """
         rms = self.measured_rms(y_frames)
-        if rms < self.best[0]:
-            self.best = (rms, u.copy())
+        better = rms < self.best_rms
+        if self.best_u is None:
+            self.best_u = u.copy()
+        self.best_rms = np.where(better, rms, self.best_rms)
+        self.best_u[better] = u[better]
         self.measured.append(rms)
-        if not self.frozen:
-            n = self.divergence_trials
-            if beta_clamped:
-                self.frozen = "beta left its bounds"
-            elif (n and len(self.measured) > n
-                  and all(self.measured[-i] > self.measured[-i - 1] for i in range(1, n + 1))
-                  and rms > self.divergence_factor * self.measured[-n - 1]):
-                self.frozen = (f"measured RMS grew for {n} trials in a row, {rms / self.measured[-n - 1]:.1f}x "
-                               f"over them")
-        if self.frozen:
-            return ilc_mod.Update(self.best[1].copy(), 0)
-        return self.learn(u, y_frames, x_est)
+        clamped = np.broadcast_to(np.asarray(beta_clamped, dtype=bool), rms.shape)
+        n = self.divergence_trials
+        for i in range(len(rms)):
+            if self.frozen_stages[i]:
+                continue
+            past = [m[i] for m in self.measured]
+            if clamped[i]:
+                self.frozen_stages[i] = "beta left its bounds"
+            elif (n and len(past) > n and all(past[-j] > past[-j - 1] for j in range(1, n + 1))
+                  and rms[i] > self.divergence_factor * past[-n - 1]):
+                self.frozen_stages[i] = (f"measured RMS grew for {n} trials in a row, "
+                                         f"{rms[i] / past[-n - 1]:.1f}x over them")
+        stopped = np.array([bool(w) for w in self.frozen_stages])
+        if stopped.all():
+            return ilc_mod.Update(self.best_u.copy(), 0)
+        upd = self.learn(u, y_frames, x_est)
+        if stopped.any():
+            upd.u_next[stopped] = self.best_u[stopped]
+        return upd
 
     def score(self, x_true, y_frames, x_est):
         return trial_metrics(self.reference, x_true, y_frames, self.rates.n_per_frame,
@@ -285,7 +335,7 @@ def run_core(params: dict, progress=None) -> dict:
             x_est = er.x_smooth
             if ep["beta_correction"] and er.acc is not None:
                 slope, acc = er.beta_slope, er.acc
-            clamped = any("clamped" in note for note in er.notes)
+            clamped = np.array(["clamped" in note for note in er.notes])
             if ep["beta_correction"]:
                 beta = er.beta
                 beta_out = beta.copy()

@@ -69,6 +69,9 @@ SHARED = [
     _p("experiment", "", "experiment name, used in summaries and bags"),
     _p("seed", 0, "seed of every random stream (stage wear, contact, camera noise)", min=0),
     _p("n_stages", 1, "number of stages driven and watched", min=1, max=256),
+    _p("first_stage_index", 0, "array index of the first stage of this run: stage i draws its gain, shape and "
+       "wear errors, contact scatter and reference phase from index first_stage_index + i, so a one-stage run "
+       "with first_stage_index i is stage i of an array run", min=0, max=100000),
     _p("control_rate_hz", 1000.0, "control and estimation rate f_i", positive=True, max=100000.0),
     _p("camera_rate_hz", 10.0, "camera frame rate f_c; f_i must be a multiple", positive=True),
     _p("ground_truth_rate_hz", 100.0, "rate of the ground-truth samples used for scoring", positive=True),
@@ -85,6 +88,7 @@ STAGE = [
     _p("contact_spread", 0.0, "relative std of the per-trial contact-resistance gain", min=0.0, max=0.2),
     _p("stage_gain_spread", 0.0, "relative std of the per-stage gain (arrays)", min=0.0, max=0.5),
     _p("stage_shape_spread_per_v", 0.0, "std of the per-stage shape slope (arrays)", min=0.0, max=0.1),
+    _p("stage_wear_spread", 0.0, "relative std of the per-stage wear rate (arrays)", min=0.0, max=1.0),
     _p("exposure_s", 1e-3, "camera exposure, starting at the trigger instant", min=0.0, max=0.1),
     _p("exposure_samples", 5, "sub-instants of the exposure sent for motion blur", min=1, max=100),
     _p("trigger_jitter_s", 0.0, "std of the delay between trigger stamp and exposure start", min=0.0, max=0.01),

@@ -143,6 +143,7 @@ class TrueStageParams:
     contact_spread: float = 0.0        # relative std of a seeded per-trial contact-resistance factor
     stage_gain_spread: float = 0.0     # relative std of a per-stage fixed gain (arrays)
     stage_shape_spread_per_v: float = 0.0  # std of the per-stage shape slope around shape_slope_per_v
+    stage_wear_spread: float = 0.0     # relative std of the per-stage wear rate around wear_per_trial
 
 
 @dataclass
@@ -164,19 +165,37 @@ class TrueStage:
     n_stages: int = 1
     seed: int = 0
     v_max: float = V_MAX_DEFAULT
+    first_index: int = 0   # array index of stage 0: stage i is device first_index + i of the array
 
     def __post_init__(self):
-        rng = stream(self.seed, "stage-array")
         p = self.params
-        self.stage_gain = 1.0 + p.stage_gain_spread * rng.standard_normal(self.n_stages)
-        self.stage_slope = p.shape_slope_per_v + p.stage_shape_spread_per_v * rng.standard_normal(self.n_stages)
+        # one stream per device, keyed by its array index: a device has the same errors in an array
+        # run and in a run of its own (first_index)
+        z = np.array([stream(self.seed, "stage-array", i).standard_normal(3) for i in self.indices]).reshape(-1, 3)
+        self.stage_gain = 1.0 + p.stage_gain_spread * z[:, 0]
+        self.stage_slope = p.shape_slope_per_v + p.stage_shape_spread_per_v * z[:, 1]
+        self.stage_wear = p.wear_per_trial * np.maximum(1.0 + p.stage_wear_spread * z[:, 2], 0.0)
+        self._gain_cache = (None, None)
+
+    @property
+    def indices(self) -> range:
+        return range(self.first_index, self.first_index + self.n_stages)
+
+    def _contact(self, trial: int) -> np.ndarray:
+        # device 0 keeps the short key (trial,) of a single stage; device i > 0 its own (trial, i)
+        return np.array([stream(self.seed, "contact", *((trial,) if i == 0 else (trial, i))).standard_normal()
+                         for i in self.indices])
 
     def trial_gain(self, trial: int) -> np.ndarray:
         """Gain factor of trial j (1-based): wear lowers it, contact resistance scatters it."""
+        if self._gain_cache[0] == trial:
+            return self._gain_cache[1]
         p = self.params
-        contact = 1.0 + p.contact_spread * stream(self.seed, "contact", trial).standard_normal(self.n_stages)
-        wear = (1.0 - p.wear_per_trial) ** (trial - 1)
-        return p.gain * self.stage_gain * wear * contact
+        contact = 1.0 + p.contact_spread * self._contact(trial) if p.contact_spread else np.ones(self.n_stages)
+        wear = (1.0 - self.stage_wear) ** (trial - 1)
+        gain = p.gain * self.stage_gain * wear * contact
+        self._gain_cache = (trial, gain)
+        return gain
 
     def static_map(self, u, trial: int):
         """True static displacement for input u (n, K)."""

@@ -88,13 +88,16 @@ def from_csv(grid: TimeGrid, path: str) -> np.ndarray:
 
 
 def build(grid: TimeGrid, kind: str, *, amplitude_um=0.0, offset_um=0.0, frequency_hz=0.0,
-          csv_path="", n_stages=1, phase_step_rad=0.0) -> np.ndarray:
-    """Reference for every stage, shape (n_stages, K+1). Stage i is phase-shifted by i*phase_step_rad."""
+          csv_path="", n_stages=1, phase_step_rad=0.0, first_index=0) -> np.ndarray:
+    """Reference for every stage, shape (n_stages, K+1).
+
+    Stage i is device first_index + i of its array and is phase-shifted by (first_index + i) phase_step_rad.
+    """
     if kind == "half_sine":
         one = half_sine(grid, amplitude_um)
         r = np.repeat(one[None, :], n_stages, axis=0)
     elif kind == "offset_sine":
-        r = np.stack([offset_sine(grid, offset_um, amplitude_um, frequency_hz, i * phase_step_rad)
+        r = np.stack([offset_sine(grid, offset_um, amplitude_um, frequency_hz, (first_index + i) * phase_step_rad)
                       for i in range(n_stages)])
     elif kind == "csv":
         one = from_csv(grid, csv_path)
