@@ -20,6 +20,7 @@ $(STAMP): requirements.txt constraints.txt setup.py setup.cfg package.xml
 
 demo: setup
 	$(VENV)/bin/mems-ilc paper --backend graph --out runs/paper --jobs $(JOBS)
+	$(VENV)/bin/mems-ilc arrays config/experiments/array_d_4stages_beta.yaml --out runs/arrays
 
 demo-core: setup
 	$(VENV)/bin/mems-ilc paper --backend core --out runs/paper-core --jobs $(JOBS)

@@ -42,13 +42,14 @@ ARRAYS = (
 GOALS = {"rms_100hz_um": 0.12, "rms_estimator_um": 0.08}  # for beta(u): total and estimator RMS
 
 
-def trials_to_final(summary: dict, within: float = 0.10) -> int:
-    """First trial whose total RMS is within `within` of the final trial's (and stays there)."""
+def trials_to_final(summary: dict, within: float = 0.10, last: int = 5) -> int:
+    """First trial whose total RMS is within `within` of the final level: the mean of the last `last`
+    trials (one final trial alone is as noisy as any other; its mean over the converged trials is not)."""
     rms = [t["rms_100hz_um"] for t in summary["trials"]]
-    final = rms[-1]
-    for j in range(len(rms)):
-        if all(r <= (1 + within) * final for r in rms[j:]):
-            return summary["trials"][j]["trial"]
+    level = float(np.mean(rms[-last:]))
+    for t, r in zip(summary["trials"], rms):
+        if r <= (1 + within) * level:
+            return t["trial"]
     return summary["trials"][-1]["trial"]
 
 
@@ -101,7 +102,7 @@ def table(results: dict, seeds: list) -> tuple[str, bool]:
         lines += ["", "Beyond the paper, on experiment D's stage and seeds (paper, D: total 0.252 um, estimator "
                   "0.176 um; goals for beta(u): total <= 0.12 um, estimator <= 0.08 um):", "",
                   "| exp | gain correction | ILC | total RMS (um) | estimator RMS (um) | trials to within 10 % of "
-                  "final | total RMS per seed (um) |", "|---|---|---|---|---|---|---|"]
+                  "the final level | total RMS per seed (um) |", "|---|---|---|---|---|---|---|"]
         for exp in rows:
             runs = results[exp.key]
             tot = np.array([r["final"]["rms_100hz_um"] for r in runs])
@@ -115,7 +116,7 @@ def table(results: dict, seeds: list) -> tuple[str, bool]:
         lines += ["", "Arrays of stages in one 1280x1024 frame (devices with their own gain, shape error, wear and "
                   "reference phase; figures per device, over the devices and seeds):", "",
                   "| exp | devices | gain correction | ILC | total RMS, mean (um) | worst device, mean over seeds (um) | "
-                  "estimator RMS, mean (um) | trials to within 10 % of final |", "|---|---|---|---|---|---|---|---|"]
+                  "estimator RMS, mean (um) | trials to within 10 % of the final level |", "|---|---|---|---|---|---|---|---|"]
         for exp in arrays:
             runs = results[exp.key]
             per = np.array([[st["rms_100hz_um"] for st in r["final"]["stages"]] for r in runs])  # (seeds, n)
@@ -125,5 +126,6 @@ def table(results: dict, seeds: list) -> tuple[str, bool]:
             lines.append(f"| {exp.key} | {per.shape[1]} | {model} | {law} | {per.mean():.3f} | "
                          f"{per.mean(axis=0).max():.3f} | {est.mean():.3f} | {to10:.1f} |")
     lines.append("")
-    lines.append(f"Seeds: {', '.join(map(str, seeds))}. Scored samples: metrics.py (k = 0 is never scored).")
+    lines.append(f"Seeds: {', '.join(map(str, seeds))}. Scored samples: metrics.py (k = 0 is never scored). "
+                 "Final level: the mean total RMS of the last 5 trials.")
     return "\n".join(lines), all_ok

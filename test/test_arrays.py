@@ -69,3 +69,19 @@ def test_learner_state_round_trips_and_refuses_another_array_size():
     assert other.state() == lr.state() and other.frozen_stages == ["beta left its bounds", ""]
     with pytest.raises(ValueError, match="2 stages"):
         Learner.from_params(with_shared(small_params(mode="measurement"), n_stages=3)["ilc_node"]).restore(lr.state())
+
+
+def test_cli_arrays_writes_both_checks(tmp_path, experiments_dir, capsys):
+    import os
+
+    from mems_ilc_ros import cli
+    text = open(os.path.join(experiments_dir, "array_d_4stages_beta.yaml")).read()
+    cfg = tmp_path / "short_array.yaml"
+    cfg.write_text(text.replace("trials: 15", "trials: 3").replace("duration_s: 2.0", "duration_s: 0.5"))
+    assert cli.main(["arrays", str(cfg), "--seeds", "0,1,2", "--out", str(tmp_path / "out")]) == 0
+    md = (tmp_path / "out" / "arrays.md").read_text()
+    assert "Noise off: largest difference" in md and md.count("| 3 |") == 2  # device 3 in both tables
+    one = tmp_path / "one.yaml"
+    one.write_text(text.replace("n_stages: 4", "n_stages: 1"))
+    assert cli.main(["arrays", str(one), "--out", str(tmp_path / "o2")]) == 2
+    assert "an array has 2 or more" in capsys.readouterr().err

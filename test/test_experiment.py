@@ -74,3 +74,31 @@ def test_beta_u_and_norm_optimal_ilc_reach_the_goals_seed0(experiments_dir):
     f = run_core(load_experiment(os.path.join(experiments_dir, "beyond_d_sine4hz_kf_betau_noilc.yaml"),
                                  {"seed": 0}))["final"]
     assert f["rms_estimator_um"] <= 0.08 and f["rms_100hz_um"] <= 0.12
+
+
+def test_trials_to_final_counts_to_the_converged_level_not_to_one_noisy_trial():
+    from mems_ilc_ros.paper import trials_to_final
+
+    def summary(rms):
+        return {"trials": [{"trial": j + 1, "rms_100hz_um": r} for j, r in enumerate(rms)]}
+    # level = mean of the last 5 = 0.2; trial 3 is the first within 10 % of it, later noise above it is ignored
+    assert trials_to_final(summary([5.0, 1.0, 0.21, 0.18, 0.23, 0.19, 0.2, 0.18, 0.2])) == 3
+    assert trials_to_final(summary([4.0, 2.0, 1.0, 0.5, 0.5, 0.5, 0.5, 0.5])) == 4
+
+
+def test_every_experiment_file_loads_and_has_a_row_in_the_paper_table(experiments_dir):
+    from mems_ilc_ros.core.params import load_experiment
+    from mems_ilc_ros.paper import ARRAYS, BEYOND, table
+    listed = {e.config for e in EXPERIMENTS + BEYOND + ARRAYS}
+    files = sorted(f for f in os.listdir(experiments_dir) if f.endswith(".yaml"))
+    assert set(files) == listed
+    for e in ARRAYS:
+        assert load_experiment(os.path.join(experiments_dir, e.config))["stage_node"]["n_stages"] >= 4
+
+    def fake(n, rms):
+        st = [{"rms_100hz_um": rms * (1 + i), "rms_estimator_um": rms / 2} for i in range(n)]
+        return {"trials": [{"trial": 1, "rms_100hz_um": rms}], "final": {"stages": st}}
+    text, _ok = table({ARRAYS[0].key: [fake(4, 0.1), fake(4, 0.3)]}, [0, 1])
+    row = next(line for line in text.splitlines() if line.startswith(f"| {ARRAYS[0].key} |"))
+    # mean over devices and seeds 0.2 * 2.5 = 0.5; worst device 0.2 * 4 = 0.8; estimator 0.1
+    assert "| 4 |" in row and "| 0.500 | 0.800 | 0.100 |" in row

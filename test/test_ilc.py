@@ -76,6 +76,29 @@ def test_norm_optimal_step_solves_the_lifted_least_squares():
     lam = 0.05
     dense = np.linalg.solve(T.T @ T + lam * np.eye(k), T.T @ e)
     np.testing.assert_allclose(ilc.norm_optimal_step(e, a, b, lam), dense, atol=1e-8)
+    # weighted penalty: the weights are T's column energies over the first column's
+    w = ilc.column_weights(k, a)
+    np.testing.assert_allclose(w, (T ** 2).sum(axis=0) / (T[:, 0] ** 2).sum(), rtol=1e-12)
+    dense_w = np.linalg.solve(T.T @ T + lam * np.diag(w), T.T @ e)
+    np.testing.assert_allclose(ilc.norm_optimal_step(e, a, b, lam, weights=w), dense_w, atol=1e-8)
+
+
+def test_column_weights_let_the_end_of_the_trial_converge():
+    """Uniform input weights leave the last samples' error converging at a crawl; column weights do not."""
+    from mems_ilc_ros.core.plant import NominalModel, discretize
+    m = NominalModel(1e-3)
+    a, b = discretize(1e-3)
+    t = np.arange(1001) * 1e-3
+    r = (25 + 9.5 * np.sin(2 * np.pi * 4 * t))[None, :]
+    end = {}
+    for weighting in ("uniform", "column"):
+        u = np.zeros((1, 1000))
+        for _ in range(10):
+            u = ilc.update_norm_optimal(u, r - m.simulate(u), a, b, 0.1, 10.0, weighting).u_next
+        e = (r - m.simulate(u))[0]
+        end[weighting] = abs(e[-1])
+        assert np.sqrt(np.mean(e[20:-20] ** 2)) < 0.05
+    assert end["uniform"] > 0.5 and end["column"] < 0.01 * end["uniform"], end
 
 
 def test_norm_optimal_ilc_converges_fast_on_the_model_and_q_filter_smooths():
@@ -95,3 +118,4 @@ def test_norm_optimal_ilc_converges_fast_on_the_model_and_q_filter_smooths():
     q = ilc.update_q_filtered(noisy, np.zeros((1, 1001)), 0.07, 10.0, 50.0, 1000.0).u_next
     assert np.std(np.diff(q)) < 0.1 * np.std(np.diff(noisy))
     assert "monotonic" in ilc.norm_optimal_report(a, b, 0.1)
+    assert "at the last sample" in ilc.norm_optimal_report(a, b, 0.1, "uniform")

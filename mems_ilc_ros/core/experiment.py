@@ -155,6 +155,7 @@ class Learner:
     law: str = "p_type"              # eq. 5, or a designed law (beyond the paper)
     q_cutoff_hz: float = 50.0
     norm_lambda: float = 0.01
+    norm_weights: str = "column"
     # the divergence guard works per stage: a stage that diverges stops learning and replays its
     # best input, the others go on (an array's stages are separate devices)
     frozen_stages: list = field(default_factory=list)   # per stage: why its learning stopped, "" while it goes on
@@ -206,9 +207,9 @@ class Learner:
             warn("warning: " + bound.text())
         learner = cls(rates, r, p["gamma"], p["mode"], p["first_input"], p["v_max_v"], bound,
                       p["min_good_frames"], p["divergence_trials"], p["divergence_factor"], p["ilc_law"],
-                      p["q_cutoff_hz"], p["norm_lambda"])
+                      p["q_cutoff_hz"], p["norm_lambda"], p["norm_input_weights"])
         if learner.law == "norm_optimal":
-            warn(ilc_mod.norm_optimal_report(*learner._model(), learner.norm_lambda))
+            warn(ilc_mod.norm_optimal_report(*learner._model(), learner.norm_lambda, learner.norm_weights))
         return learner
 
     def _model(self):
@@ -223,7 +224,8 @@ class Learner:
         if self.mode == "estimator":
             e = self.reference - x_est
             if self.law == "norm_optimal":
-                return ilc_mod.update_norm_optimal(u, e, *self._model(), self.norm_lambda, self.v_max)
+                return ilc_mod.update_norm_optimal(u, e, *self._model(), self.norm_lambda, self.v_max,
+                                                   self.norm_weights)
             if self.law == "q_filtered":
                 return ilc_mod.update_q_filtered(u, e, self.gamma, self.v_max, self.q_cutoff_hz,
                                                  self.rates.grid.control_rate_hz)

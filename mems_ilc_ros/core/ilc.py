@@ -102,9 +102,26 @@ def _lower_toeplitz_ops(a_d: float, b_d: float):
     return t, tt
 
 
-def norm_optimal_step(e_shift: np.ndarray, a_d: float, b_d: float, lam: float, iters: int = 400) -> np.ndarray:
-    """dv = argmin ||e - T dv||^2 + lam ||dv||^2 (lifted, norm-optimal ILC), by conjugate gradients."""
+def column_weights(k_len: int, a_d: float) -> np.ndarray:
+    """Energy of each column of T (the response of x(1..K) to input k) over that of the first.
+
+    Input k acts on K - k output samples only: the last inputs reach few of them, so a uniform
+    penalty lam ||dv||^2 leaves the error at the end of the trial to converge at a crawl
+    (1 - b^2 / (b^2 + lam) per trial for the last sample). Weighting each input's penalty by its
+    column energy gives every input the same contraction; e_{j+1} = (I + T W^-1 T^T / lam)^-1 e_j
+    stays monotonic for any positive weights.
+    """
+    remaining = np.arange(k_len, 0, -1)
+    return (1.0 - a_d ** (2 * remaining)) / (1.0 - a_d ** (2 * k_len))
+
+
+def norm_optimal_step(e_shift: np.ndarray, a_d: float, b_d: float, lam: float, iters: int = 400,
+                      weights: np.ndarray | None = None) -> np.ndarray:
+    """dv = argmin ||e - T dv||^2 + lam sum_k w_k dv_k^2 (lifted, norm-optimal ILC), by conjugate gradients.
+
+    weights: w_k > 0 per input sample (None: all 1)."""
     t, tt = _lower_toeplitz_ops(a_d, b_d)
+    lam_w = lam if weights is None else lam * np.asarray(weights, dtype=float)
     rhs = tt(e_shift)
     x = np.zeros_like(rhs)
     r = rhs.copy()
@@ -114,7 +131,7 @@ def norm_optimal_step(e_shift: np.ndarray, a_d: float, b_d: float, lam: float, i
     for _ in range(iters):
         if rr <= stop:
             break
-        ap = tt(t(p)) + lam * p
+        ap = tt(t(p)) + lam_w * p
         alpha = rr / (p @ ap)
         x += alpha * p
         r -= alpha * ap
@@ -125,15 +142,18 @@ def norm_optimal_step(e_shift: np.ndarray, a_d: float, b_d: float, lam: float, i
 
 
 def update_norm_optimal(u: np.ndarray, e_full: np.ndarray, a_d: float, b_d: float, lam: float,
-                        v_max: float) -> Update:
+                        v_max: float, weighting: str = "column") -> Update:
     """Lifted norm-optimal ILC on the model's linear part: v = h(u) is the model input, so
-    v_{j+1} = h(u_j) + argmin ||e_j - T dv||^2 + lam ||dv||^2, and u_{j+1} = h^-1(v_{j+1})."""
+    v_{j+1} = h(u_j) + argmin ||e_j - T dv||^2 + lam sum w_k dv_k^2, and u_{j+1} = h^-1(v_{j+1}).
+
+    weighting: "column" (w = column_weights) or "uniform" (w = 1)."""
     from .plant import static_map
     out = np.empty_like(u)
     clipped = 0
     lo, hi = static_map(U_MONOTONIC), static_map(v_max)  # the increasing branch of h
+    w = column_weights(u.shape[1], a_d) if weighting == "column" else None
     for i in range(u.shape[0]):
-        v = static_map(u[i]) + norm_optimal_step(e_full[i, 1:], a_d, b_d, lam)
+        v = static_map(u[i]) + norm_optimal_step(e_full[i, 1:], a_d, b_d, lam, weights=w)
         clipped += int(np.count_nonzero((v < lo) | (v > hi)))
         out[i] = inverse_static_map(np.clip(v, lo, hi), v_max)
         out[i][v <= lo] = 0.0  # below the increasing branch: the actuator is off
@@ -150,10 +170,14 @@ def update_q_filtered(u: np.ndarray, e_full: np.ndarray, gamma: float, v_max: fl
     return Update(out, int(np.count_nonzero(out != raw)))
 
 
-def norm_optimal_report(a_d: float, b_d: float, lam: float) -> str:
-    """Per-frequency contraction of the error for the model: lam / (|T(w)|^2 + lam), always < 1."""
+def norm_optimal_report(a_d: float, b_d: float, lam: float, weighting: str = "column") -> str:
+    """Per-frequency contraction of the error for the model: lam / (|T(w)|^2 + lam), always < 1,
+    and that of the trial's last sample, which only the last input reaches."""
     w = np.linspace(0, np.pi, 512)
     t2 = np.abs(b_d / (np.exp(1j * w) - a_d)) ** 2
     c = lam / (t2 + lam)
-    return (f"norm-optimal ILC (lambda {lam:g}): monotonic for the model; error contraction per trial "
-            f"from {c.min():.3f} (low frequencies) to {c.max():.3f} (Nyquist)")
+    lam_end = lam * ((1 - a_d ** 2) if weighting == "column" else 1.0)  # w of the last input
+    end = lam_end / (b_d ** 2 + lam_end)
+    return (f"norm-optimal ILC (lambda {lam:g}, {weighting} input weights): monotonic for the model; error "
+            f"contraction per trial from {c.min():.3f} (low frequencies) to {c.max():.3f} (Nyquist), "
+            f"{end:.3f} at the last sample")

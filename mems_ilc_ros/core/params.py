@@ -155,6 +155,9 @@ ILC = [
        "norm_optimal (lifted, from the estimator's model)", choices=("p_type", "q_filtered", "norm_optimal")),
     _p("q_cutoff_hz", 50.0, "q_filtered: cut-off of Q", positive=True),
     _p("norm_lambda", 0.01, "norm_optimal: weight of the input change (larger: slower, less noise)", positive=True),
+    _p("norm_input_weights", "column", "norm_optimal: penalty of each input sample: column (by how much of the "
+       "trial it reaches, so the trial's end converges as fast as the rest) or uniform",
+       choices=("column", "uniform")),
     _p("reference_kind", "offset_sine", "half_sine, offset_sine or csv", choices=("half_sine", "offset_sine", "csv")),
     _p("reference_amplitude_um", 9.5, "reference amplitude", min=0.0),
     _p("reference_offset_um", 25.0, "reference offset (offset_sine)"),
