@@ -223,7 +223,7 @@ def main(argv=None) -> int:
     fa.add_argument("--out", default="runs/faults")
     fa.add_argument("--seed", type=int, default=0)
     fa.add_argument("--kill", default="ilc_node", choices=("stage_node", "camera_node", "estimator_node", "ilc_node",
-                                                         "none"), help="node to SIGKILL and restart mid-run")
+                                                         "trial_recorder", "none"), help="node to SIGKILL and restart mid-run")
     fa.add_argument("--kill-each", action="store_true", help="also kill and restart each node in a run of its own")
     fa.set_defaults(func=cmd_faults)
     so = sub.add_parser("soak", help="many trials of experiment D in one process, RSS along the way")

@@ -165,13 +165,14 @@ def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jit
     ]
     kills = []
     if kill_each:
-        for node in ("stage_node", "camera_node", "estimator_node", "ilc_node"):
+        for node in ("stage_node", "camera_node", "estimator_node", "ilc_node", "trial_recorder"):
             progress(f"kill run: {node} ...")
             kr = run_kill(os.path.join(out, f"kill_{node}"), node, seed=seed, progress=progress)
             ok_k = kr["bag_trials"] == [t["trial"] for t in kr["summary"]["trials"]] == list(range(1, trials + 1))
             rerun = [j for j, a in kr["attempts"].items() if a > 1]
             kills.append(ok_k)
-            rows.append((f"{node} killed and restarted (no other fault)", "15/15" if ok_k else "LOST",
+            count = f"{len(set(kr['bag_trials']))}/{trials}" + ("" if ok_k else " LOST")
+            rows.append((f"{node} killed and restarted (no other fault)", count,
                          f"re-run: trials {rerun}; final total RMS {kr['summary']['final']['rms_100hz_um']:.3f} um"))
     lines = ["| fault / outcome | count | note |", "|---|---|---|"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
@@ -210,7 +211,8 @@ def run_kill(out: str, node: str, seed: int = 0, after_trial: int = 5, down_s: f
              stage_rtf: float = 2.0) -> dict:
     """Experiment D with one node per process; SIGKILL `node` during trial after_trial + 1 and restart it.
 
-    ilc_node keeps its state in RUN/ilc_state.json and resumes from it; a trial the kill cut short
+    ilc_node keeps its state in RUN/ilc_state.json and resumes from it; a restarted trial_recorder
+    takes over the bag the kill left unfinished; a trial the kill cut short (or the recorder lost)
     is re-run as a new attempt. Returns the summary, the bag's completed trials and the attempts.
     """
     from .graph import run_graph

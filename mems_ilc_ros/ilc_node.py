@@ -24,12 +24,15 @@ from .assembly import AssemblyError, TrialBuffer
 from .core.experiment import METRIC_KEYS, Learner, TrialRecord
 from .core.ilc import ConvergenceError
 from .node_common import ExperimentNode, run_node
+from .recording import parse_keys, record_counts
 
 
-def metrics_msg(run: int, summary: dict) -> DiagnosticStatus:
-    """A trial's summary (um) as SI key/values: <metric>_m, beta, and s<i>/<metric>_m per stage."""
+def metrics_msg(run: int, summary: dict, record: dict | None = None) -> DiagnosticStatus:
+    """A trial's summary (um) as SI key/values: <metric>_m, beta, and s<i>/<metric>_m per stage.
+
+    record: what the trial's learning used (recording.record_counts), for the recorder's ledger."""
     values = {"run": run, "trial": summary["trial"], "attempts": summary["attempts"], "learning": summary["learning"],
-              "interlock_clipped": summary["interlock_clipped"]}
+              "interlock_clipped": summary["interlock_clipped"], **(record or {})}
 
     def put(prefix, d):
         for key in METRIC_KEYS:
@@ -66,7 +69,7 @@ def summary_from_metrics(msg: DiagnosticStatus) -> dict:
     return out
 
 
-STATE_VERSION = 2  # 2: the learner's guard state per stage
+STATE_VERSION = 3  # 2: the learner's guard state per stage; 3: what a pending trial's learning used
 
 
 class IlcNode(ExperimentNode):
@@ -86,6 +89,7 @@ class IlcNode(ExperimentNode):
         self.create_subscription(Float64MultiArray, "estimator/beta", self._on_beta, wire.STREAM_QOS)
         self.create_subscription(DiagnosticStatus, "stage/trial_done", self._on_done, wire.STREAM_QOS)
         self.create_subscription(DiagnosticStatus, "stage/status", self._on_stage_status, wire.STATUS_QOS)
+        self.create_subscription(DiagnosticStatus, "trial_recorder/status", self._on_recorder, wire.STATUS_QOS)
         self.create_service(Trigger, "ilc/start", self._srv_start)
         self.create_service(Trigger, "ilc/reset", self._srv_reset)
         self.create_timer(0.05, self._check, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -94,6 +98,11 @@ class IlcNode(ExperimentNode):
         self.stage_boot = None
         self.beta_last = None
         self._resume_pending = None
+        # the trial recorder, once seen: its start (boot), the trials it has confirmed, and the
+        # learnt trial that waits for its confirmation before it counts
+        self.recorder_boot = None
+        self.recorded = set()
+        self.awaiting = None
         self._clear()
         if self.p["state_file"] and os.path.exists(self.p["state_file"]):
             self._resume()
@@ -101,14 +110,14 @@ class IlcNode(ExperimentNode):
             self._status(wire.OK, "idle")
 
     # ---- state kept across a crash
-    def _save_state(self, pending_metrics=None):
+    def _save_state(self, pending_metrics=None, pending_record=None):
         path = self.p["state_file"]
         if not path:
             return
         lr = self.learner
         state = {"version": STATE_VERSION, "run": self.run, "state": self.state, "trial": self.trial, "attempt": self.attempt,
                  "u": None if self.u is None else self.u.tolist(), "records": len(self.records),
-                 "pending_metrics": pending_metrics,
+                 "pending_metrics": pending_metrics, "pending_record": pending_record,
                  "beta_last": None if self.beta_last is None else self.beta_last.tolist(),
                  "learner": lr.state()}
         tmp = f"{path}.tmp"
@@ -130,7 +139,7 @@ class IlcNode(ExperimentNode):
         self.beta_last = None if st["beta_last"] is None else np.array(st["beta_last"])
         u = None if st["u"] is None else np.array(st["u"])
         if st["pending_metrics"] is not None:  # published or not before the crash: publish (again)
-            self.pub_metrics.publish(metrics_msg(self.run, st["pending_metrics"]))
+            self.pub_metrics.publish(metrics_msg(self.run, st["pending_metrics"], st.get("pending_record")))
         self._publish_reference()
         if st["state"] == "done":
             self.state, self.trial, self.u = "done", st["trial"], u
@@ -173,9 +182,11 @@ class IlcNode(ExperimentNode):
 
     # ---- state
     def _clear(self):
+        self.awaiting = None
         self.trial = 0
         self.attempt = 1
         self.play_boot = None
+        self.sent_boot = None
         self.u = None
         self.records = []
         self.buf = None
@@ -246,6 +257,7 @@ class IlcNode(ExperimentNode):
         self.beta = None
         self.sent_at = time.monotonic()
         self.play_boot = None  # the stage start (boot) that began playing this attempt
+        self.sent_boot = self.recorder_boot  # the recorder start that records it from its first message
         meta = {"run": self.run, "trial": trial, "attempt": attempt, "t0_ns": 0, "rate_hz": self.p["control_rate_hz"],
                 "start": 0}
         if self.beta_last is not None:  # the estimator restarts from it after a crash
@@ -344,6 +356,8 @@ class IlcNode(ExperimentNode):
             self._resume_pending = None
             self._send(trial, u, attempt)
             return
+        if self.awaiting is not None:
+            return self._check_recorded()
         if self.state != "running" or self.buf is None:
             return
         now = time.monotonic()
@@ -392,22 +406,78 @@ class IlcNode(ExperimentNode):
             clamped = self.beta[2]
             if self.beta[1]:
                 beta = self.beta[0]
-        was_frozen = self.learner.frozen
+        before = self.learner.state()  # to take the step back if the recorder loses this trial
         upd = self.learner.step(self.u, self.buf.frames, x_est, clamped)
-        if self.learner.frozen and not was_frozen:
+        rec = TrialRecord(self.trial, self.learner.score(self.buf.truth, self.buf.frames, x_est), beta, upd.clipped,
+                          self.attempt, self.learner.frozen or "on", int(self.buf.stage_report.get("clipped", 0)))
+        estimator = self.learner.mode == "estimator"
+        used = record_counts(self.buf.frames_received, len(self.learner.rates.truth_steps), self.learner.rates.steps,
+                             int(estimator), int(estimator and self.beta is not None))
+        summary = rec.summary()
+        self.pub_metrics.publish(metrics_msg(self.run, summary, used))
+        self.awaiting = {"key": (self.run, self.trial, self.attempt), "rec": rec, "upd": upd, "before": before,
+                         "summary": summary, "used": used, "since": time.monotonic(), "boot": self.sent_boot}
+        self._check_recorded()
+
+    # ---- the recorder's confirmation
+    def _recorder_expected(self) -> bool:
+        return self.recorder_boot is not None or self.count_publishers("trial_recorder/status") > 0
+
+    def _on_recorder(self, msg):
+        v = wire.status_values(msg)
+        boot = v.get("boot")
+        if boot is None:
+            return
+        try:
+            keys = parse_keys(v.get("complete", "")) | parse_keys(v.get("recorded", ""))
+        except ValueError:
+            return self.get_logger().error(f"trial_recorder/status with unreadable trial keys: {v}")
+        if boot != self.recorder_boot:
+            if self.recorder_boot is not None:
+                self.get_logger().warn(f"trial_recorder restarted (boot {boot}); its bag holds {len(keys)} trials")
+            self.recorder_boot = boot
+            self.recorded = set(keys)
+        else:
+            self.recorded |= keys
+        self._check()
+
+    def _check_recorded(self):
+        aw = self.awaiting
+        if aw is None:
+            return
+        key = aw["key"]
+        if key in self.recorded or not self._recorder_expected():
+            return self._commit()
+        if aw["boot"] is not None and self.recorder_boot != aw["boot"]:
+            # the recorder that recorded this trial from its start died; its successor's bag does not hold it
+            return self._take_back("trial_recorder restarted and its bag lost this trial", repeat=True)
+        if aw["boot"] is None and self.recorder_boot is not None:
+            aw["boot"] = self.recorder_boot
+        if time.monotonic() - aw["since"] > self.p["wait_timeout_s"]:
+            self._take_back(f"trial_recorder did not confirm the trial within {self.p['wait_timeout_s']:.1f} s "
+                            "(is it running?); call ilc/start to play it again", repeat=False)
+
+    def _take_back(self, why, repeat: bool):
+        """The learnt step is undone; the trial is played again with the same input (or on ilc/start)."""
+        aw, self.awaiting = self.awaiting, None
+        self.learner.restore(aw["before"])
+        if repeat:
+            return self._repeat(why)
+        self._error(f"trial {self.trial} attempt {self.attempt}: {why}")
+
+    def _commit(self):
+        aw, self.awaiting = self.awaiting, None
+        rec, upd, summary = aw["rec"], aw["upd"], aw["summary"]
+        if self.learner.frozen_stages != aw["before"]["frozen"]:
             self.get_logger().error(f"trial {self.trial}: learning stopped: {self.learner.frozen}; "
                                     "the best feedforward so far is replayed")
             self._status(wire.WARN, f"learning stopped: {self.learner.frozen}")
-        rec = TrialRecord(self.trial, self.learner.score(self.buf.truth, self.buf.frames, x_est), beta, upd.clipped,
-                          self.attempt, self.learner.frozen or "on", int(self.buf.stage_report.get("clipped", 0)))
         self.records.append(rec)
         if self.beta is not None:
             self.beta_last = self.beta[0]
-        summary = rec.summary()
         self.u = upd.u_next  # the state file says: trial done, its metrics due, the next input
         self.state = "running" if len(self.records) < self.p["trials"] else "done"
-        self._save_state(pending_metrics=summary)
-        self.pub_metrics.publish(metrics_msg(self.run, summary))
+        self._save_state(pending_metrics=summary, pending_record=aw["used"])
         if upd.clipped:
             self.get_logger().debug(f"trial {self.trial}: {upd.clipped} samples of the next input held at a limit")
         if len(self.records) < self.p["trials"]:

@@ -42,8 +42,13 @@ class BagRun:
 
     @property
     def completed(self):
-        """The attempt that completed each trial (the one ilc/metrics reports), in trial order."""
-        return sorted((td for td in self.trials.values() if td.completed), key=lambda td: td.trial)
+        """The attempt that completed each trial, in trial order: the last attempt with ilc/metrics
+        (an earlier one has metrics too when a restarted recorder lost part of it and it was re-run)."""
+        last = {}
+        for td in self.trials.values():
+            if td.completed and (td.trial not in last or td.attempt > last[td.trial].attempt):
+                last[td.trial] = td
+        return [last[j] for j in sorted(last)]
 
 
 def read_bag(path: str) -> BagRun:

@@ -7,16 +7,23 @@ the mcap libraries. Timestamps are the recorder's clock at receipt (sim time und
 use_sim_time, like `ros2 bag record`). Frames are recorded only with record_images: true.
 
 The bag is closed (metadata.yaml and the MCAP summary written) when the node is destroyed: on
-SIGINT, on SIGTERM and at the end of a run. After SIGKILL there is no metadata.yaml and the MCAP
-file has no summary section; its messages up to the last flushed chunk are still there
-(`mcap recover` rebuilds such a file).
+SIGINT, on SIGTERM and at the end of a run. Each trial is flushed to disk as soon as all of it is
+written, and only then confirmed on trial_recorder/status (ilc_node waits for that before the
+next trial). After SIGKILL the bag has no metadata.yaml and its MCAP file no summary section; a
+recorder started again on the same bag_path takes the messages of its complete chunks over into
+a new bag at the same path and records on, and says which trials the bag holds whole (ilc_node
+plays again the one under way). A finished bag is never overwritten.
 """
 from __future__ import annotations
 
 import os
+import shutil
 import time
+import uuid
 
 from diagnostic_msgs.msg import DiagnosticStatus
+from rclpy.clock import Clock as SteadyClock, ClockType
+from rclpy.serialization import deserialize_message
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
@@ -26,6 +33,7 @@ from std_msgs.msg import Float64MultiArray, Header
 
 from . import wire
 from .node_common import ExperimentNode, run_node
+from .recording import TrialLedger, format_keys, read_unfinished, unfinished_bag
 
 # topic, message class, rosbags type name, QoS of the subscription
 TOPICS = (
@@ -47,6 +55,16 @@ TOPICS = (
     ("/clock", Clock, wire.STREAM_QOS),
 )
 IMAGES = ("camera/image_raw", Image, wire.SENSOR_QOS)
+_QOS = {t: q for t, _c, q in TOPICS + (IMAGES,)}
+# what the ledger decodes to tell when a trial is wholly in the bag (recording.py)
+LEDGER_TOPICS = ("camera/measurement", "stage/ground_truth", "stage/applied_voltage", "estimator/estimate",
+                 "estimator/beta", "ilc/metrics")
+ANNOUNCE_AFTER = ("stage/ground_truth", "camera/measurement", "ilc/metrics")
+KILLED = ".killed"  # an unfinished bag moved aside while its messages are taken over
+
+
+def qos_of(topic):
+    return _QOS[topic]
 
 
 def ros_type_name(cls) -> str:
@@ -67,43 +85,135 @@ class TrialRecorder(ExperimentNode):
     def __init__(self, **kwargs):
         super().__init__("trial_recorder", **kwargs)
         path = self.p["bag_path"] or time.strftime(f"mems_ilc_{self.p['experiment'] or 'run'}_%Y%m%d_%H%M%S")
-        if os.path.exists(path):
-            raise ValueError(f"bag path {path!r} exists: the recorder never overwrites a bag")
+        recovered = []
+        if os.path.exists(path) or os.path.exists(path + KILLED):
+            recovered = self._take_over(path)
         self.path = path
+        self.boot = uuid.uuid4().hex[:12]
         self.counts = {}
+        self.ledger = TrialLedger()
+        self._seen_metrics = set()
+        self._dirty = False
+        self._announced = False
         self._writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()
         try:
             typestore = get_typestore(Stores.ROS2_JAZZY)
             topics = TOPICS + ((IMAGES,) if self.p["record_images"] else ())
+            self._conns = {}
             for topic, cls, qos in topics:
                 name = self.resolve_topic_name(topic)
-                conn = self._writer.add_connection(name, ros_type_name(cls), typestore=typestore,
-                                                   offered_qos_profiles=[bag_qos(qos)])
+                self._conns[name] = (self._writer.add_connection(name, ros_type_name(cls), typestore=typestore,
+                                                                 offered_qos_profiles=[bag_qos(qos)]), topic, cls)
                 self.counts[name] = 0
-                self.create_subscription(cls, topic, self._writer_for(conn, name), qos, raw=True)
+            if recovered:
+                self._write_recovered(recovered)
+            for name, (conn, topic, cls) in self._conns.items():
+                self.create_subscription(cls, topic, self._writer_for(conn, name, topic, cls), qos_of(topic), raw=True)
             self.pub_status = self.create_publisher(DiagnosticStatus, "trial_recorder/status", wire.STATUS_QOS)
-            self._publish_status()
+            # announce (with what the bag holds) once the publishers of the trial data are matched, so
+            # that a trial played after the announcement is recorded from its first message
+            self._started = time.monotonic()
+            self.create_timer(0.05, self._tick, clock=SteadyClock(clock_type=ClockType.STEADY_TIME))
         except BaseException:  # interrupted while starting: still leave a closed, readable bag
             self.close()
             raise
         self.get_logger().info(f"recording {len(topics)} topics into {path}")
 
-    def _publish_status(self):
-        self.pub_status.publish(wire.status_msg("trial_recorder", wire.OK, "recording", {
-            "path": self.path, "ilc_metrics": self.counts.get(self.resolve_topic_name("ilc/metrics"), 0),
-            "messages": sum(self.counts.values())}))
+    # ---- a bag left unfinished by a killed recorder
+    def _take_over(self, path):
+        """Messages of the unfinished bag at path (moved aside first); a finished bag is never touched."""
+        killed = path + KILLED
+        if os.path.exists(killed):
+            # an earlier take-over was itself cut short: the original messages are all in `killed`
+            # and `path` holds at most a partial copy of them
+            if os.path.exists(path):
+                shutil.rmtree(path)
+        elif unfinished_bag(path):
+            os.rename(path, killed)
+        else:
+            raise ValueError(f"bag path {path!r} exists: the recorder never overwrites a bag")
+        messages, note = read_unfinished(killed)
+        self.get_logger().warn(f"{path} was left unfinished (recorder killed): {len(messages)} messages "
+                               f"recovered ({note}); recording goes on in the same bag")
+        self._killed = killed
+        return messages
 
-    def _writer_for(self, conn, name):
-        report = name == self.resolve_topic_name("ilc/metrics")
+    def _write_recovered(self, messages):
+        skipped = 0
+        for topic, t_ns, raw in messages:
+            entry = self._conns.get(topic)
+            if entry is None:
+                skipped += 1
+                continue
+            conn, rel, cls = entry
+            self._file(conn, topic, rel, cls, raw, t_ns)
+        self.ledger.ready()
+        self._flush()
+        shutil.rmtree(self._killed)  # every message is in the new bag, on disk
+        if skipped:
+            self.get_logger().warn(f"{skipped} recovered messages of topics this recorder does not record: dropped")
 
+    # ---- writing
+    def _file(self, conn, name, rel, cls, raw, t_ns):
+        """Write one message; returns False for a copy of a trial's metrics already in the bag."""
+        msg = None
+        if rel in LEDGER_TOPICS:
+            msg = deserialize_message(bytes(raw), cls)
+            if rel == "ilc/metrics":
+                v = wire.status_values(msg)
+                key = (v.get("run"), v.get("trial"), v.get("attempts"), v.get("record_frames"))
+                if key in self._seen_metrics:  # a latched copy re-delivered to a restarted recorder
+                    return False
+                self._seen_metrics.add(key)
+        self._writer.write(conn, t_ns, raw)
+        self.counts[name] += 1
+        self._dirty = True
+        if msg is not None:
+            self.ledger.add(rel, msg)
+        return True
+
+    def _writer_for(self, conn, name, rel, cls):
         def write(data: bytes):
-            if self._writer is not None:
-                self._writer.write(conn, self.get_clock().now().nanoseconds, data)
-                self.counts[name] += 1
-                if report:  # a trial is complete in the bag: say so (the driver waits for it)
-                    self._publish_status()
+            if self._writer is None:
+                return
+            if self._file(conn, name, rel, cls, data, self.get_clock().now().nanoseconds) and rel in LEDGER_TOPICS:
+                self._confirm()
         return write
+
+    def _confirm(self):
+        """Trials whose every message is now written: on disk first, then confirmed to ilc_node."""
+        done = self.ledger.ready()
+        if done:
+            self._flush()
+            if self._announced:
+                self._publish_status("recorded", done)
+
+    def _flush(self):
+        """The bag's pending chunk to the file and the file to the OS: a SIGKILL from now on loses none of it."""
+        storage = self._writer.storage if self._writer is not None else None
+        if storage is None or not self._dirty:
+            return
+        if storage.chunk.bio.tell():
+            storage.close_chunk()
+        storage.bio.flush()
+        os.fsync(storage.bio.fileno())
+        self._dirty = False
+
+    def _tick(self):
+        if self._announced or self._writer is None:
+            return
+        waited = time.monotonic() - self._started
+        matched = all(self.count_publishers(t) > 0 for t in ANNOUNCE_AFTER)
+        if (matched and waited > 0.5) or waited > 5.0:
+            self._announced = True
+            self._publish_status("recording", [])
+
+    def _publish_status(self, message, keys):
+        self.pub_status.publish(wire.status_msg("trial_recorder", wire.OK, message, {
+            "path": self.path, "boot": self.boot, "ilc_metrics": len(self.ledger.complete),
+            "messages": sum(self.counts.values()), "recorded": format_keys(keys),
+            "complete": format_keys(self.ledger.complete) if message == "recording" else ""}))
 
     def close(self):
         """Write metadata.yaml and the MCAP summary; safe to call twice."""

@@ -133,3 +133,20 @@ def test_stage_killed_mid_trial_and_restarted_reruns_that_trial(tmp_path):
     assert r["mid_trial"]  # the stage was playing trial 4 (each trial lasts 1 s of wall time here)
     # the trial the kill cut short was re-run as a new attempt, not merged
     assert r["attempts"][4] >= 2 and r["summary"]["trials"][3]["attempts"] >= 2
+
+
+def test_recorder_killed_mid_trial_and_restarted_loses_no_trial_from_the_bag(tmp_path):
+    """SIGKILL of trial_recorder: the restarted recorder takes the unfinished bag over, the trial under way
+    is played again, and the bag, rescored alone, holds every trial once and equals summary.json."""
+    from mems_ilc_ros.faults import run_kill
+    out = tmp_path / "kill"
+    r = run_kill(str(out), "trial_recorder", seed=3, after_trial=3, progress=lambda _line: None)
+    assert [e[0] for e in r["events"]] == ["killed", "restarted"] and r["mid_trial"]
+    assert [t["trial"] for t in r["summary"]["trials"]] == list(range(1, 16)) == r["bag_trials"]
+    assert r["attempts"][4] == 2 and r["summary"]["trials"][3]["attempts"] == 2
+    assert all(a == 1 for j, a in r["attempts"].items() if j != 4)
+    for a, b in zip(r["summary"]["trials"], r["from_bag"]["trials"]):
+        for k in ("rms_10hz_um", "rms_100hz_um", "rms_estimator_um", "beta"):
+            assert abs(a[k] - b[k]) <= 1e-9, (a["trial"], k)
+    assert (out / "bag" / "metadata.yaml").exists() and not (out / "bag.killed").exists()
+    assert "left unfinished" in (out / "logs" / "trial_recorder.log").read_text()

@@ -1,0 +1,138 @@
+"""The recorder's ledger (which trials are wholly in the bag) and the take-over of a killed recorder's bag."""
+import os
+
+import numpy as np
+import pytest
+
+from mems_ilc_ros import wire
+from mems_ilc_ros.ilc_node import metrics_msg
+from mems_ilc_ros.recording import (TrialLedger, format_keys, parse_keys, read_unfinished, record_counts,
+                                    unfinished_bag)
+
+
+def _summary(trial, attempt=1):
+    return {"trial": trial, "attempts": attempt, "learning": "on", "interlock_clipped": 0, "rms_10hz_um": 0.1,
+            "rms_100hz_um": 0.2, "max_abs_100hz_um": 0.3, "rms_estimator_um": 0.1, "beta": 1.0}
+
+
+def _trial_messages(run, trial, frames=3, truth_chunks=2, attempt=1):
+    meta = {"run": run, "trial": trial, "attempt": attempt, "t0_ns": 0, "rate_hz": 100.0}
+    out = [("camera/measurement", wire.measurement_msg(dict(meta, frame=f), 0, [1.0], [0.9])) for f in range(frames)]
+    out += [("stage/ground_truth", wire.series_msg(dict(meta, start=5 * c), np.zeros((1, 5)))) for c in range(truth_chunks)]
+    out += [("stage/applied_voltage", wire.series_msg(dict(meta, start=0), np.zeros((1, 20))))]
+    out += [("estimator/estimate", wire.series_msg(dict(meta, start=0), np.zeros((1, 21)))),
+            ("estimator/beta", wire.series_msg(dict(meta, start=0), np.ones((1, 1))))]
+    return out
+
+
+def test_a_trial_is_complete_only_when_everything_its_learning_used_is_written():
+    led = TrialLedger()
+    msgs = _trial_messages(1, 4)
+    used = record_counts(frames=3, truth=10, applied=20, estimates=1, betas=1)
+    for topic, m in msgs[:-2]:   # the estimate and beta still on their way
+        led.add(topic, m)
+    led.add("ilc/metrics", metrics_msg(1, _summary(4), used))
+    assert led.ready() == [] and led.waiting() == {(1, 4, 1): {"estimates": 1, "betas": 1}}
+    for topic, m in msgs[-2:]:
+        led.add(topic, m)
+    assert led.ready() == [(1, 4, 1)] and led.complete == [(1, 4, 1)] and led.ready() == []
+    # another attempt of the same trial is another key; a copy of a frame does not count twice
+    led.add("camera/measurement", msgs[0][1])
+    led.add("camera/measurement", msgs[0][1])
+    assert led.counts((1, 4, 1))["frames"] == 1
+    led.add("ilc/metrics", metrics_msg(1, _summary(4, attempt=2), used))
+    assert led.ready() == [] and (1, 4, 2) in led.waiting()
+    # malformed messages belong to no trial
+    led.add("stage/ground_truth", wire.series_msg({"trial": 1}, np.zeros((1, 3))))
+
+
+def test_trial_keys_round_trip():
+    keys = [(1, 2, 1), (1, 3, 2)]
+    assert parse_keys(format_keys(keys)) == set(keys) and parse_keys("") == set()
+
+
+def test_the_complete_chunks_of_a_cut_bag_are_read_back(tmp_path):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    path = tmp_path / "bag"
+    w = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    w.open()
+    conn = w.add_connection("/stage/ground_truth", "std_msgs/msg/Float64MultiArray",
+                            typestore=get_typestore(Stores.ROS2_JAZZY))
+    raw = serialize_message(wire.series_msg({"run": 1, "trial": 1, "start": 0}, np.arange(4.0)[None]))
+    for t in range(5):
+        w.write(conn, t, raw)
+    w.storage.close_chunk()          # what the recorder does when a trial is complete
+    w.storage.bio.flush()
+    for t in range(5, 8):            # still in memory when the process dies
+        w.write(conn, t, raw)
+    mcap = path / "bag.mcap"
+    size = mcap.stat().st_size
+    assert unfinished_bag(str(path))
+    msgs, note = read_unfinished(str(path))
+    assert [m[1] for m in msgs] == [0, 1, 2, 3, 4] and all(m[0] == "/stage/ground_truth" and m[2] == raw for m in msgs)
+    # a chunk cut in the middle of its write: the chunks before it are read, the cut one is not
+    w.storage.close_chunk()
+    w.storage.bio.flush()
+    with open(mcap, "r+b") as fh:
+        fh.truncate(size + 40)
+    msgs, note = read_unfinished(str(path))
+    assert len(msgs) == 5 and "then" in note
+    w.storage.bio.close()
+    assert not unfinished_bag(str(tmp_path / "nothing"))
+
+
+@pytest.mark.parametrize("finished", [True, False])
+def test_the_recorder_never_overwrites_a_finished_bag_and_takes_over_an_unfinished_one(tmp_path, finished):
+    import rclpy
+    from rclpy.context import Context
+
+    from conftest import small_params
+    from mems_ilc_ros.trial_recorder import TrialRecorder
+    from mems_ilc_ros.graph import write_param_file
+
+    bag = tmp_path / "bag"
+    p = small_params()
+    p["trial_recorder"]["bag_path"] = str(bag)
+    pfile = write_param_file(p, str(tmp_path / "p.yaml"))
+
+    def start():
+        ctx = Context()
+        rclpy.init(context=ctx, args=["--ros-args", "--params-file", pfile], domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+        return ctx, TrialRecorder(context=ctx)
+
+    ctx, rec = start()
+    if finished:
+        rec.destroy_node()
+    else:  # as SIGKILL leaves it: the chunk with the first messages on disk, no metadata.yaml
+        for topic, m in _trial_messages(1, 1):
+            name = rec.resolve_topic_name(topic)
+            conn, rel, cls = rec._conns[name]
+            from rclpy.serialization import serialize_message
+            rec._file(conn, name, rel, cls, serialize_message(m), 7)
+        rec._flush()
+        rec._writer.storage.bio.close()
+        rec._writer = None
+        rec.destroy_node()
+    rclpy.try_shutdown(context=ctx)
+    if finished:
+        with pytest.raises(ValueError, match="never overwrites"):
+            start()
+        assert (bag / "metadata.yaml").exists()
+        return
+    assert unfinished_bag(str(bag))
+    ctx, rec = start()
+    try:
+        assert rec.counts[rec.resolve_topic_name("camera/measurement")] == 3  # taken over
+        assert not os.path.exists(str(bag) + ".killed")
+    finally:
+        rec.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    from rosbags.highlevel import AnyReader
+    from pathlib import Path
+    with AnyReader([Path(bag)]) as r:
+        topics = [c.topic for c, _t, _raw in r.messages()]
+    assert topics.count("/camera/measurement") == 3 and topics.count("/estimator/estimate") == 1
