@@ -245,6 +245,87 @@ def test_ilc_node_runs_a_trial_cycle_like_the_core(ros):
     assert not wire.parse_series(ff[-1])[1].any()
 
 
+def _peer_publishers(ros, peer):
+    pubs = {t: peer.create_publisher(m, t, wire.STREAM_QOS) for t, m in (
+        ("stage/ground_truth", Float64MultiArray), ("camera/measurement", JointState),
+        ("estimator/estimate", Float64MultiArray), ("estimator/beta", Float64MultiArray),
+        ("stage/trial_done", DiagnosticStatus))}
+    ros.spin_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 5)
+    return pubs
+
+
+def _play(pubs, sim, rates, ff_msg_, noise=0.1):
+    """Answer a feedforward as the stage, camera and estimator would."""
+    meta, u = wire.parse_series(ff_msg_)
+    base = {k: meta[k] for k in ("run", "trial", "attempt")}
+    base["t0_ns"] = 0
+    truth = sim.run(u, int(meta["trial"]))
+    y = truth.x[:, rates.frame_steps] + noise
+    pubs["stage/ground_truth"].publish(wire.series_msg(dict(base, rate_hz=100.0, start=0),
+                                                       truth.x[:, rates.truth_steps], wire.UM))
+    for f in range(len(rates.frame_steps)):
+        pubs["camera/measurement"].publish(wire.measurement_msg(dict(base, frame=f), 0, y[:, f], [0.9]))
+    pubs["estimator/estimate"].publish(wire.series_msg(dict(base, rate_hz=1000.0, start=0), truth.x + 0.05, wire.UM))
+    pubs["estimator/beta"].publish(wire.series_msg(dict(base, correction=1), np.array([[0.97]])))
+    pubs["stage/trial_done"].publish(wire.status_msg("stage_node", wire.OK, "done", dict(base)))
+    return meta, u
+
+
+def test_ilc_counts_a_trial_only_once_the_recorder_has_it_on_disk(tmp_path):
+    """No next trial before the recorder confirms; a restarted recorder without the trial, or none at all,
+    takes the learnt step back and the same input is played again."""
+    from mems_ilc_ros.ilc_node import IlcNode
+    with RosHarness(tmp_path, small_params(trials=3, ilc_node__wait_timeout_s=1.0)) as ros:
+        ilc = ros.add(IlcNode(context=ros.context))
+        peer = ros.node("peer")
+        rates = Rates.from_params(ros.params["ilc_node"])
+        sim = StageSim.from_params(ros.params["stage_node"])
+        ff = collect(ros, "ilc/feedforward", Float64MultiArray, wire.LATCHED_QOS)
+        metrics = collect(ros, "ilc/metrics", DiagnosticStatus, wire.RESULTS_QOS)
+        status = collect(ros, "ilc/status", DiagnosticStatus, wire.STATUS_QOS)
+        rec = peer.create_publisher(DiagnosticStatus, "trial_recorder/status", wire.STATUS_QOS)
+
+        def recorder(message, boot, **keys):
+            rec.publish(wire.status_msg("trial_recorder", wire.OK, message, dict(boot=boot, **keys)))
+        pubs = _peer_publishers(ros, peer)
+        recorder("recording", "A", complete="")
+        assert ros.spin_until(lambda: ilc.recorder_boot == "A", 5)
+        start = peer.create_client(Trigger, "ilc/start")
+        assert ros.spin_until(start.service_is_ready, 5)
+        fut = start.call_async(Trigger.Request())
+        assert ros.spin_until(lambda: fut.done() and ff)
+        meta, _u = _play(pubs, sim, rates, ff[-1])
+        run = int(meta["run"])
+        assert ros.spin_until(lambda: metrics, 5)
+        # learnt, but not counted: no trial 2 until the recorder confirms trial 1
+        assert not ros.spin_until(lambda: len(ff) > 1, 0.3) and ilc.records == []
+        recorder("recorded", "A", recorded=f"{run}:1:1")
+        assert ros.spin_until(lambda: len(ff) == 2, 5) and len(ilc.records) == 1
+        meta2, u2 = _play(pubs, sim, rates, ff[-1])
+        assert ros.spin_until(lambda: len(metrics) == 2, 5) and len(ilc.learner.measured) == 2
+        # the recorder restarts and its bag holds trial 1 only: trial 2 again, same input, step undone
+        recorder("recording", "B", complete=f"{run}:1:1")
+        assert ros.spin_until(lambda: len(ff) == 3, 5)
+        meta3, u3 = wire.parse_series(ff[-1])
+        assert (meta3["trial"], meta3["attempt"]) == ("2", "2") and np.array_equal(u3, u2)
+        assert len(ilc.learner.measured) == 1 and len(ilc.records) == 1
+        # nobody confirms within wait_timeout_s: an error naming the recorder, the step undone
+        _play(pubs, sim, rates, ff[-1])
+        assert ros.spin_until(lambda: status and "trial_recorder did not confirm" in status[-1].message, 5)
+        assert ilc.state == "error" and len(ilc.learner.measured) == 1
+        # ilc/start plays it again with the same input; this time it is confirmed and counted
+        fut = start.call_async(Trigger.Request())
+        assert ros.spin_until(lambda: fut.done() and len(ff) == 4, 5)
+        meta4, u4 = wire.parse_series(ff[-1])
+        assert (meta4["trial"], meta4["attempt"]) == ("2", "3") and np.array_equal(u4, u2)
+        _play(pubs, sim, rates, ff[-1])
+        assert ros.spin_until(lambda: len(metrics) == 4, 5)
+        recorder("recorded", "B", recorded=f"{run}:2:3")
+        assert ros.spin_until(lambda: len(ff) == 5 and len(ilc.records) == 2, 5)
+        assert [r.attempts for r in ilc.records] == [1, 3]
+        assert wire.status_values(metrics[-1])["record_frames"] == str(len(rates.frame_steps))
+
+
 def test_ilc_reports_a_missing_stage_instead_of_hanging(tmp_path):
     from mems_ilc_ros.ilc_node import IlcNode
     p = small_params(ilc_node__wait_timeout_s=0.3)
