@@ -164,7 +164,8 @@ def figures(run: BagRun, summary: dict, out: str, stage: int = 0) -> list:
     x = last.buffer.truth[stage, rates.truth_steps]
     y = last.buffer.frames[stage]
     est = last.estimate[stage] if last.estimate is not None and run.mode == "estimator" else None
-    name = f"{run.experiment}, trial {last.trial}"
+    n = run.reference.shape[0]
+    name = f"{run.experiment}, trial {last.trial}" + (f", device {stage} of {n}" if n > 1 else "")
 
     def save(fig, fname):
         path = os.path.join(out, fname)
@@ -203,10 +204,13 @@ def figures(run: BagRun, summary: dict, out: str, stage: int = 0) -> list:
     ax.semilogy(j, [row["rms_100hz_um"] for row in rows], "s-", label="RMS at 100 Hz (ground truth)")
     if rows[0]["rms_estimator_um"] is not None:
         ax.semilogy(j, [row["rms_estimator_um"] for row in rows], "^-", label="estimator RMS")
-    ax.set(xlabel="trial", ylabel="RMS error (um)", title=f"RMS error per trial: {run.experiment}")
+    ax.set(xlabel="trial", ylabel="RMS error (um)",
+           title=f"RMS error per trial: {run.experiment}" + (f" (mean of {n} devices)" if n > 1 else ""))
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     save(fig, "rms_per_trial.png")
+    if n > 1:
+        written += array_figures(run, summary, out)
 
     # estimate against measurement and truth, zoomed on 0.5 s to show the intersample behaviour
     if est is not None:
@@ -230,6 +234,51 @@ def figures(run: BagRun, summary: dict, out: str, stage: int = 0) -> list:
     return written
 
 
+def array_figures(run: BagRun, summary: dict, out: str, most: int = 16) -> list:
+    """An array: the last trial's error of every device (up to `most`), and each device's RMS per trial."""
+    plt = _plt()
+    last = run.completed[-1]
+    rates = run.rates
+    tt = rates.grid.t[rates.truth_steps]
+    n = run.reference.shape[0]
+    shown = min(n, most)
+    cols = min(4, shown)
+    rows = -(-shown // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.2 * rows), sharex=True, sharey=True, squeeze=False)
+    err = run.reference[:, rates.truth_steps] - last.buffer.truth[:, rates.truth_steps]
+    for i, ax in enumerate(axes.flat):
+        if i >= shown:
+            ax.axis("off")
+            continue
+        ax.plot(tt[1:], err[i, 1:], "-", color="tab:blue", lw=0.8)
+        ax.axhline(0, color="k", lw=0.4)
+        ax.set_title(f"device {i}", fontsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)", fontsize=8)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("r - x (um)", fontsize=8)
+    fig.suptitle(f"Error at 100 Hz, every device: {run.experiment}, trial {last.trial}"
+                 + (f" (first {shown} of {n})" if shown < n else ""), fontsize=10)
+    fig.tight_layout()
+    paths = [os.path.join(out, "array_error.png")]
+    fig.savefig(paths[0], dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    j = [row["trial"] for row in summary["trials"]]
+    for i in range(n):
+        ax.semilogy(j, [row["stages"][i]["rms_100hz_um"] for row in summary["trials"]], "-", lw=0.8,
+                    label=f"device {i}" if n <= 8 else None)
+    ax.set(xlabel="trial", ylabel="total RMS (um)", title=f"RMS error per trial, each of {n} devices")
+    ax.grid(True, which="both", alpha=0.3)
+    if n <= 8:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    paths.append(os.path.join(out, "array_rms_per_trial.png"))
+    fig.savefig(paths[1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
 def table(summary: dict) -> str:
     lines = [f"# {summary['experiment']}: trials read back from the bag", "",
              "| trial | RMS 10 Hz (um) | RMS 100 Hz (um) | max abs 100 Hz (um) | estimator RMS (um) | beta |",
@@ -241,6 +290,15 @@ def table(summary: dict) -> str:
         lines.append(f"| {row['trial']} | {fmt(row['rms_10hz_um'], '.3f')} | {fmt(row['rms_100hz_um'], '.3f')} | "
                      f"{fmt(row['max_abs_100hz_um'], '.2f')} | {fmt(row['rms_estimator_um'], '.3f')} | "
                      f"{fmt(row['beta'], '.4f')} |")
+    final = summary["trials"][-1]
+    if "stages" in final:
+        lines += ["", f"Last trial ({final['trial']}), each device:", "",
+                  "| device | RMS 10 Hz (um) | RMS 100 Hz (um) | max abs 100 Hz (um) | estimator RMS (um) | beta |",
+                  "|---|---|---|---|---|---|"]
+        for i, st in enumerate(final["stages"]):
+            lines.append(f"| {i} | {fmt(st['rms_10hz_um'], '.3f')} | {fmt(st['rms_100hz_um'], '.3f')} | "
+                         f"{fmt(st['max_abs_100hz_um'], '.2f')} | {fmt(st['rms_estimator_um'], '.3f')} | "
+                         f"{fmt(st['beta'], '.4f')} |")
     return "\n".join(lines) + "\n"
 
 

@@ -64,6 +64,14 @@ def test_array_of_stages_through_the_graph(tmp_path):
     g = run_graph(None, p, run_dir=str(tmp_path / "array"))
     assert len(g["final"]["stages"]) == 3
     assert_same(run_core(p), g)
+    # the report of an array: every device from the bag alone, equal to the live run
+    from mems_ilc_ros.report import report
+    rep = report(str(tmp_path / "array"))
+    for i in range(3):
+        for a, b in zip(per_stage(g, i), per_stage(rep, i), strict=True):
+            assert all(abs(a[k] - b[k]) <= 1e-9 for k in a), (i, a, b)
+    assert (tmp_path / "array" / "report" / "array_error.png").exists()
+    assert "each device" in (tmp_path / "array" / "report" / "table.md").read_text()
     # device 2 alone (first_stage_index 2) through the graph is device 2 of the array
     alone = run_graph(None, single_stage(p, 2), run_dir=str(tmp_path / "alone"), record=False)
     for a, b in zip(per_stage(g, 2), per_stage(alone, 0), strict=True):
