@@ -368,3 +368,15 @@ def test_rates_are_read_only_and_bad_values_keep_the_old_one(ros):
     assert stage.get_parameter("wear_per_trial").value == ros.params["stage_node"]["wear_per_trial"]
     res = stage.set_parameters([Parameter("wear_per_trial", value=0.01)])
     assert res[0].successful and stage.p["wear_per_trial"] == 0.01
+
+
+def test_ilc_refuses_a_state_file_it_cannot_read_instead_of_guessing(tmp_path):
+    import json
+
+    from mems_ilc_ros.ilc_node import IlcNode
+    state = tmp_path / "state.json"
+    state.write_text(json.dumps({"version": 1, "run": 1, "state": "running"}))
+    with RosHarness(tmp_path, small_params(ilc_node__state_file=str(state))) as ros:
+        with pytest.raises(ValueError, match="version 1.*move it away"):
+            IlcNode(context=ros.context)
+    assert json.loads(state.read_text())["version"] == 1  # left as it was
