@@ -80,3 +80,12 @@ class TrialBuffer:
 
     def missing_frames(self) -> list:
         return [int(i) for i in np.flatnonzero(~self._frames_have)]
+
+    def rejected_frames(self) -> int:
+        """Frames received with a rejected match (NaN) for any stage."""
+        return int(np.isnan(self.frames[:, self._frames_have]).any(axis=0).sum())
+
+    def unsafe_applied(self, v_max: float) -> int:
+        """Received applied-voltage samples that are non-finite or outside [0, v_max]."""
+        u = self.u[:, self._u_have]
+        return int(np.count_nonzero(~np.isfinite(u) | (u < 0) | (u > v_max)))

@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 import shutil
 from array import array
-from pathlib import Path
 
 import numpy as np
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -47,32 +46,13 @@ def malformed_feedforwards(p: dict, run: int, trial: int) -> list:
     ]
 
 
-def _bag_counts(bag: str, v_max: float, frames_expected: int):
-    """Lost and rejected frames, refused messages, unsafe applied samples, from the bag alone."""
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
-    frames = {}
-    rejected_frames = 0
-    refused = 0
-    unsafe = 0
-    played = 0
-    with AnyReader([Path(bag)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as r:
-        for conn, _t, raw in r.messages():
-            if conn.topic == "/camera/measurement":
-                meta, _, x, _ = wire.parse_measurement(r.deserialize(raw, conn.msgtype))
-                key = (meta["run"], meta["trial"], meta.get("attempt", "1"))
-                frames[key] = frames.get(key, 0) + 1
-                rejected_frames += int(np.isnan(x).any())
-            elif conn.topic == "/stage/status":
-                msg = r.deserialize(raw, conn.msgtype)
-                refused += int("rejected" in msg.message)
-            elif conn.topic == "/stage/trial_done":
-                played += 1
-            elif conn.topic == "/stage/applied_voltage":
-                _, u = wire.parse_series(r.deserialize(raw, conn.msgtype))
-                unsafe += int(np.count_nonzero(~np.isfinite(u) | (u < 0) | (u > v_max)))
-    lost = sum(frames_expected - c for c in frames.values())
-    return lost, rejected_frames, refused, unsafe, len(frames), played
+def _bag_counts(bag, frames_expected: int, v_max: float):
+    """Lost and rejected frames and unsafe applied samples of the bag's run (report.read_bag)."""
+    attempts = [td.buffer for td in bag.trials.values() if td.buffer.frames_received]
+    lost = sum(frames_expected - b.frames_received for b in attempts)
+    rejected = sum(b.rejected_frames() for b in attempts)
+    unsafe = sum(td.buffer.unsafe_applied(v_max) for td in bag.trials.values())
+    return lost, rejected, unsafe
 
 
 def _kill_hook(node, after_trial, down_s, events, progress):
@@ -141,10 +121,11 @@ def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jit
              f"{burst_trial}, {kill or 'no node'} killed during trial {kill_after + 1} ...")
     res = run_graph(path, faulty, processes=True, run_dir=run_dir, record=True, on_spin=inject)
     rates = Rates.from_params(faulty["ilc_node"])
-    lost, rejected, refused, unsafe, attempts, played = _bag_counts(
-        os.path.join(run_dir, "bag"), faulty["ilc_node"]["v_max_v"], len(rates.frame_steps))
     from .report import read_bag, summary_from_bag
-    bag_trials = [t["trial"] for t in summary_from_bag(read_bag(os.path.join(run_dir, "bag")))["trials"]]
+    bag = read_bag(os.path.join(run_dir, "bag"))  # everything below is counted from the bag alone
+    lost, rejected, unsafe = _bag_counts(bag, len(rates.frame_steps), faulty["ilc_node"]["v_max_v"])
+    refused, played = bag.refused, bag.played
+    bag_trials = [t["trial"] for t in summary_from_bag(bag)["trials"]]
     trials = faulty["ilc_node"]["trials"]
     done = [t["trial"] for t in res["trials"]]
     once = done == bag_trials == list(range(1, trials + 1))

@@ -430,6 +430,7 @@ class IlcNode(ExperimentNode):
             return
         try:
             keys = parse_keys(v.get("complete", "")) | parse_keys(v.get("recorded", ""))
+            incomplete = parse_keys(v.get("incomplete", ""))
         except ValueError:
             return self.get_logger().error(f"trial_recorder/status with unreadable trial keys: {v}")
         if boot != self.recorder_boot:
@@ -439,6 +440,8 @@ class IlcNode(ExperimentNode):
             self.recorded = set(keys)
         else:
             self.recorded |= keys
+        if self.awaiting is not None and self.awaiting["key"] in incomplete and self.awaiting["key"] not in keys:
+            return self._take_back("trial_recorder did not get all of this trial's messages", repeat=True)
         self._check()
 
     def _check_recorded(self):

@@ -39,6 +39,8 @@ class BagRun:
     trials: dict = field(default_factory=dict)   # (trial, attempt) -> TrialData
     counts: dict = field(default_factory=dict)   # topic -> messages in the bag (all runs)
     malformed: int = 0                           # recorded messages that belong to no trial
+    played: int = 0                              # trial attempts the stage reported done (stage/trial_done)
+    refused: int = 0                             # feedforwards the stage refused (stage/status "rejected")
 
     @property
     def completed(self):
@@ -61,7 +63,7 @@ def read_bag(path: str) -> BagRun:
     with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         for conn, _t, raw in reader.messages():
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
-            if conn.topic in ("/clock", "/stage/status", "/estimator/status", "/ilc/status", "/sim/exposure",
+            if conn.topic in ("/clock", "/estimator/status", "/ilc/status", "/sim/exposure",
                               "/stage/camera_trigger", "/camera/image_raw"):
                 continue
             msgs.append((conn.topic, reader.deserialize(raw, conn.msgtype)))
@@ -86,6 +88,10 @@ def read_bag(path: str) -> BagRun:
         return out.trials[key]
 
     for topic, m in msgs:
+        if topic == "/stage/status":
+            out.refused += int("rejected" in m.message)
+            continue
+        out.played += int(topic == "/stage/trial_done")
         try:
             _take(out, topic, m, trial_of)
         except (wire.WireError, ValueError, KeyError):

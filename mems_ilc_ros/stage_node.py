@@ -136,9 +136,12 @@ class StageNode(ExperimentNode):
         if self._ready:
             return True
         topics = ("stage/applied_voltage", "stage/ground_truth", "stage/trial_done", "sim/exposure")
-        if all(self.count_subscribers(t) > 0 for t in topics):
-            self._seen_readers = self._seen_readers or time.monotonic()
-            self._ready = time.monotonic() - self._seen_readers > 0.3
+        counts = tuple(self.count_subscribers(t) for t in topics)
+        if min(counts) > 0:
+            # every reader there and none more coming: the counts stayed the same for 0.3 s
+            if self._seen_readers is None or self._seen_readers[0] != counts:
+                self._seen_readers = (counts, time.monotonic())
+            self._ready = time.monotonic() - self._seen_readers[1] > 0.3
         return self._ready
 
     def _tick(self):

@@ -59,8 +59,9 @@ _QOS = {t: q for t, _c, q in TOPICS + (IMAGES,)}
 # what the ledger decodes to tell when a trial is wholly in the bag (recording.py)
 LEDGER_TOPICS = ("camera/measurement", "stage/ground_truth", "stage/applied_voltage", "estimator/estimate",
                  "estimator/beta", "ilc/metrics")
-ANNOUNCE_AFTER = ("stage/ground_truth", "camera/measurement", "ilc/metrics")
+ANNOUNCE_AFTER = LEDGER_TOPICS  # every publisher of what a trial needs in the bag, matched
 KILLED = ".killed"  # an unfinished bag moved aside while its messages are taken over
+INCOMPLETE_AFTER_S = 1.0  # a trial still short of messages this long after its metrics is reported incomplete
 
 
 def qos_of(topic):
@@ -95,6 +96,7 @@ class TrialRecorder(ExperimentNode):
         self._seen_metrics = set()
         self._dirty = False
         self._announced = False
+        self._short_since = {}  # trial key -> when its metrics were found with messages missing
         self._writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()
         try:
@@ -201,19 +203,39 @@ class TrialRecorder(ExperimentNode):
         self._dirty = False
 
     def _tick(self):
-        if self._announced or self._writer is None:
+        if self._writer is None:
             return
-        waited = time.monotonic() - self._started
-        matched = all(self.count_publishers(t) > 0 for t in ANNOUNCE_AFTER)
-        if (matched and waited > 0.5) or waited > 5.0:
-            self._announced = True
-            self._publish_status("recording", [])
+        now = time.monotonic()
+        if not self._announced:
+            waited = now - self._started
+            matched = all(self.count_publishers(t) > 0 for t in ANNOUNCE_AFTER)
+            if (matched and waited > 0.5) or waited > 5.0:
+                self._announced = True
+                self._publish_status("recording", [])
+            return
+        # a trial whose messages did not all reach the recorder (say, sent before it was matched)
+        # never becomes complete: say so, and ilc_node plays it again
+        short = self.ledger.waiting()
+        for key in list(self._short_since):
+            if key not in short:
+                del self._short_since[key]
+        late = []
+        for key, missing in short.items():
+            since = self._short_since.setdefault(key, now)
+            if since is not None and now - since > INCOMPLETE_AFTER_S:
+                late.append(key)
+                self._short_since[key] = None  # reported once
+                self.get_logger().warn(f"trial {key[1]} attempt {key[2]} (run {key[0]}) lacks messages in the "
+                                       f"bag: {missing}")
+        if late:
+            self._publish_status("incomplete", [], incomplete=late)
 
-    def _publish_status(self, message, keys):
-        self.pub_status.publish(wire.status_msg("trial_recorder", wire.OK, message, {
+    def _publish_status(self, message, keys, incomplete=()):
+        self.pub_status.publish(wire.status_msg("trial_recorder", wire.WARN if incomplete else wire.OK, message, {
             "path": self.path, "boot": self.boot, "ilc_metrics": len(self.ledger.complete),
             "messages": sum(self.counts.values()), "recorded": format_keys(keys),
-            "complete": format_keys(self.ledger.complete) if message == "recording" else ""}))
+            "complete": format_keys(self.ledger.complete) if message == "recording" else "",
+            "incomplete": format_keys(incomplete)}))
 
     def close(self):
         """Write metadata.yaml and the MCAP summary; safe to call twice."""

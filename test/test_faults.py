@@ -143,8 +143,9 @@ def test_recorder_killed_mid_trial_and_restarted_loses_no_trial_from_the_bag(tmp
     r = run_kill(str(out), "trial_recorder", seed=3, after_trial=3, progress=lambda _line: None)
     assert [e[0] for e in r["events"]] == ["killed", "restarted"] and r["mid_trial"]
     assert [t["trial"] for t in r["summary"]["trials"]] == list(range(1, 16)) == r["bag_trials"]
-    assert r["attempts"][4] == 2 and r["summary"]["trials"][3]["attempts"] == 2
-    assert all(a == 1 for j, a in r["attempts"].items() if j != 4)
+    assert r["attempts"][4] >= 2  # the trial under way was played again
+    # the bag's attempt of each trial is the one summary.json reports
+    assert [r["attempts"][t["trial"]] for t in r["summary"]["trials"]] == [t["attempts"] for t in r["summary"]["trials"]]
     for a, b in zip(r["summary"]["trials"], r["from_bag"]["trials"]):
         for k in ("rms_10hz_um", "rms_100hz_um", "rms_estimator_um", "beta"):
             assert abs(a[k] - b[k]) <= 1e-9, (a["trial"], k)

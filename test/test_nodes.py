@@ -323,6 +323,12 @@ def test_ilc_counts_a_trial_only_once_the_recorder_has_it_on_disk(tmp_path):
         recorder("recorded", "B", recorded=f"{run}:2:3")
         assert ros.spin_until(lambda: len(ff) == 5 and len(ilc.records) == 2, 5)
         assert [r.attempts for r in ilc.records] == [1, 3]
+        # the recorder says trial 3 reached it incomplete: played again at once, the step undone
+        _play(pubs, sim, rates, ff[-1])
+        assert ros.spin_until(lambda: len(metrics) == 5, 5) and len(ilc.learner.measured) == 3
+        recorder("incomplete", "B", incomplete=f"{run}:3:1")
+        assert ros.spin_until(lambda: len(ff) == 6, 5)
+        assert wire.parse_series(ff[-1])[0]["attempt"] == "2" and len(ilc.learner.measured) == 2
         assert wire.status_values(metrics[-1])["record_frames"] == str(len(rates.frame_steps))
 
 

@@ -136,3 +136,47 @@ def test_the_recorder_never_overwrites_a_finished_bag_and_takes_over_an_unfinish
     with AnyReader([Path(bag)]) as r:
         topics = [c.topic for c, _t, _raw in r.messages()]
     assert topics.count("/camera/measurement") == 3 and topics.count("/estimator/estimate") == 1
+
+
+def test_the_recorder_reports_a_trial_whose_messages_never_all_arrived(tmp_path):
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.serialization import serialize_message
+
+    from conftest import small_params
+    from mems_ilc_ros.graph import write_param_file
+    from mems_ilc_ros.trial_recorder import TrialRecorder
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    p = small_params()
+    p["trial_recorder"]["bag_path"] = str(tmp_path / "bag")
+    pfile = write_param_file(p, str(tmp_path / "p.yaml"))
+    ctx = Context()
+    rclpy.init(context=ctx, args=["--ros-args", "--params-file", pfile], domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+    rec = TrialRecorder(context=ctx)
+    got = []
+    rec.create_subscription(DiagnosticStatus, "trial_recorder/status", got.append, wire.STATUS_QOS)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(rec)
+    try:
+        used = record_counts(frames=3, truth=10, applied=20, estimates=1, betas=1)
+        msgs = _trial_messages(1, 2)[1:]  # frame 0 never reached the recorder
+        msgs.append(("ilc/metrics", metrics_msg(1, _summary(2), used)))
+        for topic, m in msgs:
+            name = rec.resolve_topic_name(topic)
+            conn, rel, cls = rec._conns[name]
+            rec._file(conn, name, rel, cls, serialize_message(m), 5)
+        rec._announced = True
+        end = time.monotonic() + 5
+        while time.monotonic() < end and not any(g.message == "incomplete" for g in got):
+            ex.spin_once(timeout_sec=0.05)
+        inc = [wire.status_values(g) for g in got if g.message == "incomplete"]
+        assert inc and parse_keys(inc[0]["incomplete"]) == {(1, 2, 1)}
+        assert rec.ledger.waiting() == {(1, 2, 1): {"frames": 1}}
+    finally:
+        ex.shutdown()
+        rec.destroy_node()
+        rclpy.try_shutdown(context=ctx)
