@@ -222,8 +222,8 @@ def main(argv=None) -> int:
     fa = sub.add_parser("faults", help="experiment D with faults injected, beside a fault-free run")
     fa.add_argument("--out", default="runs/faults")
     fa.add_argument("--seed", type=int, default=0)
-    fa.add_argument("--kill", default="ilc_node", choices=("stage_node", "camera_node", "estimator_node", "ilc_node",
-                                                         "trial_recorder", "none"), help="node to SIGKILL and restart mid-run")
+    fa.add_argument("--kill", default="ilc_node", help="node to SIGKILL and restart mid-run",
+                    choices=("stage_node", "camera_node", "estimator_node", "ilc_node", "trial_recorder", "none"))
     fa.add_argument("--kill-each", action="store_true", help="also kill and restart each node in a run of its own")
     fa.set_defaults(func=cmd_faults)
     so = sub.add_parser("soak", help="many trials of experiment D in one process, RSS along the way")

@@ -114,12 +114,11 @@ class IlcNode(ExperimentNode):
         path = self.p["state_file"]
         if not path:
             return
-        lr = self.learner
-        state = {"version": STATE_VERSION, "run": self.run, "state": self.state, "trial": self.trial, "attempt": self.attempt,
-                 "u": None if self.u is None else self.u.tolist(), "records": len(self.records),
+        state = {"version": STATE_VERSION, "run": self.run, "state": self.state, "trial": self.trial,
+                 "attempt": self.attempt, "u": None if self.u is None else self.u.tolist(), "records": len(self.records),
                  "pending_metrics": pending_metrics, "pending_record": pending_record,
                  "beta_last": None if self.beta_last is None else self.beta_last.tolist(),
-                 "learner": lr.state()}
+                 "learner": self.learner.state()}
         tmp = f"{path}.tmp"
         with open(tmp, "w") as fh:
             json.dump(state, fh)

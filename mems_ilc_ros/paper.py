@@ -115,8 +115,9 @@ def table(results: dict, seeds: list) -> tuple[str, bool]:
     if arrays:
         lines += ["", "Arrays of stages in one 1280x1024 frame (devices with their own gain, shape error, wear and "
                   "reference phase; figures per device, over the devices and seeds):", "",
-                  "| exp | devices | gain correction | ILC | total RMS, mean (um) | worst device, mean over seeds (um) | "
-                  "estimator RMS, mean (um) | trials to within 10 % of the final level |", "|---|---|---|---|---|---|---|---|"]
+                  "| exp | devices | gain correction | ILC | total RMS, mean (um) | worst device, mean over seeds "
+                  "(um) | estimator RMS, mean (um) | trials to within 10 % of the final level |",
+                  "|---|---|---|---|---|---|---|---|"]
         for exp in arrays:
             runs = results[exp.key]
             per = np.array([[st["rms_100hz_um"] for st in r["final"]["stages"]] for r in runs])  # (seeds, n)

@@ -145,7 +145,8 @@ def test_recorder_killed_mid_trial_and_restarted_loses_no_trial_from_the_bag(tmp
     assert [t["trial"] for t in r["summary"]["trials"]] == list(range(1, 16)) == r["bag_trials"]
     assert r["attempts"][4] >= 2  # the trial under way was played again
     # the bag's attempt of each trial is the one summary.json reports
-    assert [r["attempts"][t["trial"]] for t in r["summary"]["trials"]] == [t["attempts"] for t in r["summary"]["trials"]]
+    trials = r["summary"]["trials"]
+    assert [r["attempts"][t["trial"]] for t in trials] == [t["attempts"] for t in trials]
     for a, b in zip(r["summary"]["trials"], r["from_bag"]["trials"]):
         for k in ("rms_10hz_um", "rms_100hz_um", "rms_estimator_um", "beta"):
             assert abs(a[k] - b[k]) <= 1e-9, (a["trial"], k)

@@ -18,7 +18,8 @@ def _summary(trial, attempt=1):
 def _trial_messages(run, trial, frames=3, truth_chunks=2, attempt=1):
     meta = {"run": run, "trial": trial, "attempt": attempt, "t0_ns": 0, "rate_hz": 100.0}
     out = [("camera/measurement", wire.measurement_msg(dict(meta, frame=f), 0, [1.0], [0.9])) for f in range(frames)]
-    out += [("stage/ground_truth", wire.series_msg(dict(meta, start=5 * c), np.zeros((1, 5)))) for c in range(truth_chunks)]
+    out += [("stage/ground_truth", wire.series_msg(dict(meta, start=5 * c), np.zeros((1, 5))))
+            for c in range(truth_chunks)]
     out += [("stage/applied_voltage", wire.series_msg(dict(meta, start=0), np.zeros((1, 20))))]
     out += [("estimator/estimate", wire.series_msg(dict(meta, start=0), np.zeros((1, 21)))),
             ("estimator/beta", wire.series_msg(dict(meta, start=0), np.ones((1, 1))))]
