@@ -47,7 +47,7 @@ class EstimatorNode(ExperimentNode):
         self.estimator = estimator_from_params(self.p)
 
     def _buffer(self, meta) -> tuple:
-        key = (wire.meta_int(meta, "run"), wire.meta_int(meta, "trial"), int(meta.get("attempt", 1)))
+        key = wire.trial_key(meta)
         if key not in self._buffers:
             self._buffers[key] = TrialBuffer(self.p["n_stages"], self.rates)
         return key, self._buffers[key]

@@ -267,8 +267,7 @@ class IlcNode(ExperimentNode):
 
     # ---- data of the current trial
     def _mine(self, meta) -> bool:
-        return (self.state == "running" and wire.meta_int(meta, "run") == self.run
-                and wire.meta_int(meta, "trial") == self.trial and int(meta.get("attempt", 1)) == self.attempt)
+        return self.state == "running" and wire.trial_key(meta) == (self.run, self.trial, self.attempt)
 
     def _guard(self, what, fn):
         try:

@@ -21,10 +21,6 @@ ONCE = {"estimator/estimate": "estimates", "estimator/beta": "betas"}
 NEEDS = ("frames", "truth", "applied", "estimates", "betas")
 
 
-def trial_key(meta: dict) -> tuple[int, int, int]:
-    return wire.meta_int(meta, "run"), wire.meta_int(meta, "trial"), int(meta.get("attempt", 1))
-
-
 def record_counts(frames: int, truth: int, applied: int, estimates: int, betas: int) -> dict:
     """The record_* values ilc/metrics carries: what the trial's learning used."""
     return {f"record_{k}": v for k, v in zip(NEEDS, (frames, truth, applied, estimates, betas))}
@@ -48,13 +44,13 @@ class TrialLedger:
         try:
             if topic == "camera/measurement":
                 meta, _t, _x, _s = wire.parse_measurement(msg)
-                self._entry(trial_key(meta))["frames"].add(wire.meta_int(meta, "frame"))
+                self._entry(wire.trial_key(meta))["frames"].add(wire.meta_int(meta, "frame"))
             elif topic in SERIES:
                 meta, values = wire.parse_series(msg)
-                self._entry(trial_key(meta))[SERIES[topic]][wire.meta_int(meta, "start")] = values.shape[1]
+                self._entry(wire.trial_key(meta))[SERIES[topic]][wire.meta_int(meta, "start")] = values.shape[1]
             elif topic in ONCE:
                 meta, _v = wire.parse_series(msg)
-                self._entry(trial_key(meta))[ONCE[topic]] += 1
+                self._entry(wire.trial_key(meta))[ONCE[topic]] += 1
             elif topic == "ilc/metrics":
                 v = wire.status_values(msg)
                 key = (int(v["run"]), int(v["trial"]), int(v.get("attempts", 1)))
@@ -84,8 +80,11 @@ class TrialLedger:
 
     def waiting(self) -> dict:
         """Keys whose metrics arrived but whose data is not all written yet, with what is missing."""
-        return {key: {k: need[k] - self.counts(key)[k] for k in NEEDS if self.counts(key)[k] < need[k]}
-                for key, need in self._need.items()}
+        out = {}
+        for key, need in self._need.items():
+            have = self.counts(key)
+            out[key] = {k: need[k] - have[k] for k in NEEDS if have[k] < need[k]}
+        return out
 
 
 def format_keys(keys) -> str:

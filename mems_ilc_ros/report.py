@@ -82,7 +82,7 @@ def read_bag(path: str) -> BagRun:
     def trial_of(m) -> TrialData | None:
         if int(m.get("run", -1)) != run:
             return None
-        key = (int(m["trial"]), int(m.get("attempt", 1)))
+        key = wire.trial_key(m)[1:]
         if key not in out.trials:
             out.trials[key] = TrialData(key[0], key[1], TrialBuffer(n, rates))
         return out.trials[key]

@@ -18,7 +18,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from std_msgs.msg import Float64MultiArray, Header
 
 from . import wire
-from .core.experiment import StageSim
+from .core.experiment import StageSim, refusal
 from .core.plant import InputError
 from .node_common import ExperimentNode, run_node
 
@@ -73,8 +73,7 @@ class StageNode(ExperimentNode):
     def _on_feedforward(self, msg: Float64MultiArray):
         try:
             meta, u = wire.parse_series(msg)
-            run, trial = wire.meta_int(meta, "run"), wire.meta_int(meta, "trial")
-            attempt = int(meta.get("attempt", 1))
+            run, trial, attempt = wire.trial_key(meta)
             rate = wire.meta_float(meta, "rate_hz")
         except wire.WireError as exc:
             self._reject(str(exc), {})
@@ -86,13 +85,9 @@ class StageNode(ExperimentNode):
             return self._reject(f"shape {u.shape}, expected {(self.p['n_stages'], rates.steps)}", meta)
         if trial < 1:
             return self._reject(f"trial index {trial} < 1", meta)
-        bad = int(np.count_nonzero(~np.isfinite(u)))
-        if bad:
-            return self._reject(f"{bad} non-finite samples", meta)
-        if self.p["interlock_policy"] == "reject":
-            out = int(np.count_nonzero((u < 0) | (u > self.p["v_max_v"])))
-            if out:
-                return self._reject(f"{out} samples outside [0, {self.p['v_max_v']}] V (interlock_policy reject)", meta)
+        reason = refusal(u, self.p["v_max_v"], self.p["interlock_policy"])
+        if reason:  # before it can take the place of a good feedforward waiting to be played
+            return self._reject(reason, meta)
         if (run, trial, attempt) in self._played:
             return  # a latched copy of what was already played
         reason = self._out_of_sequence(run, trial, attempt)

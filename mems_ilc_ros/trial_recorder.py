@@ -86,9 +86,9 @@ class TrialRecorder(ExperimentNode):
     def __init__(self, **kwargs):
         super().__init__("trial_recorder", **kwargs)
         path = self.p["bag_path"] or time.strftime(f"mems_ilc_{self.p['experiment'] or 'run'}_%Y%m%d_%H%M%S")
-        recovered = []
+        recovered, killed = [], None
         if os.path.exists(path) or os.path.exists(path + KILLED):
-            recovered = self._take_over(path)
+            recovered, killed = self._take_over(path)
         self.path = path
         self.boot = uuid.uuid4().hex[:12]
         self.counts = {}
@@ -108,8 +108,8 @@ class TrialRecorder(ExperimentNode):
                 self._conns[name] = (self._writer.add_connection(name, ros_type_name(cls), typestore=typestore,
                                                                  offered_qos_profiles=[bag_qos(qos)]), topic, cls)
                 self.counts[name] = 0
-            if recovered:
-                self._write_recovered(recovered)
+            if killed:
+                self._write_recovered(recovered, killed)
             for name, (conn, topic, cls) in self._conns.items():
                 self.create_subscription(cls, topic, self._writer_for(conn, name, topic, cls), qos_of(topic), raw=True)
             self.pub_status = self.create_publisher(DiagnosticStatus, "trial_recorder/status", wire.STATUS_QOS)
@@ -124,7 +124,7 @@ class TrialRecorder(ExperimentNode):
 
     # ---- a bag left unfinished by a killed recorder
     def _take_over(self, path):
-        """Messages of the unfinished bag at path (moved aside first); a finished bag is never touched."""
+        """(messages, where the unfinished bag at path was moved); a finished bag is never touched."""
         killed = path + KILLED
         if os.path.exists(killed):
             # an earlier take-over was itself cut short: the original messages are all in `killed`
@@ -138,10 +138,9 @@ class TrialRecorder(ExperimentNode):
         messages, note = read_unfinished(killed)
         self.get_logger().warn(f"{path} was left unfinished (recorder killed): {len(messages)} messages "
                                f"recovered ({note}); recording goes on in the same bag")
-        self._killed = killed
-        return messages
+        return messages, killed
 
-    def _write_recovered(self, messages):
+    def _write_recovered(self, messages, killed):
         skipped = 0
         for topic, t_ns, raw in messages:
             entry = self._conns.get(topic)
@@ -152,7 +151,7 @@ class TrialRecorder(ExperimentNode):
             self._file(conn, topic, rel, cls, raw, t_ns)
         self.ledger.ready()
         self._flush()
-        shutil.rmtree(self._killed)  # every message is in the new bag, on disk
+        shutil.rmtree(killed)  # every message is in the new bag, on disk
         if skipped:
             self.get_logger().warn(f"{skipped} recovered messages of topics this recorder does not record: dropped")
 

@@ -77,6 +77,11 @@ def meta_int(meta: dict, key: str) -> int:
         raise WireError(f"meta needs an integer {key!r}, got {meta}") from None
 
 
+def trial_key(meta: dict) -> tuple[int, int, int]:
+    """(run, trial, attempt) that a message's meta names; attempt 1 when it says none."""
+    return meta_int(meta, "run"), meta_int(meta, "trial"), int(meta.get("attempt", 1))
+
+
 def meta_float(meta: dict, key: str) -> float:
     try:
         return float(meta[key])

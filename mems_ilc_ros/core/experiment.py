@@ -54,6 +54,19 @@ class Rates:
         return np.arange(0, self.steps + 1, self.n_per_truth)
 
 
+def refusal(u: np.ndarray, v_max: float, interlock_policy: str) -> str | None:
+    """Why the interlock refuses the whole input u, or None: non-finite samples always, samples outside
+    [0, v_max] with policy reject (policy clip clips them instead)."""
+    bad = int(np.count_nonzero(~np.isfinite(u)))
+    if bad:
+        return f"{bad} non-finite samples: trial refused"
+    if interlock_policy == "reject":
+        out = int(np.count_nonzero((u < 0) | (u > v_max)))
+        if out:
+            return f"{out} samples outside [0, {v_max}] V: trial refused (interlock_policy reject)"
+    return None
+
+
 @dataclass
 class StageSim:
     """What stage_node runs: the true stage, the trigger instants and the exposure positions."""
@@ -82,12 +95,9 @@ class StageSim:
     def run(self, u, trial: int) -> TrialTruth:
         """The interlock first: with policy reject, any sample outside [0, v_max] refuses the trial."""
         u = np.atleast_2d(np.asarray(u, dtype=float))
-        if not np.all(np.isfinite(u)):
-            raise InputError(f"{int(np.count_nonzero(~np.isfinite(u)))} non-finite samples: trial refused")
-        if self.interlock_policy == "reject":
-            bad = int(np.count_nonzero((u < 0) | (u > self.stage.v_max)))
-            if bad:
-                raise InputError(f"{bad} samples outside [0, {self.stage.v_max}] V: trial refused (policy reject)")
+        reason = refusal(u, self.stage.v_max, self.interlock_policy)
+        if reason:
+            raise InputError(reason)
         return self.stage.run(u, trial)
 
     def exposure(self, truth: TrialTruth, trial: int, frame: int, attempt: int = 1) -> np.ndarray:
@@ -267,7 +277,7 @@ class Learner:
         for i in range(len(rms)):
             if self.frozen_stages[i]:
                 continue
-            past = [m[i] for m in self.measured]
+            past = [m[i] for m in self.measured[-(n + 1):]]  # all the guard looks at
             if clamped[i]:
                 self.frozen_stages[i] = "beta left its bounds"
             elif (n and len(past) > n and all(past[-j] > past[-j - 1] for j in range(1, n + 1))
