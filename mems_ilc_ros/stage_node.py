@@ -50,6 +50,7 @@ class StageNode(ExperimentNode):
         self._played = set()        # (run, trial, attempt) already played
         self._trial = None          # the trial being played
         self._last = None           # (run, trial, attempt) last played
+        self._sim_stale = False     # parameters changed during a trial: rebuild before the next one
         self._ready = False         # readers matched since start-up
         self._seen_readers = None
         rtf = self.p["real_time_factor"]
@@ -58,7 +59,9 @@ class StageNode(ExperimentNode):
         self._status(wire.OK, "idle", {})
 
     def params_changed(self):
-        if self._trial is None:
+        # a trial under way keeps the model it started with; the change applies from the next trial
+        self._sim_stale = self._trial is not None
+        if not self._sim_stale:
             self.sim = StageSim.from_params(self.p)
 
     def _status(self, level, message, values):
@@ -109,6 +112,8 @@ class StageNode(ExperimentNode):
                 f"attempt {last_attempt})")
 
     def _start_trial(self, run: int, trial: int, attempt: int, u: np.ndarray):
+        if self._sim_stale:
+            self.sim, self._sim_stale = StageSim.from_params(self.p), False
         try:
             truth = self.sim.run(u, trial)
         except InputError as exc:  # nothing reaches the stage; the last good trial stays the last played

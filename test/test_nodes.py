@@ -75,6 +75,13 @@ def test_stage_plays_a_trial_and_never_applies_unsafe_voltages(ros):
     assert ros.spin_until(lambda: any("interlock_policy reject" in s.message for s in status))
     ros.spin_until(lambda: False, 0.3)
     assert len(done) == 1  # nothing of the rejected trials was played
+    # a parameter set while a trial plays applies from the next trial, not never
+    stage._trial = {"playing": True}
+    assert stage.set_parameters([Parameter("true_gain", value=0.9)])[0].successful
+    assert stage.sim.stage.params.gain == sp["true_gain"]
+    stage._trial = None
+    assert stage._start_trial(1, 2, 1, np.full((1, rates.steps), 4.0))
+    assert stage.sim.stage.params.gain == 0.9
 
 
 # ---------------------------------------------------------------- camera_node
