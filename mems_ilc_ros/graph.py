@@ -26,6 +26,7 @@ from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
 from . import wire
+from .core.auth import create_key_file
 from .core.params import GRAPH_NODES, NODES
 from .ilc_node import summary_from_metrics
 
@@ -224,6 +225,11 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
         params["trial_recorder"]["bag_path"] = os.path.abspath(os.path.join(run_dir, "bag"))
     params["trial_recorder"]["record"] = bool(record)
     names = GRAPH_NODES + (("trial_recorder",) if record else ())
+    key_file = os.path.join(run_dir, "auth.key")  # the run's key: only its own nodes can drive the stage
+    if not os.path.exists(key_file):
+        create_key_file(key_file)
+    for node in params:
+        params[node]["auth_key_file"] = os.path.abspath(key_file)
     pfile = write_param_file(params, os.path.join(run_dir, "graph_params.yaml"))
     if domain_id is None:
         domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0"))

@@ -8,6 +8,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
+from .core import auth
 from .core.params import ParamError, check_consistency, node_schema
 
 
@@ -58,6 +59,8 @@ class ExperimentNode(Node):
             if reason:
                 raise ParamError(f"{self.get_name()}: {reason}")
         check_consistency(self.p)
+        # the run's key: tags every message this node publishes and checks every one it acts on
+        self.key = auth.load_key(self.p["auth_key_file"]) if self.p["auth_key_file"] else None
         self.add_on_set_parameters_callback(self._on_set)
 
     def _on_set(self, params) -> SetParametersResult:
@@ -97,7 +100,7 @@ def run_node(node_cls, args=None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ParamError, ValueError) as exc:
+    except (ParamError, ValueError) as exc:  # auth.AuthError is a ValueError
         print(f"{node_cls.__name__}: error: {exc}", file=sys.stderr)
         code = 2
     finally:

@@ -28,7 +28,10 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
+from .core import auth
+
 UM = 1e-6  # metres per micrometre
+MAC = "mac"  # the key of a message's tag (core/auth.py): the last meta token / key value
 
 # A trial's feedforward: a late subscriber still gets the last one.
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -51,6 +54,23 @@ SENSOR_QOS = qos_profile_sensor_data
 
 class WireError(ValueError):
     """A message that does not follow the conventions above."""
+
+
+class AuthFailure(WireError):
+    """A message without the run's tag, or with a wrong one: not from a node of this run."""
+
+
+def _split_mac(text: str):
+    """(text without its trailing ' mac=<tag>', tag or None)."""
+    head, sep, tail = text.rpartition(f" {MAC}=")
+    if not sep or " " in tail:
+        return text, None
+    return head, tail
+
+
+def _check_tag(key, tag_hex, what, *parts):
+    if key is not None and not auth.verify(key, tag_hex, *parts):
+        raise AuthFailure(f"{what}: {'no' if not tag_hex else 'wrong'} tag (not from a node of this run)")
 
 
 def encode_meta(meta: dict) -> str:
@@ -89,22 +109,26 @@ def meta_float(meta: dict, key: str) -> float:
         raise WireError(f"meta needs a number {key!r}, got {meta}") from None
 
 
-def series_msg(meta: dict, values: np.ndarray, scale: float = 1.0) -> Float64MultiArray:
-    """values (n, K) in core units times scale (e.g. UM for um -> m)."""
+def series_msg(meta: dict, values: np.ndarray, scale: float = 1.0, key: bytes | None = None) -> Float64MultiArray:
+    """values (n, K) in core units times scale (e.g. UM for um -> m); tagged with key (core/auth.py)."""
     values = np.atleast_2d(np.asarray(values, dtype=float))
     n, k = values.shape
+    data = np.ascontiguousarray(values * scale if scale != 1.0 else values).tobytes()
+    label = encode_meta(meta)
+    if key is not None:
+        label += f" {MAC}={auth.tag(key, label, f'{n}x{k}', data)}"
     msg = Float64MultiArray()
-    msg.layout.dim = [MultiArrayDimension(label=encode_meta(meta), size=1, stride=n * k),
+    msg.layout.dim = [MultiArrayDimension(label=label, size=1, stride=n * k),
                       MultiArrayDimension(label="stage", size=n, stride=k),
                       MultiArrayDimension(label="sample", size=k, stride=1)]
     msg.layout.data_offset = 0
-    data = values * scale if scale != 1.0 else values
-    msg.data = array("d", np.ascontiguousarray(data).tobytes())
+    msg.data = array("d", data)
     return msg
 
 
-def parse_series(msg: Float64MultiArray, scale: float = 1.0):
-    """(meta, values (n, K)) with values divided by scale; WireError on a malformed layout."""
+def parse_series(msg: Float64MultiArray, scale: float = 1.0, key: bytes | None = None):
+    """(meta, values (n, K)) with values divided by scale; WireError on a malformed layout,
+    AuthFailure when key is given and the tag is missing or wrong."""
     dims = msg.layout.dim
     if len(dims) != 3 or dims[1].label != "stage" or dims[2].label != "sample" or dims[0].size != 1:
         raise WireError("series layout must be [meta(1), stage(n), sample(K)]")
@@ -112,10 +136,12 @@ def parse_series(msg: Float64MultiArray, scale: float = 1.0):
     data = np.frombuffer(msg.data, dtype=float) if len(msg.data) else np.zeros(0)
     if msg.layout.data_offset != 0 or data.size != n * k:
         raise WireError(f"series holds {data.size} values, layout says {n} x {k}")
+    label, tag_hex = _split_mac(dims[0].label)
+    _check_tag(key, tag_hex, "series", label, f"{n}x{k}", data.tobytes())
     values = data.reshape(n, k)
     if scale != 1.0:
         values = values / scale
-    return decode_meta(dims[0].label), values
+    return decode_meta(label), values
 
 
 def stamp_ns(stamp) -> int:
@@ -126,39 +152,79 @@ def set_stamp(stamp, ns: int):
     stamp.sec, stamp.nanosec = divmod(int(ns), 1_000_000_000)
 
 
-def measurement_msg(meta: dict, t_ns: int, x_um, score) -> JointState:
+def measurement_msg(meta: dict, t_ns: int, x_um, score, key: bytes | None = None) -> JointState:
     msg = JointState()
     set_stamp(msg.header.stamp, t_ns)
-    msg.header.frame_id = encode_meta(meta)
     x_um = np.asarray(x_um, dtype=float)
+    pos = (x_um * UM).tobytes()
+    eff = np.asarray(score, dtype=float).tobytes()
+    text = encode_meta(meta)
+    if key is not None:
+        text += f" {MAC}={auth.tag(key, text, str(int(t_ns)), pos, eff)}"
+    msg.header.frame_id = text
     msg.name = [f"stage{i}" for i in range(len(x_um))]
-    msg.position = array("d", (x_um * UM).tobytes())
-    msg.effort = array("d", np.asarray(score, dtype=float).tobytes())
+    msg.position = array("d", pos)
+    msg.effort = array("d", eff)
     return msg
 
 
-def parse_measurement(msg: JointState):
-    """(meta, t_ns, x_um (n,) NaN where rejected, score (n,))."""
+def parse_measurement(msg: JointState, key: bytes | None = None):
+    """(meta, t_ns, x_um (n,) NaN where rejected, score (n,)); AuthFailure as parse_series."""
     x = np.frombuffer(msg.position, dtype=float) if len(msg.position) else np.zeros(0)
     score = np.frombuffer(msg.effort, dtype=float) if len(msg.effort) else np.zeros(0)
     if len(msg.name) != x.size or score.size != x.size:
         raise WireError("measurement needs one position and one score per stage name")
-    return decode_meta(msg.header.frame_id), stamp_ns(msg.header.stamp), x / UM, score
+    text, tag_hex = _split_mac(msg.header.frame_id)
+    t_ns = stamp_ns(msg.header.stamp)
+    _check_tag(key, tag_hex, "measurement", text, str(t_ns), x.tobytes(), score.tobytes())
+    return decode_meta(text), t_ns, x / UM, score
 
 
-def status_msg(name: str, level: int, message: str, values: dict) -> DiagnosticStatus:
+def trigger_msg(meta: dict, t_ns: int, key: bytes | None = None):
+    """A camera trigger: std_msgs/Header stamped at the trigger instant, meta in frame_id."""
+    from std_msgs.msg import Header
+    text = encode_meta(meta)
+    if key is not None:
+        text += f" {MAC}={auth.tag(key, text, str(int(t_ns)))}"
+    hdr = Header(frame_id=text)
+    set_stamp(hdr.stamp, t_ns)
+    return hdr
+
+
+def parse_trigger(msg, key: bytes | None = None):
+    """(meta, t_ns) of a camera trigger; AuthFailure as parse_series."""
+    text, tag_hex = _split_mac(msg.frame_id)
+    t_ns = stamp_ns(msg.stamp)
+    _check_tag(key, tag_hex, "camera trigger", text, str(t_ns))
+    return decode_meta(text), t_ns
+
+
+def _status_parts(msg: DiagnosticStatus, kvs) -> list:
+    return [msg.name, str(level_of(msg)), msg.message] + [f"{kv.key}={kv.value}" for kv in kvs]
+
+
+def status_msg(name: str, level: int, message: str, values: dict, key: bytes | None = None) -> DiagnosticStatus:
     msg = DiagnosticStatus()
     msg.level = bytes([level]) if isinstance(level, int) else level
     msg.name = name
     msg.message = message
     msg.hardware_id = "mems_ilc_ros"
-    msg.values = [KeyValue(key=str(k), value=(repr(float(v)) if isinstance(v, (float, np.floating)) else str(v)))
-                  for k, v in values.items()]
+    kvs = [KeyValue(key=str(k), value=(repr(float(v)) if isinstance(v, (float, np.floating)) else str(v)))
+           for k, v in values.items()]
+    if key is not None:
+        kvs.append(KeyValue(key=MAC, value=auth.tag(key, *_status_parts(msg, kvs))))
+    msg.values = kvs
     return msg
 
 
-def status_values(msg: DiagnosticStatus) -> dict:
-    return {kv.key: kv.value for kv in msg.values}
+def status_values(msg: DiagnosticStatus, key: bytes | None = None) -> dict:
+    """The key values (without the tag); AuthFailure when key is given and the tag is missing or wrong."""
+    kvs = list(msg.values)
+    tag_hex = None
+    if kvs and kvs[-1].key == MAC:
+        tag_hex = kvs.pop().value
+    _check_tag(key, tag_hex, f"status from {msg.name!r}", *_status_parts(msg, kvs))
+    return {kv.key: kv.value for kv in kvs}
 
 
 def level_of(msg: DiagnosticStatus) -> int:

@@ -1,10 +1,11 @@
 """Shared fixtures. Each pytest-xdist worker gets its own ROS_DOMAIN_ID so parallel graph tests
-do not cross-talk (equal topic names in one domain would); set before rclpy is imported."""
+do not cross-talk (equal topic names in one domain would); set before rclpy is imported.
+MEMS_ILC_TEST_DOMAIN_BASE (default 40) moves the whole range, for two suites run side by side."""
 import os
 
 _worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
 _index = int("".join(ch for ch in _worker if ch.isdigit()) or 0)
-os.environ["ROS_DOMAIN_ID"] = str(40 + _index)
+os.environ["ROS_DOMAIN_ID"] = str(int(os.environ.get("MEMS_ILC_TEST_DOMAIN_BASE", "40")) + _index)
 
 import pytest  # noqa: E402
 
@@ -43,7 +44,14 @@ class RosHarness:
 
         from mems_ilc_ros.graph import write_param_file
 
+        from mems_ilc_ros.core.auth import create_key_file
+
         self.params = params if params is not None else small_params()
+        self.key_file = create_key_file(str(tmp_path / "auth.key"))
+        for values in self.params.values():
+            values.setdefault("auth_key_file", self.key_file)
+            if not values["auth_key_file"]:
+                values["auth_key_file"] = self.key_file
         self.param_file = write_param_file(self.params, str(tmp_path / "params.yaml"))
         self.context = Context()
         rclpy.init(context=self.context, args=["--ros-args", "--params-file", self.param_file],

@@ -77,6 +77,10 @@ SHARED = [
     _p("ground_truth_rate_hz", 100.0, "rate of the ground-truth samples used for scoring", positive=True),
     _p("duration_s", 2.0, "length of one trial", positive=True, max=3600.0),
     _p("v_max_v", 10.0, "upper voltage limit of the actuators (the lower limit is 0 V)", positive=True, max=60.0),
+    _p("auth_key_file", "", "the run's key (core/auth.py): every message is tagged with it and every tag checked; "
+       "a file of the user's, mode 0600 (`mems-ilc key PATH` makes one). Empty: no tags", read_only=True),
+    _p("allow_unauthenticated", False, "stage_node: run without a key, so that any process on the ROS domain can "
+       "get a feedforward played (for a bench with no other user only)", read_only=True),
 ]
 
 STAGE = [
