@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .core.experiment import METRIC_KEYS, run_core
+from .core.learner import METRIC_KEYS
+
+from .core.runner import run_core
 
 NOISE_OFF = {"camera_node": {"jitter_um": 0.0, "read_noise_dn": 0.0, "shot_noise_gain": 0.0,
                              "drop_rate": 0.0, "occlusion_rate": 0.0},

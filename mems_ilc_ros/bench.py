@@ -82,7 +82,7 @@ def bench_vision():
 
 
 def bench_experiment_d(processes: bool):
-    from .core.experiment import run_core
+    from .core.runner import run_core
     from .core.params import load_experiment
     from .graph import run_graph
     from .paper import config_dir
@@ -118,7 +118,7 @@ def bench_experiment_d(processes: bool):
 def bench_scaling(sizes=(1, 4, 16, 64)):
     """Arrays of stages in one frame: matching per frame, estimator + ILC per trial, graph RTF."""
     from .core.estimator import Estimator, EstimatorParams
-    from .core.experiment import Learner
+    from .core.learner import Learner
     from .core.params import load_experiment
     from .core.rng import stream
     from .core.vision import Camera, CameraParams

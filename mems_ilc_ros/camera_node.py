@@ -9,36 +9,13 @@ match is published with position NaN, never as a position.
 """
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 
 import numpy as np
-from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import Float64MultiArray, Header
 
 from . import wire
-from .core.experiment import camera_from_params
+from .core.build import camera_from_params
 from .node_common import ExperimentNode, run_node
-
-
-def image_msg(frame: np.ndarray, t_ns: int, frame_id: str = "camera") -> Image:
-    msg = Image()
-    wire.set_stamp(msg.header.stamp, t_ns)
-    msg.header.frame_id = frame_id
-    msg.height, msg.width = frame.shape
-    msg.encoding = "mono8"
-    msg.is_bigendian = 0
-    msg.step = frame.shape[1]
-    msg.data = frame.tobytes()
-    return msg
-
-
-def image_array(msg: Image) -> np.ndarray:
-    if msg.encoding not in ("mono8", "8UC1"):
-        raise wire.WireError(f"image encoding {msg.encoding!r} is not mono8")
-    data = np.frombuffer(msg.data, dtype=np.uint8)
-    if msg.step < msg.width or data.size < msg.step * msg.height:
-        raise wire.WireError("image data shorter than height x step")
-    return data[:msg.step * msg.height].reshape(msg.height, msg.step)[:, :msg.width]
 
 
 class CameraNode(ExperimentNode):
@@ -47,13 +24,14 @@ class CameraNode(ExperimentNode):
     def __init__(self, **kwargs):
         super().__init__("camera_node", **kwargs)
         self.camera = camera_from_params(self.p)
-        self.pub_meas = self.create_publisher(JointState, "camera/measurement", wire.STREAM_QOS)
-        self.pub_image = self.create_publisher(Image, "camera/image_raw", wire.SENSOR_QOS)
+        self.pub_meas = wire.publisher(self, "camera/measurement")
+        self.pub_image = wire.publisher(self, "camera/image_raw")
         self._triggers = OrderedDict()  # stamp_ns -> meta, for frames from a real camera
-        self.create_subscription(Float64MultiArray, "sim/exposure", self._on_exposure, wire.STREAM_QOS)
+        self.refused = Counter()        # messages without the run's tag, by topic
+        wire.subscribe(self, "sim/exposure", self._on_exposure)
         if not self.p["render"]:  # match a real camera's frames, paired with the triggers (read at start-up)
-            self.create_subscription(Header, "stage/camera_trigger", self._on_trigger, wire.STREAM_QOS)
-            self.create_subscription(Image, self.p["image_topic"], self._on_image, wire.SENSOR_QOS)
+            wire.subscribe(self, "stage/camera_trigger", self._on_trigger)
+            wire.subscribe(self, "camera/image_raw", self._on_image, topic=self.p["image_topic"])
         self.frames = 0
         self.rejected = 0
 
@@ -66,15 +44,18 @@ class CameraNode(ExperimentNode):
             self.rejected += int((~match.accepted).sum())
             self.get_logger().warn(f"frame {meta}: rejected: {'; '.join(r for r in match.reasons if r)}")
         self.pub_meas.publish(wire.measurement_msg(meta, t_ns, np.where(match.accepted, match.x_um, np.nan),
-                                                   match.score))
+                                                   match.score, key=self.key))
 
-    def _on_exposure(self, msg: Float64MultiArray):
+    def _on_exposure(self, msg):
         if not self.p["render"]:
             return
         try:
-            meta, x_um = wire.parse_series(msg, wire.UM)
+            meta, x_um = wire.parse_series(msg, wire.UM, key=self.key)
             trial, frame = wire.meta_int(meta, "trial"), wire.meta_int(meta, "frame")
             t_ns = wire.meta_int(meta, "t0_ns") + int(round(frame * 1e9 / self.p["camera_rate_hz"]))
+        except wire.AuthFailure:
+            self.refused["tag_sim/exposure"] += 1
+            return
         except wire.WireError as exc:
             self.get_logger().error(f"bad exposure message: {exc}")
             return
@@ -84,26 +65,31 @@ class CameraNode(ExperimentNode):
             self.get_logger().warn(f"trial {trial} frame {frame}: frame lost (drop_rate {self.p['drop_rate']})")
             return
         if self.p["publish_images"]:
-            self.pub_image.publish(image_msg(img, t_ns))
+            self.pub_image.publish(wire.image_msg(img, t_ns))
         self._publish({"run": meta["run"], "trial": trial, "attempt": attempt, "frame": frame}, t_ns, match)
 
-    def _on_trigger(self, msg: Header):
-        self._triggers[wire.stamp_ns(msg.stamp)] = msg.frame_id
+    def _on_trigger(self, msg):
+        try:
+            meta, t_ns = wire.parse_trigger(msg, key=self.key)
+        except wire.WireError:
+            self.refused["tag_stage/camera_trigger"] += 1
+            return
+        self._triggers[t_ns] = meta
         while len(self._triggers) > 1000:
             self._triggers.popitem(last=False)
 
-    def _on_image(self, msg: Image):
+    def _on_image(self, msg):
         t_ns = wire.stamp_ns(msg.header.stamp)
-        frame_id = self._triggers.get(t_ns)
-        if frame_id is None:
+        meta = self._triggers.get(t_ns)
+        if meta is None:
             self.get_logger().warn(f"frame stamped {t_ns} ns matches no camera trigger: dropped")
             return
         try:
-            img = image_array(msg)
+            img = wire.image_array(msg)
         except wire.WireError as exc:
             self.get_logger().error(f"bad image: {exc}")
             return
-        self._publish(wire.decode_meta(frame_id), t_ns, self.camera.matcher.match(img))
+        self._publish(meta, t_ns, self.camera.matcher.match(img))
 
 
 def main(args=None):

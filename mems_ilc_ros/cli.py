@@ -19,7 +19,7 @@ def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: 
     overrides = {"seed": seed} if seed is not None else None
     params = load_experiment(config, overrides)
     if backend == "core":
-        from .core.experiment import run_core
+        from .core.runner import run_core
         summary = run_core(params, progress)
     else:
         from .graph import run_graph
@@ -124,7 +124,7 @@ def cmd_paper(ns) -> int:
 def cmd_arrays(ns) -> int:
     """An array against its devices run alone: equal with the noise off, within the noise with it on."""
     from .arrays import agreement_table, compare, max_difference, noise_off, single_stage
-    from .core.experiment import run_core
+    from .core.runner import run_core
     seeds = [int(s) for s in ns.seeds.split(",")]
     params = load_experiment(ns.config)
     n = params["ilc_node"]["n_stages"]

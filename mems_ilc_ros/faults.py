@@ -88,7 +88,7 @@ def _resilient(params: dict, out: str):
 def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jitter_s=5e-4, burst_trial=3,
                kill="ilc_node", kill_after=7, kill_each=False, progress=print) -> dict:
     """Experiment D, one process per node, with every fault at once; beside a fault-free run."""
-    from .core.experiment import Rates
+    from .core.rates import Rates
     from .graph import run_graph
 
     path = os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")

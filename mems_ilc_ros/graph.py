@@ -28,7 +28,7 @@ from std_srvs.srv import Trigger
 from . import wire
 from .core.auth import create_key_file
 from .core.params import GRAPH_NODES, NODES
-from .ilc_node import summary_from_metrics
+from .wire import summary_from_metrics
 
 PACKAGE = "mems_ilc_ros"
 

@@ -16,20 +16,17 @@ from pathlib import Path
 
 from . import wire
 
+from .core.trial_cycle import USED_KEYS as NEEDS, record_counts  # noqa: F401 (record_counts: the inverse)
+
 SERIES = {"stage/ground_truth": "truth", "stage/applied_voltage": "applied"}
 ONCE = {"estimator/estimate": "estimates", "estimator/beta": "betas"}
-NEEDS = ("frames", "truth", "applied", "estimates", "betas")
-
-
-def record_counts(frames: int, truth: int, applied: int, estimates: int, betas: int) -> dict:
-    """The record_* values ilc/metrics carries: what the trial's learning used."""
-    return {f"record_{k}": v for k, v in zip(NEEDS, (frames, truth, applied, estimates, betas))}
 
 
 class TrialLedger:
     """Per (run, trial, attempt): what has been written, what ilc_node used, and what is complete."""
 
-    def __init__(self):
+    def __init__(self, key: bytes | None = None):
+        self.key = key        # the run's key: a message without its tag belongs to no trial
         self._have = {}       # key -> {"frames": set, "truth": {start: m}, "applied": {start: m}, ...}
         self._need = {}       # key -> {need: count} once its ilc/metrics arrived
         self.complete = []    # keys wholly in the bag, in the order they became so
@@ -43,17 +40,17 @@ class TrialLedger:
         """File one written message (decoded); messages that name no trial are ignored."""
         try:
             if topic == "camera/measurement":
-                meta, _t, _x, _s = wire.parse_measurement(msg)
+                meta, _t, _x, _s = wire.parse_measurement(msg, key=self.key)
                 self._entry(wire.trial_key(meta))["frames"].add(wire.meta_int(meta, "frame"))
             elif topic in SERIES:
-                meta, values = wire.parse_series(msg)
+                meta, values = wire.parse_series(msg, key=self.key)
                 self._entry(wire.trial_key(meta))[SERIES[topic]][wire.meta_int(meta, "start")] = values.shape[1]
             elif topic in ONCE:
-                meta, _v = wire.parse_series(msg)
+                meta, _v = wire.parse_series(msg, key=self.key)
                 self._entry(wire.trial_key(meta))[ONCE[topic]] += 1
             elif topic == "ilc/metrics":
-                v = wire.status_values(msg)
-                key = (int(v["run"]), int(v["trial"]), int(v.get("attempts", 1)))
+                v = wire.status_values(msg, key=self.key)
+                key = wire.metrics_key(v)
                 if key not in self._need and key not in self.complete:
                     self._need[key] = {k: int(v.get(f"record_{k}", 0)) for k in NEEDS}
         except (wire.WireError, ValueError, KeyError):
@@ -85,18 +82,6 @@ class TrialLedger:
             have = self.counts(key)
             out[key] = {k: need[k] - have[k] for k in NEEDS if have[k] < need[k]}
         return out
-
-
-def format_keys(keys) -> str:
-    return ",".join(f"{r}:{t}:{a}" for r, t, a in keys)
-
-
-def parse_keys(text: str) -> set:
-    out = set()
-    for part in filter(None, (text or "").split(",")):
-        r, t, a = part.split(":")
-        out.add((int(r), int(t), int(a)))
-    return out
 
 
 def unfinished_bag(path: str) -> bool:

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from . import wire
-from .assembly import TrialBuffer
-from .core.experiment import Rates
+from .core.assembly import TrialBuffer
+from .core.rates import Rates
 from .core.metrics import trial_metrics
 
 
@@ -40,7 +40,7 @@ class BagRun:
     counts: dict = field(default_factory=dict)   # topic -> messages in the bag (all runs)
     malformed: int = 0                           # recorded messages that belong to no trial
     played: int = 0                              # trial attempts the stage reported done (stage/trial_done)
-    refused: int = 0                             # feedforwards the stage refused (stage/status "rejected")
+    refused: int = 0                             # feedforward refusals the stage reported (stage/status refused)
 
     @property
     def completed(self):
@@ -89,7 +89,7 @@ def read_bag(path: str) -> BagRun:
 
     for topic, m in msgs:
         if topic == "/stage/status":
-            out.refused += int("rejected" in m.message)
+            out.refused += int(bool(wire.status_values(m).get("refused")))
             continue
         out.played += int(topic == "/stage/trial_done")
         try:

@@ -33,7 +33,8 @@ from std_msgs.msg import Float64MultiArray, Header
 
 from . import wire
 from .node_common import ExperimentNode, run_node
-from .recording import TrialLedger, format_keys, read_unfinished, unfinished_bag
+from .recording import TrialLedger, read_unfinished, unfinished_bag
+from .wire import format_keys
 
 # topic, message class, rosbags type name, QoS of the subscription
 TOPICS = (
@@ -92,7 +93,7 @@ class TrialRecorder(ExperimentNode):
         self.path = path
         self.boot = uuid.uuid4().hex[:12]
         self.counts = {}
-        self.ledger = TrialLedger()
+        self.ledger = TrialLedger(self.key)
         self._seen_metrics = set()
         self._dirty = False
         self._announced = False
@@ -234,7 +235,7 @@ class TrialRecorder(ExperimentNode):
             "path": self.path, "boot": self.boot, "ilc_metrics": len(self.ledger.complete),
             "messages": sum(self.counts.values()), "recorded": format_keys(keys),
             "complete": format_keys(self.ledger.complete) if message == "recording" else "",
-            "incomplete": format_keys(incomplete)}))
+            "incomplete": format_keys(incomplete)}, key=self.key))
 
     def close(self):
         """Write metadata.yaml and the MCAP summary; safe to call twice."""

@@ -20,6 +20,7 @@ written with repr, so they read back exactly).
 from __future__ import annotations
 
 from array import array
+from dataclasses import dataclass
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
@@ -29,6 +30,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from .core import auth
+from .core.learner import METRIC_KEYS
+from .core.trial_cycle import TrialId
 
 UM = 1e-6  # metres per micrometre
 MAC = "mac"  # the key of a message's tag (core/auth.py): the last meta token / key value
@@ -50,6 +53,66 @@ RESULTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000, reliabili
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SENSOR_QOS = qos_profile_sensor_data
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One topic of the graph: its type, the QoS its publisher offers and its readers ask for, who
+    publishes it and who reads it ("driver" is mems-ilc's own node, "sim" nodes use sim time)."""
+
+    name: str
+    type: type
+    qos: QoSProfile
+    sub_qos: QoSProfile
+    publisher: str
+    subscribers: tuple
+    what: str
+    recorded: bool = True
+
+
+def _topics():
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Header
+    F, D = Float64MultiArray, DiagnosticStatus
+    S, L, LS, R, ST = STREAM_QOS, LATCHED_QOS, LATCHED_SUB_QOS, RESULTS_QOS, STATUS_QOS
+    rows = [
+        ("ilc/feedforward", F, L, LS, "ilc_node", ("stage_node", "estimator_node"), "the trial's input u_j (V)"),
+        ("ilc/reference", F, L, LS, "ilc_node", (), "the run's reference r(k) (m) and its rates"),
+        ("ilc/metrics", D, R, R, "ilc_node", ("driver",), "a trial's scores (m), beta, refused counts"),
+        ("ilc/status", D, ST, ST, "ilc_node", ("driver",), "the cycle's state and phase, refused counts"),
+        ("stage/applied_voltage", F, S, S, "stage_node", ("estimator_node", "ilc_node"), "u(k) as applied (V)"),
+        ("stage/ground_truth", F, S, S, "stage_node", ("ilc_node",), "the simulated device's x at f_g (m)"),
+        ("stage/camera_trigger", Header, S, S, "stage_node", (), "trigger instants (stamp), frame ids"),
+        ("sim/exposure", F, S, S, "stage_node", ("camera_node",), "tip positions over each exposure (m)"),
+        ("stage/trial_done", D, S, S, "stage_node", ("estimator_node", "ilc_node"), "a trial played, interlock counts"),
+        ("stage/status", D, ST, ST, "stage_node", ("ilc_node", "driver"), "state, limits, refused counts, boot"),
+        ("camera/measurement", JointState, S, S, "camera_node", ("estimator_node", "ilc_node"),
+         "matched positions (m, NaN: rejected) and scores at the trigger stamps"),
+        ("camera/image_raw", Image, SENSOR_QOS, SENSOR_QOS, "camera_node", (), "rendered frames (mono8)"),
+        ("estimator/estimate", F, S, S, "estimator_node", ("ilc_node",), "x(k|K_f) at f_i (m), eq. 18-19"),
+        ("estimator/beta", F, S, S, "estimator_node", ("ilc_node",), "beta per stage (eq. 21) and its flags"),
+        ("estimator/mean_residual", F, S, S, "estimator_node", (), "mean residual of eq. 20 (m)"),
+        ("estimator/status", D, ST, ST, "estimator_node", ("driver",), "frames used, beta passes"),
+        ("trial_recorder/status", D, ST, ST, "trial_recorder", ("ilc_node", "driver"), "trials on disk"),
+        ("/clock", Clock, S, S, "stage_node", ("sim",), "sim time"),
+    ]
+    return {r[0]: Topic(*r, recorded=r[0] != "camera/image_raw") for r in rows}
+
+
+TOPICS = _topics()
+
+
+def publisher(node, name: str):
+    """node's publisher of topic `name`, with the table's type and QoS."""
+    t = TOPICS[name]
+    return node.create_publisher(t.type, name, t.qos)
+
+
+def subscribe(node, name: str, callback, topic: str | None = None):
+    """node's subscription to `name` (on `topic` when remapped), with the table's type and QoS."""
+    t = TOPICS[name]
+    return node.create_subscription(t.type, topic or name, callback, t.sub_qos)
 
 
 class WireError(ValueError):
@@ -97,9 +160,30 @@ def meta_int(meta: dict, key: str) -> int:
         raise WireError(f"meta needs an integer {key!r}, got {meta}") from None
 
 
-def trial_key(meta: dict) -> tuple[int, int, int]:
+def trial_key(meta: dict) -> TrialId:
     """(run, trial, attempt) that a message's meta names; attempt 1 when it says none."""
-    return meta_int(meta, "run"), meta_int(meta, "trial"), int(meta.get("attempt", 1))
+    try:
+        attempt = int(meta.get("attempt", 1))
+    except ValueError:
+        raise WireError(f"meta needs an integer 'attempt', got {meta}") from None
+    return TrialId(meta_int(meta, "run"), meta_int(meta, "trial"), attempt)
+
+
+def format_keys(keys) -> str:
+    """Trial keys as text: 'run:trial:attempt,...' (trial_recorder/status)."""
+    return ",".join(f"{r}:{t}:{a}" for r, t, a in keys)
+
+
+def parse_keys(text: str) -> set:
+    """The inverse of format_keys; WireError on a malformed key."""
+    out = set()
+    for part in filter(None, (text or "").split(",")):
+        try:
+            r, t, a = part.split(":")
+            out.add(TrialId(int(r), int(t), int(a)))
+        except ValueError:
+            raise WireError(f"trial key {part!r} is not run:trial:attempt") from None
+    return out
 
 
 def meta_float(meta: dict, key: str) -> float:
@@ -233,3 +317,97 @@ def level_of(msg: DiagnosticStatus) -> int:
 
 
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
+
+
+# ---- beta (estimator/beta): beta per stage, with the estimator's flags as values
+def beta_msg(base: dict, beta, correction: bool, clamped, key: bytes | None = None) -> Float64MultiArray:
+    flags = ",".join(str(int(bool(c))) for c in np.atleast_1d(clamped))
+    return series_msg(dict(base, correction=int(bool(correction)), clamped=flags),
+                      np.asarray(beta, dtype=float)[:, None], key=key)
+
+
+def parse_beta(msg: Float64MultiArray, key: bytes | None = None):
+    """(meta, beta (n,), correction, clamped (n,) bool)."""
+    meta, b = parse_series(msg, key=key)
+    try:
+        clamped = np.array([int(c) for c in str(meta.get("clamped", "")).split(",") if c], dtype=bool)
+    except ValueError:
+        raise WireError(f"beta flags {meta.get('clamped')!r} are not 0/1 per stage") from None
+    if clamped.size != b.shape[0]:
+        clamped = np.zeros(b.shape[0], bool) if not clamped.size else clamped
+    return meta, b[:, 0].copy(), meta.get("correction") == "1", clamped
+
+
+# ---- per-trial metrics (ilc/metrics): the summary of a trial in SI key values
+def metrics_msg(run: int, summary: dict, record: dict | None = None, key: bytes | None = None) -> DiagnosticStatus:
+    """A trial's summary (um) as SI key/values: <metric>_m, beta, s<i>/<metric>_m per stage, the cycle's
+    refused_* counts, and record: what the trial's learning used (record_* counts, for the recorder)."""
+    values = {"run": run, "trial": summary["trial"], "attempts": summary["attempts"], "learning": summary["learning"],
+              "interlock_clipped": summary["interlock_clipped"], **(record or {})}
+    values.update({k: v for k, v in summary.items() if k.startswith("refused_")})
+
+    def put(prefix, d):
+        for name in METRIC_KEYS:
+            v = d[name]
+            values[prefix + name[:-3] + "_m"] = "none" if v is None else float(v) * UM
+        values[prefix + "beta"] = "none" if d["beta"] is None else float(d["beta"])
+
+    put("", summary)
+    for i, st in enumerate(summary.get("stages", [])):
+        put(f"s{i}/", st)
+    return status_msg("ilc_node", OK, f"trial {summary['trial']}", values, key=key)
+
+
+def summary_from_metrics(msg: DiagnosticStatus, key: bytes | None = None) -> dict:
+    """The inverse of metrics_msg: a trial summary in um, as summary.json holds it."""
+    v = status_values(msg, key=key)
+
+    def get(prefix):
+        out = {}
+        for name in METRIC_KEYS:
+            raw = v[prefix + name[:-3] + "_m"]
+            out[name] = None if raw == "none" else float(raw) / UM
+        out["beta"] = None if v[prefix + "beta"] == "none" else float(v[prefix + "beta"])
+        return out
+
+    try:
+        out = {"trial": int(v["trial"]), "attempts": int(v["attempts"]), "learning": v["learning"],
+               "interlock_clipped": int(v["interlock_clipped"])}
+        out.update(get(""))
+        out.update({k: int(val) for k, val in v.items() if k.startswith("refused_")})
+        stages = []
+        while f"s{len(stages)}/beta" in v:
+            stages.append(get(f"s{len(stages)}/"))
+    except (KeyError, ValueError) as exc:
+        raise WireError(f"ilc/metrics without a readable {exc}") from None
+    if stages:
+        out["stages"] = stages
+    return out
+
+
+def metrics_key(values: dict) -> TrialId:
+    """The trial an ilc/metrics message reports: its attempts count is the attempt that completed it."""
+    return TrialId(int(values["run"]), int(values["trial"]), int(values.get("attempts", 1)))
+
+
+# ---- images (camera/image_raw)
+def image_msg(frame: np.ndarray, t_ns: int, frame_id: str = "camera"):
+    from sensor_msgs.msg import Image
+    msg = Image()
+    set_stamp(msg.header.stamp, t_ns)
+    msg.header.frame_id = frame_id
+    msg.height, msg.width = frame.shape
+    msg.encoding = "mono8"
+    msg.is_bigendian = 0
+    msg.step = frame.shape[1]
+    msg.data = frame.tobytes()
+    return msg
+
+
+def image_array(msg) -> np.ndarray:
+    if msg.encoding not in ("mono8", "8UC1"):
+        raise WireError(f"image encoding {msg.encoding!r} is not mono8")
+    data = np.frombuffer(msg.data, dtype=np.uint8)
+    if msg.step < msg.width or data.size < msg.step * msg.height:
+        raise WireError("image data shorter than height x step")
+    return data[:msg.step * msg.height].reshape(msg.height, msg.step)[:, :msg.width]

@@ -5,7 +5,8 @@ import pytest
 from conftest import small_params
 from mems_ilc_ros.arrays import (agreement_table, compare, max_difference, noise_off, per_stage, single_stage,
                                  with_shared, with_values)
-from mems_ilc_ros.core.experiment import Learner, run_core
+from mems_ilc_ros.core.learner import Learner
+from mems_ilc_ros.core.runner import run_core
 
 
 def array_params(n=3, law="p_type", model="affine", trials=4, seed=3):

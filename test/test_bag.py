@@ -10,7 +10,7 @@ from collections import Counter
 import pytest
 
 from conftest import small_params
-from mems_ilc_ros.core.experiment import Rates
+from mems_ilc_ros.core.rates import Rates
 from mems_ilc_ros.graph import run_graph
 from mems_ilc_ros.report import read_bag, report, summary_from_bag
 

@@ -5,7 +5,7 @@ import pytest
 
 from conftest import small_params
 from mems_ilc_ros import cli
-from mems_ilc_ros.core.experiment import run_core
+from mems_ilc_ros.core.runner import run_core
 from mems_ilc_ros.paper import EXPERIMENTS, TOLERANCE
 
 

@@ -3,9 +3,10 @@ import numpy as np
 import pytest
 
 from conftest import small_params
-from mems_ilc_ros.core.experiment import Learner, TrialError, run_core
+from mems_ilc_ros.core.learner import Learner
+from mems_ilc_ros.core.runner import TrialError, run_core
 from mems_ilc_ros.core.plant import InputError
-from mems_ilc_ros.core.experiment import StageSim
+from mems_ilc_ros.core.stage_sim import StageSim
 from mems_ilc_ros.core.vision import Camera, CameraParams
 from mems_ilc_ros.graph import run_graph
 from test_graph import assert_same
@@ -86,7 +87,7 @@ def test_too_few_good_frames_repeat_the_trial_with_the_same_input(tmp_path):
 
 def test_repeats_are_bounded():
     p = _faulty(camera_node__drop_rate=0.9, ilc_node__min_good_frames=0.9, ilc_node__max_repeats=2)
-    with pytest.raises(TrialError, match="too few good frames in 3 attempts"):
+    with pytest.raises(TrialError, match="trial 1: .*gave up after 3 attempts"):
         run_core(p)
 
 

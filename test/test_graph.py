@@ -5,7 +5,7 @@ import time
 import pytest
 
 from conftest import small_params
-from mems_ilc_ros.core.experiment import run_core
+from mems_ilc_ros.core.runner import run_core
 from mems_ilc_ros.core.params import load_experiment
 from mems_ilc_ros.graph import GraphError, run_graph
 from mems_ilc_ros.paper import EXPERIMENTS

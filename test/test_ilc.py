@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from mems_ilc_ros.core import ilc
-from mems_ilc_ros.core.experiment import Learner
+from mems_ilc_ros.core.learner import Learner
 from mems_ilc_ros.core.metrics import trial_metrics
 from mems_ilc_ros.core.plant import static_map
 

@@ -11,7 +11,10 @@ from std_srvs.srv import Trigger
 
 from conftest import RosHarness, small_params
 from mems_ilc_ros import wire
-from mems_ilc_ros.core.experiment import (Learner, Rates, StageSim, camera_from_params, estimator_from_params,
+from mems_ilc_ros.core.learner import Learner
+from mems_ilc_ros.core.rates import Rates
+from mems_ilc_ros.core.stage_sim import StageSim
+from mems_ilc_ros.core.build import camera_from_params, estimator_from_params
                                           frames_to_samples)
 from mems_ilc_ros.core.params import ParamError
 
@@ -110,7 +113,8 @@ def test_camera_renders_matches_and_stamps_with_the_trigger(ros):
 
 
 def test_camera_matches_frames_from_another_driver(tmp_path):
-    from mems_ilc_ros.camera_node import CameraNode, image_msg
+    from mems_ilc_ros.camera_node import CameraNode
+    from mems_ilc_ros.wire import image_msg
     p = small_params(camera_node__render=False, camera_node__image_topic="driver/image")
     with RosHarness(tmp_path, p) as h:
         h.add(CameraNode(context=h.context))
@@ -187,7 +191,8 @@ def test_estimator_waits_for_missing_frames_then_runs_with_what_it_has(tmp_path)
 
 # ---------------------------------------------------------------- ilc_node
 def test_ilc_node_runs_a_trial_cycle_like_the_core(ros):
-    from mems_ilc_ros.ilc_node import IlcNode, summary_from_metrics
+    from mems_ilc_ros.ilc_node import IlcNode
+    from mems_ilc_ros.wire import summary_from_metrics
     ilc = ros.add(IlcNode(context=ros.context))
     peer = ros.node("peer")
     ip = ros.params["ilc_node"]

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from mems_ilc_ros import wire
-from mems_ilc_ros.ilc_node import metrics_msg
-from mems_ilc_ros.recording import (TrialLedger, format_keys, parse_keys, read_unfinished, record_counts,
+from mems_ilc_ros.wire import metrics_msg
+from mems_ilc_ros.wire import format_keys, parse_keys
+from mems_ilc_ros.recording import (TrialLedger, read_unfinished, record_counts,
                                     unfinished_bag)
 
 

@@ -244,6 +244,7 @@ class EstimateResult:
     mean_residual: np.ndarray  # (n,) um, mean of eq. 20 at the final beta
     passes: np.ndarray         # (n,) beta search passes
     notes: list                # per stage: why the search stopped ("" when it converged)
+    clamped: np.ndarray = None  # (n,) bool: beta left [beta_min, beta_max] and was held at the bound
     beta_slope: np.ndarray | None = None  # (n,) 1/V, beta_model affine
     acc: tuple | None = None   # affine: accumulated residual normal equations (N (n,2,2), q (n,2))
 
@@ -291,6 +292,7 @@ class Estimator:
         mean_res = np.zeros(n)
         passes = np.zeros(n, int)
         notes = [""] * n
+        clamped = np.zeros(n, bool)
         masks = np.isfinite(y)
         if not p.use_first_frame:
             masks[:, 0] = False  # x(0) comes from eq. 8-9 (the stage starts at rest)
@@ -309,10 +311,11 @@ class Estimator:
                 free = p.x0_um * G.a_pow  # eq. 8: the initial estimate's free decay
             yy = y0[idx]
             if p.beta_correction and affine:
-                beta[idx], slope[idx], acc_n[idx], acc_q[idx], g_notes = self._beta_affine(
+                beta[idx], slope[idx], acc_n[idx], acc_q[idx], g_notes, clamped[idx] = self._beta_affine(
                     G, yy, s[idx], s1[idx], free, beta[idx], slope[idx], acc_n[idx], acc_q[idx])
             elif p.beta_correction:
-                beta[idx], passes[idx], g_notes = self._beta_search(G, u[idx], yy, s[idx], free, beta[idx])
+                beta[idx], passes[idx], g_notes, clamped[idx] = self._beta_search(G, u[idx], yy, s[idx], free,
+                                                                                  beta[idx])
             else:
                 g_notes = None
             for j, note in zip(np.arange(n)[idx], g_notes or ()):
@@ -328,8 +331,8 @@ class Estimator:
                 for j in np.arange(n)[idx]:
                     notes[j] = "no measurements: open-loop estimate"
         if affine:
-            return EstimateResult(xs, xf, beta, mean_res, passes, notes, slope, (acc_n, acc_q))
-        return EstimateResult(xs, xf, beta, mean_res, passes, notes)
+            return EstimateResult(xs, xf, beta, mean_res, passes, notes, clamped, slope, (acc_n, acc_q))
+        return EstimateResult(xs, xf, beta, mean_res, passes, notes, clamped)
 
     def _beta_affine(self, G: Gains, y, s0, s1, free, beta, slope, acc_n, acc_q):
         """beta(u) = beta + slope (u - pivot), fitted to the residuals (eq. 20) of this and earlier trials.
@@ -343,7 +346,7 @@ class Estimator:
         notes = [""] * g
         meas = G.meas
         if len(meas) < 3:
-            return beta, slope, acc_n, acc_q, ["too few frames: beta(u) kept"] * g
+            return beta, slope, acc_n, acc_q, ["too few frames: beta(u) kept"] * g, np.zeros(g, bool)
         y_m = y[:, meas]
         zero = np.zeros_like(y_m)
         res, _ = _frame_recursion(G, np.vstack([y_m, zero, zero]),
@@ -359,7 +362,7 @@ class Estimator:
         out = (beta_new < p.beta_min) | (beta_new > p.beta_max)
         for i in np.flatnonzero(out):
             notes[i] = f"beta {beta_new[i]:.4g} left [{p.beta_min}, {p.beta_max}]: clamped"
-        return np.clip(beta_new, p.beta_min, p.beta_max), slope_new, acc_n, acc_q, notes
+        return np.clip(beta_new, p.beta_min, p.beta_max), slope_new, acc_n, acc_q, notes, out
 
     def _beta_search(self, G: Gains, u, y, s, free, beta):
         """eq. 21 iterated: beta_{n+1} = beta_n + alpha ybar_n / g(u_avg), per stage."""
@@ -367,8 +370,9 @@ class Estimator:
         g_cnt = len(beta)
         notes = [""] * g_cnt
         passes = np.zeros(g_cnt, int)
+        clamped = np.zeros(g_cnt, bool)
         if len(G.meas) == 0:
-            return beta, passes, ["no measurements: beta kept"] * g_cnt
+            return beta, passes, ["no measurements: beta kept"] * g_cnt, clamped
         meas = G.meas
         y_m = y[:, meas]
         # residual is affine in beta: ybar(beta) = a - b beta (two recursions give a and b)
@@ -394,6 +398,7 @@ class Estimator:
             passes += active
             out = (beta < p.beta_min) | (beta > p.beta_max)
             if out.any():
+                clamped |= out & active
                 for i in np.flatnonzero(out & active):
                     notes[i] = f"beta {beta[i]:.4g} left [{p.beta_min}, {p.beta_max}]: clamped, search stopped"
                 beta = np.clip(beta, p.beta_min, p.beta_max)
@@ -403,4 +408,4 @@ class Estimator:
             for i in np.flatnonzero(np.abs(ybar) >= p.beta_tol_um):
                 if not notes[i]:
                     notes[i] = f"beta search hit {p.beta_max_passes} passes, |mean residual| = {abs(ybar[i]):.4g} um"
-        return beta, passes, notes
+        return beta, passes, notes, clamped

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .core.experiment import Rates
+from .rates import Rates
 
 
 class AssemblyError(ValueError):
@@ -26,7 +26,6 @@ class TrialBuffer:
         self._frames_have = np.zeros(len(rates.frame_steps), bool)
         self.done_at = None       # wall time the stage reported the trial done
         self.stage_report = {}
-        self.t0_ns = None
 
     def _check_rows(self, values, what):
         if values.shape[0] != self.n:
