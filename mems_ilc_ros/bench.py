@@ -33,15 +33,16 @@ def bench_estimator():
 
     from .core import estimator as est_mod
     from .core.estimator import Estimator, EstimatorParams
+    from .core.params import from_schema
     from .core.plant import TrueStage, TrueStageParams, static_map
 
-    st = TrueStage(1e-3, TrueStageParams(), seed=0)
+    st = TrueStage(1e-3, from_schema(TrueStageParams), seed=0)
     t = np.arange(2000) * 1e-3
     u = (4.4 + 0.6 * np.sin(2 * np.pi * 4 * t))[None, :]
     x = st.run(u, 1).x
     y = np.full((1, 2001), np.nan)
     y[0, ::100] = x[0, ::100] + 0.22 * np.random.default_rng(0).standard_normal(21)
-    p = EstimatorParams(beta_correction=True)
+    p = from_schema(EstimatorParams, beta_correction=True)
     est = Estimator(p)
     ours_warm = _best(lambda: est.run(u, y, 1.0), repeat=7, number=20)
 
@@ -69,10 +70,11 @@ def bench_estimator():
 
 
 def bench_vision():
+    from .core.params import from_schema
     from .core.rng import stream
     from .core.vision import Camera, CameraParams
 
-    cam = Camera(CameraParams(), 1, seed=0)
+    cam = Camera(from_schema(CameraParams), 1, seed=0)
     expo = np.full((1, 5), 25.0)
     frame = cam.frame(expo, 1, 0)
     match = _best(lambda: cam.matcher.match(frame), repeat=7, number=20)
@@ -119,7 +121,7 @@ def bench_scaling(sizes=(1, 4, 16, 64)):
     """Arrays of stages in one frame: matching per frame, estimator + ILC per trial, graph RTF."""
     from .core.estimator import Estimator, EstimatorParams
     from .core.experiment import Learner
-    from .core.params import load_experiment
+    from .core.params import from_schema, load_experiment
     from .core.rng import stream
     from .core.vision import Camera, CameraParams
     from .graph import run_graph
@@ -128,14 +130,14 @@ def bench_scaling(sizes=(1, 4, 16, 64)):
     path = os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")
     rows = []
     for n in sizes:
-        cam = Camera(CameraParams(), n, seed=0)
+        cam = Camera(from_schema(CameraParams), n, seed=0)
         frame = cam.renderer.render(np.full((n, 5), 25.0), stream(0, "bench"))[0]
         match = _best(lambda: cam.matcher.match(frame), repeat=3, number=3)
         params = load_experiment(path, {"seed": 0})
         for node in params.values():
             node["n_stages"] = n
         params["ilc_node"]["trials"] = 3
-        est = Estimator(EstimatorParams(beta_correction=True))
+        est = Estimator(from_schema(EstimatorParams, beta_correction=True))
         learner = Learner.from_params(params["ilc_node"], warn=lambda _m: None)
         u = np.full((n, 2000), 4.4)
         y = np.full((n, 2001), np.nan)

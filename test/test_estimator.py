@@ -3,6 +3,7 @@ import pytest
 from filterpy.kalman import KalmanFilter
 
 from mems_ilc_ros.core.estimator import Estimator, EstimatorError, EstimatorParams
+from mems_ilc_ros.core.params import ParamError, from_schema
 from mems_ilc_ros.core.plant import TrueStage, TrueStageParams, static_map
 
 
@@ -19,7 +20,7 @@ def _data(seed, steps=300, every=10, drop=()):
 def _params(**kw):
     base = dict(control_rate_hz=1000.0, q_um2=0.01, r_um2=0.05, p0_um2=0.3, x0_um=1.0, use_first_frame=True)
     base.update(kw)
-    return EstimatorParams(**base)
+    return from_schema(EstimatorParams, **base)
 
 
 @pytest.mark.parametrize("drop", [(), (50, 120, 130)])
@@ -78,7 +79,7 @@ def test_stages_with_different_frame_patterns():
 
 
 def _truth_data(gain, seed=0, noise=0.1):
-    st = TrueStage(1e-3, TrueStageParams(gain=gain, shape_slope_per_v=0.0), seed=seed)
+    st = TrueStage(1e-3, from_schema(TrueStageParams, gain=gain, shape_slope_per_v=0.0), seed=seed)
     t = np.arange(2000) * 1e-3
     u = (4.5 + 0.6 * np.sin(2 * np.pi * 4 * t))[None, :]
     tr = st.run(u, 1)
@@ -91,12 +92,13 @@ def _truth_data(gain, seed=0, noise=0.1):
 def test_beta_search_finds_a_uniform_gain_error(update):
     u, y, tr = _truth_data(0.95)
     alpha = 0.2 if update == "paper" else 1.0
-    est = Estimator(EstimatorParams(beta_correction=True, beta_update=update, r_um2=0.01, beta_alpha=alpha))
+    est = Estimator(from_schema(EstimatorParams, beta_correction=True, beta_update=update, r_um2=0.01,
+                                beta_alpha=alpha))
     res = est.run(u, y, 1.0)
     assert res.beta[0] == pytest.approx(0.95, abs=0.005)
     assert abs(res.mean_residual[0]) < 0.005
     assert res.notes == [""]
-    no = Estimator(EstimatorParams(r_um2=0.01)).run(u, y, 1.0)
+    no = Estimator(from_schema(EstimatorParams, r_um2=0.01)).run(u, y, 1.0)
     err = lambda r: np.sqrt(np.mean((r.x_smooth[0, ::10] - tr.x[0, ::10]) ** 2))  # noqa: E731
     assert err(res) < 0.3 * err(no)
 
@@ -105,49 +107,53 @@ def test_beta_search_guard_for_small_inputs():
     u = np.full((1, 2000), 0.3)  # g(0.3 V) < 0: eq. 21 would blow up
     y = np.full((1, 2001), np.nan)
     y[0, ::100] = 0.5
-    res = Estimator(EstimatorParams(beta_correction=True)).run(u, y, 1.0)
+    res = Estimator(from_schema(EstimatorParams, beta_correction=True)).run(u, y, 1.0)
     assert res.beta[0] == 1.0 and "skipped" in res.notes[0]
 
 
 def test_beta_bounds_and_pass_limit_are_reported():
     u, y, _ = _truth_data(0.95)
-    res = Estimator(EstimatorParams(beta_correction=True, beta_max_passes=1, r_um2=0.01)).run(u, y, 1.0)
+    res = Estimator(from_schema(EstimatorParams, beta_correction=True, beta_max_passes=1, r_um2=0.01)).run(
+        u, y, 1.0)
     assert "passes" in res.notes[0]
     y2 = y * 3.0
-    res2 = Estimator(EstimatorParams(beta_correction=True, beta_update="newton", beta_alpha=1.0)).run(u, y2, 1.0)
+    res2 = Estimator(from_schema(EstimatorParams, beta_correction=True, beta_update="newton",
+                                 beta_alpha=1.0)).run(u, y2, 1.0)
     assert res2.beta[0] == 2.0 and "clamped" in res2.notes[0]
 
 
 def test_no_measurements_gives_open_loop_estimate():
     u, y, _ = _truth_data(1.0)
     y[:] = np.nan
-    res = Estimator(EstimatorParams(beta_correction=True)).run(u, y, 1.0)
+    res = Estimator(from_schema(EstimatorParams, beta_correction=True)).run(u, y, 1.0)
     assert np.all(np.isfinite(res.x_smooth)) and "no measurements" in res.notes[0]
 
 
 def test_bad_input_is_a_clear_error():
-    est = Estimator(EstimatorParams())
+    est = Estimator(from_schema(EstimatorParams))
     with pytest.raises(EstimatorError, match="shape"):
         est.run(np.zeros((1, 10)), np.zeros((1, 10)), 1.0)
     with pytest.raises(EstimatorError, match="non-finite"):
         est.run(np.full((1, 10), np.nan), np.zeros((1, 11)), 1.0)
-    with pytest.raises(EstimatorError, match="q_um2"):
-        EstimatorParams(q_um2=0).validate()
+    with pytest.raises(ParamError, match="q_um2 must be > 0"):  # the schema's check, not one of its own
+        from_schema(EstimatorParams, q_um2=0)
+    with pytest.raises(ParamError, match="beta_min < 1 < beta_max"):
+        from_schema(EstimatorParams, beta_min=1.0)
 
 
 def test_affine_beta_recovers_a_voltage_dependent_gain_error():
     """beta(u) = beta + slope (u - 4.5): a true stage c h(u) (1 + s (u - 4.5)) is fitted exactly."""
-    st = TrueStage(1e-3, TrueStageParams(gain=0.97, shape_slope_per_v=0.03), seed=0)
+    st = TrueStage(1e-3, from_schema(TrueStageParams, gain=0.97, shape_slope_per_v=0.03), seed=0)
     t = np.arange(2000) * 1e-3
     u = (4.5 + 0.8 * np.sin(2 * np.pi * 4 * t))[None, :]
     tr = st.run(u, 1)
     y = np.full((1, 2001), np.nan)
     y[0, ::100] = tr.x[0, ::100] + 0.02 * np.random.default_rng(1).standard_normal(21)
-    p = EstimatorParams(beta_correction=True, beta_model="affine", r_um2=0.01)
+    p = from_schema(EstimatorParams, beta_correction=True, beta_model="affine", r_um2=0.01)
     res = Estimator(p).run(u, y, 1.0)
     assert res.beta[0] == pytest.approx(0.97, abs=0.01)
     assert res.beta_slope[0] == pytest.approx(0.97 * 0.03, abs=0.01)
-    scalar = Estimator(EstimatorParams(beta_correction=True, r_um2=0.01)).run(u, y, 1.0)
+    scalar = Estimator(from_schema(EstimatorParams, beta_correction=True, r_um2=0.01)).run(u, y, 1.0)
     err = lambda r: np.sqrt(np.mean((r.x_smooth[0, 10::10] - tr.x[0, 10::10]) ** 2))  # noqa: E731
     assert err(res) < 0.5 * err(scalar)
     again = Estimator(p).run(u, y, res.beta, res.beta_slope, res.acc)  # carried to the next trial

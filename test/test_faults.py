@@ -6,13 +6,15 @@ from conftest import small_params
 from mems_ilc_ros.core.experiment import Learner, TrialError, run_core
 from mems_ilc_ros.core.plant import InputError
 from mems_ilc_ros.core.experiment import StageSim
+from mems_ilc_ros.core.params import from_schema
 from mems_ilc_ros.core.vision import Camera, CameraParams
 from mems_ilc_ros.graph import run_graph
 from test_graph import assert_same
 
 
 def test_camera_drops_and_occludes_at_the_set_rates_and_never_invents_positions():
-    cam = Camera(CameraParams(drop_rate=0.1, occlusion_rate=0.05, width_px=400, height_px=160), 1, seed=3)
+    cam = Camera(from_schema(CameraParams, drop_rate=0.1, occlusion_rate=0.05, width_px=400, height_px=160), 1,
+                 seed=3)
     dropped = occluded = 0
     for f in range(400):
         img, m = cam.measure(np.full((1, 3), 20.0), 1, f)

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from mems_ilc_ros.core import plant
+from mems_ilc_ros.core.params import from_schema
 
 
 def test_static_map_matches_calibration_notes():
@@ -45,7 +46,7 @@ def test_interlock_counts_every_changed_sample():
 
 
 def test_true_stage_never_sees_out_of_range_input():
-    st = plant.TrueStage(1e-3, plant.TrueStageParams(), seed=1)
+    st = plant.TrueStage(1e-3, from_schema(plant.TrueStageParams), seed=1)
     u = np.full((1, 50), 50.0)
     u[0, :10] = np.nan
     tr = st.run(u, 1)
@@ -55,7 +56,7 @@ def test_true_stage_never_sees_out_of_range_input():
 
 
 def test_true_stage_fine_grid_matches_control_instants():
-    st = plant.TrueStage(1e-3, plant.TrueStageParams(pole_rad_s=95.0), seed=2)
+    st = plant.TrueStage(1e-3, from_schema(plant.TrueStageParams, pole_rad_s=95.0), seed=2)
     u = np.random.default_rng(0).uniform(2, 6, (1, 200))
     tr = st.run(u, 1)
     t = np.arange(1, 200) * 1e-3
@@ -68,7 +69,8 @@ def test_true_stage_fine_grid_matches_control_instants():
 
 
 def test_true_stage_differs_from_fit_and_wears():
-    p = plant.TrueStageParams(gain=0.97, shape_slope_per_v=0.02, wear_per_trial=0.01, contact_spread=0.01)
+    p = from_schema(plant.TrueStageParams, gain=0.97, shape_slope_per_v=0.02, wear_per_trial=0.01,
+                    contact_spread=0.01)
     st = plant.TrueStage(1e-3, p, seed=3)
     g1, g10 = st.trial_gain(1)[0], st.trial_gain(10)[0]
     assert g10 < g1 * 0.95  # nine trials of 1 % wear outweigh a 1 % contact spread
@@ -87,8 +89,8 @@ def test_nominal_model_simulates_eq3():
 
 
 def test_array_devices_have_their_own_errors_and_each_is_itself_alone():
-    p = plant.TrueStageParams(wear_per_trial=0.01, contact_spread=0.01, stage_gain_spread=0.05,
-                              stage_shape_spread_per_v=0.01, stage_wear_spread=0.5)
+    p = from_schema(plant.TrueStageParams, wear_per_trial=0.01, contact_spread=0.01, stage_gain_spread=0.05,
+                    stage_shape_spread_per_v=0.01, stage_wear_spread=0.5)
     arr = plant.TrueStage(1e-3, p, n_stages=4, seed=5)
     assert len(set(arr.stage_gain)) == 4 and len(set(arr.stage_slope)) == 4 and len(set(arr.stage_wear)) == 4
     for i in range(4):

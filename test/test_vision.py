@@ -1,12 +1,13 @@
 import numpy as np
 import pytest
 
+from mems_ilc_ros.core.params import ParamError, from_schema
 from mems_ilc_ros.core.rng import stream
 from mems_ilc_ros.core.vision import Camera, CameraParams, Matcher, Renderer, VisionError, array_layout
 
 
 def _camera(n=1, **kw):
-    return Camera(CameraParams(**kw), n, seed=7)
+    return Camera(from_schema(CameraParams, **kw), n, seed=7)
 
 
 def test_matcher_is_subpixel_accurate_without_jitter():
@@ -54,7 +55,7 @@ def test_occluded_and_low_contrast_frames_are_rejected():
     occluded[int(ry) - 40:int(ry) + 40, :] += np.uint8(3) * (np.arange(occluded.shape[1]) % 2).astype(np.uint8)
     m2 = cam.matcher.match(occluded)
     assert not m2.accepted[0]
-    low = Camera(CameraParams(pattern_dn=2.0, read_noise_dn=6.0), 1, seed=7)
+    low = Camera(from_schema(CameraParams, pattern_dn=2.0, read_noise_dn=6.0), 1, seed=7)
     _, m3 = low.measure(np.full((1, 1), 30.0), 1, 0)
     assert not m3.accepted[0]
 
@@ -75,7 +76,7 @@ def test_several_devices_in_one_frame():
 
 def test_layout_refuses_too_many_devices():
     with pytest.raises(VisionError, match="do not fit"):
-        array_layout(500, CameraParams())
+        array_layout(500, from_schema(CameraParams))
 
 
 def test_frames_are_deterministic_per_seed_trial_frame():
@@ -88,10 +89,12 @@ def test_frames_are_deterministic_per_seed_trial_frame():
 
 
 def test_bad_settings_are_clear_errors():
-    with pytest.raises(VisionError, match="um_per_px"):
-        CameraParams(um_per_px=0).validate()
-    r = Renderer(CameraParams(), np.zeros((2, 2)) + 200)
+    with pytest.raises(ParamError, match="um_per_px must be > 0"):  # the schema's check, not one of its own
+        from_schema(CameraParams, um_per_px=0)
+    with pytest.raises(ParamError, match="travel_max_um .* must exceed travel_min_um"):
+        from_schema(CameraParams, travel_min_um=10.0, travel_max_um=5.0)
+    r = Renderer(from_schema(CameraParams), np.zeros((2, 2)) + 200)
     with pytest.raises(VisionError, match="positions for 2 devices"):
         r.render(np.zeros((3, 1)), noise=False)
     with pytest.raises(VisionError, match="mono"):
-        Matcher(CameraParams(), np.zeros((1, 2)) + 200).match(np.zeros((10, 10, 3), np.uint8))
+        Matcher(from_schema(CameraParams), np.zeros((1, 2)) + 200).match(np.zeros((10, 10, 3), np.uint8))

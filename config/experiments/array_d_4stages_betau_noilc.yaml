@@ -13,7 +13,7 @@
     ground_truth_rate_hz: 100.0
     duration_s: 2.0
     v_max_v: 10.0
-stage_node:
+/**/stage_node:
   ros__parameters:
     true_gain: 0.978
     true_shape_slope_per_v: 0.015
@@ -22,11 +22,11 @@ stage_node:
     stage_gain_spread: 0.03
     stage_shape_spread_per_v: 0.005
     stage_wear_spread: 0.5
-camera_node:
+/**/camera_node:
   ros__parameters:
     um_per_px: 0.35
     jitter_um: 0.22
-estimator_node:
+/**/estimator_node:
   ros__parameters:
     q_um2: 0.0001
     r_um2: 0.0625
@@ -35,7 +35,7 @@ estimator_node:
     beta_alpha: 0.2
     beta_tol_um: 0.005
     beta_model: affine
-ilc_node:
+/**/ilc_node:
   ros__parameters:
     mode: estimator
     gamma: 0.07

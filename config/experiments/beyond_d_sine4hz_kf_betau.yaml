@@ -11,17 +11,17 @@
     ground_truth_rate_hz: 100.0
     duration_s: 2.0
     v_max_v: 10.0
-stage_node:
+/**/stage_node:
   ros__parameters:
     true_gain: 0.978
     true_shape_slope_per_v: 0.015
     wear_per_trial: 0.0002
     contact_spread: 0.001
-camera_node:
+/**/camera_node:
   ros__parameters:
     um_per_px: 0.35
     jitter_um: 0.22
-estimator_node:
+/**/estimator_node:
   ros__parameters:
     q_um2: 0.0001
     r_um2: 0.0625
@@ -30,7 +30,7 @@ estimator_node:
     beta_update: paper
     beta_alpha: 0.2
     beta_tol_um: 0.005
-ilc_node:
+/**/ilc_node:
   ros__parameters:
     mode: estimator
     ilc_law: p_type

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import ClassVar
 
 import numpy as np
 
@@ -33,45 +34,29 @@ class EstimatorError(ValueError):
 
 @dataclass(frozen=True)
 class EstimatorParams:
-    control_rate_hz: float = 1000.0
-    pole_rad_s: float = 85.0
-    q_um2: float = 1e-4           # model noise variance per step (eq. 11)
-    r_um2: float = 0.0625         # measurement noise variance (eq. 12), (0.25 um)^2
-    x0_um: float = 0.0            # eq. 8: the stage starts at rest
-    p0_um2: float = 1e-6          # eq. 9
-    beta_correction: bool = False
-    beta_update: str = "paper"    # "paper": eq. 21 as printed; "newton": exact step on the affine residual
-    beta_alpha: float = 0.2       # alpha of eq. 21
-    beta_tol_um: float = 0.005    # stop when |mean residual| < tol
-    beta_max_passes: int = 50
-    beta_min: float = 0.5
-    beta_max: float = 2.0
-    g_min_um_per_v: float = 0.5   # guard: eq. 21 divides by g(u_avg); skip when it is smaller
-    use_first_frame: bool = False  # the frame at k = 0 is exposed while the first input already acts
-    beta_model: str = "scalar"    # "scalar": eq. 21's one factor; "affine": beta(u) = beta + slope (u - pivot)
-    beta_pivot_v: float = 4.5
-    beta_forgetting: float = 0.8  # affine: weight of the earlier trials' residual equations per trial
+    """estimator_node's parameters (core/params.py: from_schema, which holds the values and their checks)."""
 
-    def validate(self):
-        checks = [
-            (self.control_rate_hz > 0, "control_rate_hz must be > 0"),
-            (self.pole_rad_s > 0, "pole_rad_s must be > 0"),
-            (self.q_um2 > 0, "q_um2 must be > 0"),
-            (self.r_um2 > 0, "r_um2 must be > 0"),
-            (self.p0_um2 >= 0, "p0_um2 must be >= 0"),
-            (self.beta_update in ("paper", "newton"), "beta_update must be 'paper' or 'newton'"),
-            (0 < self.beta_alpha <= 2, "beta_alpha must be in (0, 2]"),
-            (self.beta_tol_um > 0, "beta_tol_um must be > 0"),
-            (self.beta_max_passes >= 1, "beta_max_passes must be >= 1"),
-            (0 < self.beta_min < 1 < self.beta_max, "need 0 < beta_min < 1 < beta_max"),
-            (self.g_min_um_per_v > 0, "g_min_um_per_v must be > 0"),
-            (self.beta_model in ("scalar", "affine"), "beta_model must be 'scalar' or 'affine'"),
-            (0 <= self.beta_forgetting <= 1, "beta_forgetting must be in [0, 1]"),
-        ]
-        for ok, msg in checks:
-            if not ok:
-                raise EstimatorError(msg)
-        return self
+    SCHEMA_NODE: ClassVar[str] = "estimator_node"
+    SCHEMA_NAMES: ClassVar[dict] = {}
+
+    control_rate_hz: float
+    pole_rad_s: float
+    q_um2: float                  # model noise variance per step (eq. 11)
+    r_um2: float                  # measurement noise variance (eq. 12)
+    x0_um: float                  # eq. 8: the stage starts at rest
+    p0_um2: float                 # eq. 9
+    beta_correction: bool
+    beta_update: str              # "paper": eq. 21 as printed; "newton": exact step on the affine residual
+    beta_alpha: float             # alpha of eq. 21
+    beta_tol_um: float            # stop when |mean residual| < tol
+    beta_max_passes: int
+    beta_min: float
+    beta_max: float
+    g_min_um_per_v: float         # guard: eq. 21 divides by g(u_avg); skip when it is smaller
+    use_first_frame: bool         # the frame at k = 0 is exposed while the first input already acts
+    beta_model: str               # "scalar": eq. 21's one factor; "affine": beta(u) = beta + slope (u - pivot)
+    beta_pivot_v: float
+    beta_forgetting: float        # affine: weight of the earlier trials' residual equations per trial
 
 
 @dataclass(frozen=True)
@@ -252,7 +237,7 @@ class Estimator:
     """Kalman filter + RTS smoother + beta search for n stages at the control rate."""
 
     def __init__(self, params: EstimatorParams):
-        self.params = params.validate()
+        self.params = params
         self.dt = 1.0 / params.control_rate_hz
         self.a_d, self.b_unit = discretize(self.dt, params.pole_rad_s)
 

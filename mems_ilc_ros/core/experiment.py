@@ -13,7 +13,7 @@ import numpy as np
 from . import ilc as ilc_mod
 from .estimator import Estimator, EstimatorParams
 from .metrics import trial_metrics
-from .params import load_experiment
+from .params import from_schema, load_experiment
 from .plant import InputError, TrialTruth, TrueStage, TrueStageParams, exposure_times
 from .rng import stream
 from .references import TimeGrid, build
@@ -82,12 +82,7 @@ class StageSim:
     @classmethod
     def from_params(cls, p: dict):
         rates = Rates.from_params(p)
-        tp = TrueStageParams(gain=p["true_gain"], shape_slope_per_v=p["true_shape_slope_per_v"],
-                             shape_pivot_v=p["true_shape_pivot_v"], pole_rad_s=p["true_pole_rad_s"],
-                             wear_per_trial=p["wear_per_trial"], contact_spread=p["contact_spread"],
-                             stage_gain_spread=p["stage_gain_spread"],
-                             stage_shape_spread_per_v=p["stage_shape_spread_per_v"],
-                             stage_wear_spread=p["stage_wear_spread"])
+        tp = from_schema(TrueStageParams, p)
         stage = TrueStage(rates.grid.dt, tp, p["n_stages"], p["seed"], p["v_max_v"], p["first_stage_index"])
         return cls(rates, stage, p["exposure_s"], p["exposure_samples"], p["trigger_jitter_s"], p["seed"],
                    p["interlock_policy"])
@@ -110,19 +105,12 @@ class StageSim:
 
 
 def camera_from_params(p: dict) -> Camera:
-    cp = CameraParams(um_per_px=p["um_per_px"], width_px=p["width_px"], height_px=p["height_px"],
-                      blur_sigma_px=p["blur_sigma_px"], background_dn=p["background_dn"],
-                      pattern_dn=p["pattern_dn"], shot_noise_gain=p["shot_noise_gain"],
-                      read_noise_dn=p["read_noise_dn"], jitter_um=p["jitter_um"],
-                      score_threshold=p["score_threshold"], travel_min_um=p["travel_min_um"],
-                      travel_max_um=p["travel_max_um"], search_margin_um=p["search_margin_um"],
-                      drop_rate=p["drop_rate"], occlusion_rate=p["occlusion_rate"])
+    cp = from_schema(CameraParams, p)
     return Camera(cp, p["n_stages"], p["seed"])
 
 
 def estimator_from_params(p: dict) -> Estimator:
-    keys = EstimatorParams.__dataclass_fields__
-    return Estimator(EstimatorParams(**{k: p[k] for k in keys if k in p}))
+    return Estimator(from_schema(EstimatorParams, p))
 
 
 @dataclass

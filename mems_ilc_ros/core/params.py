@@ -1,16 +1,24 @@
 """One parameter schema for the core runner and the ROS nodes.
 
 An experiment is a ROS 2 parameter file: a `/**` block with the keys every node shares and one
-`ros__parameters` block per node. The nodes declare exactly these parameters (with descriptors
-and on-set checks built from the same entries); the core runner reads the same file through
-`load_experiment`. Unknown keys are errors that name the key.
+`ros__parameters` block per node (`/**/stage_node:` keys, so the file works in any namespace).
+The nodes declare exactly these parameters (with descriptors and on-set checks built from the
+same entries); the core runner reads the same file through `load_experiment`, and the core's
+parameter dataclasses are built from it (`from_schema`). Unknown keys are errors that name the key.
+
+A parameter set at run time either takes effect (LIVE) or is refused with the reason: every
+other parameter is read-only while the node runs.
 """
 from __future__ import annotations
 
+import dataclasses
+import re
 from dataclasses import dataclass
 from typing import Any
 
 import yaml
+
+from .plant import monotonic_limit_v
 
 NODES = ("stage_node", "camera_node", "estimator_node", "ilc_node", "trial_recorder")
 GRAPH_NODES = NODES[:4]  # the four nodes every run needs; the recorder is optional
@@ -29,7 +37,9 @@ class Param:
     max: float | None = None
     choices: tuple = ()
     positive: bool = False      # strictly > 0 (min is inclusive)
-    read_only: bool = False
+    max_reason: str = ""        # why max is the limit, appended to the refusal
+    pattern: str = ""           # a str value must match this regex (fully), or be empty
+    pattern_text: str = ""      # ... said in words
 
     @property
     def kind(self):
@@ -50,7 +60,10 @@ class Param:
             if self.min is not None and value < self.min:
                 return f"{self.name} must be >= {self.min}, got {value}"
             if self.max is not None and value > self.max:
-                return f"{self.name} must be <= {self.max}, got {value}"
+                why = f": {self.max_reason}" if self.max_reason else ""
+                return f"{self.name} must be <= {self.max:g}, got {value}{why}"
+        if self.pattern and value and not re.fullmatch(self.pattern, value):
+            return f"{self.name} {self.pattern_text}, got {value!r}"
         if self.choices and value not in self.choices:
             return f"{self.name} must be one of {', '.join(map(str, self.choices))}; got {value!r}"
         return None
@@ -65,8 +78,12 @@ def _p(*args, **kw):
     return Param(*args, **kw)
 
 
+NAME_PATTERN = r"[A-Za-z][A-Za-z0-9_]*"  # what bag paths and ROS topic names accept
+V_MAX_LIMIT_V = monotonic_limit_v()     # about 16.54 V: h'(u) > 0 on [U_MONOTONIC, V_MAX_LIMIT_V]
+
 SHARED = [
-    _p("experiment", "", "experiment name, used in summaries and bags"),
+    _p("experiment", "", "experiment name, used in summaries, bags and topics", pattern=NAME_PATTERN,
+       pattern_text="must start with a letter and hold only letters, digits and _ (it names bags and topics)"),
     _p("seed", 0, "seed of every random stream (stage wear, contact, camera noise)", min=0),
     _p("n_stages", 1, "number of stages driven and watched", min=1, max=256),
     _p("first_stage_index", 0, "array index of the first stage of this run: stage i draws its gain, shape and "
@@ -76,11 +93,14 @@ SHARED = [
     _p("camera_rate_hz", 10.0, "camera frame rate f_c; f_i must be a multiple", positive=True),
     _p("ground_truth_rate_hz", 100.0, "rate of the ground-truth samples used for scoring", positive=True),
     _p("duration_s", 2.0, "length of one trial", positive=True, max=3600.0),
-    _p("v_max_v", 10.0, "upper voltage limit of the actuators (the lower limit is 0 V)", positive=True, max=60.0),
+    _p("v_max_v", 10.0, "upper voltage limit of the actuators (the lower limit is 0 V); fixed when a node starts, "
+       "at most the end of the monotonic range of h(u)", positive=True, max=V_MAX_LIMIT_V,
+       max_reason="beyond it the model's static map h(u) = g(u) u (eq. 2) is no longer increasing (h'(u) < 0), "
+       "so its inverse and the convergence bound 0 < gamma h'(u) < 2 do not hold"),
     _p("auth_key_file", "", "the run's key (core/auth.py): every message is tagged with it and every tag checked; "
-       "a file of the user's, mode 0600 (`mems-ilc key PATH` makes one). Empty: no tags", read_only=True),
+       "a file of the user's, mode 0600 (`mems-ilc key PATH` makes one). Empty: no tags"),
     _p("allow_unauthenticated", False, "stage_node: run without a key, so that any process on the ROS domain can "
-       "get a feedforward played (for a bench with no other user only)", read_only=True),
+       "get a feedforward played (for a bench with no other user only)"),
 ]
 
 STAGE = [
@@ -190,6 +210,50 @@ RECORDER = [
 SCHEMA = {"shared": SHARED, "stage_node": STAGE, "camera_node": CAMERA,
           "estimator_node": ESTIMATOR, "ilc_node": ILC, "trial_recorder": RECORDER}
 
+# What a set at run time changes, node by node. Every other parameter a node declares is read-only
+# while it runs (descriptor read_only; a set is refused with the reason), because it is read only
+# when the node starts: the trial grid, the seed, the voltage limit, subscriptions, file names.
+LIVE = {
+    # the true stage is rebuilt from the next trial; the tick and its timer change at once
+    "stage_node": {"true_gain", "true_shape_slope_per_v", "true_shape_pivot_v", "true_pole_rad_s",
+                   "wear_per_trial", "contact_spread", "stage_gain_spread", "stage_shape_spread_per_v",
+                   "stage_wear_spread", "exposure_s", "exposure_samples", "trigger_jitter_s",
+                   "interlock_policy", "real_time_factor", "tick_s"},
+    # the camera (renderer and matcher) is rebuilt; the frame size and the image source stay
+    "camera_node": {"um_per_px", "blur_sigma_px", "background_dn", "pattern_dn", "shot_noise_gain",
+                    "read_noise_dn", "jitter_um", "score_threshold", "travel_min_um", "travel_max_um",
+                    "search_margin_um", "drop_rate", "occlusion_rate", "publish_images"},
+    "estimator_node": {p.name for p in ESTIMATOR},
+    # the learner is rebuilt (what the run has learnt is kept); the state file stays where it was
+    "ilc_node": {"experiment"} | {p.name for p in ILC} - {"state_file"},
+    "trial_recorder": set(),
+}
+
+WHY_FIXED = {
+    "v_max_v": "the voltage limits are fixed when the node starts",
+    "seed": "a run's random streams are drawn from the seed it started with",
+    "auth_key_file": "the run's key is loaded when the node starts",
+    "allow_unauthenticated": "the run's key is loaded when the node starts",
+    "state_file": "the state file is chosen when the node starts",
+    "bag_path": "the bag is created when the node starts",
+    "record": "the recorder is part of the graph or not from the start",
+    "record_images": "the recorded topics are subscribed when the node starts",
+    "render": "the frame source is subscribed when the node starts",
+    "image_topic": "the frame source is subscribed when the node starts",
+    "width_px": "the frame size and the array layout are fixed when the node starts",
+    "height_px": "the frame size and the array layout are fixed when the node starts",
+}
+for _name in ("n_stages", "first_stage_index", "control_rate_hz", "camera_rate_hz", "ground_truth_rate_hz",
+              "duration_s"):
+    WHY_FIXED[_name] = "the trial grid is fixed when the node starts"
+
+# parameters rclpy declares or reads itself: accepted in a parameter file, never "unknown"
+ROS_PARAMS = ("use_sim_time", "start_type_description_service")
+
+
+def is_ros_param(name: str) -> bool:
+    return name in ROS_PARAMS or name == "qos_overrides" or name.startswith("qos_overrides.")
+
 
 def node_schema(node: str) -> list[Param]:
     """Every parameter a node declares: the shared ones and its own."""
@@ -200,12 +264,21 @@ def defaults(node: str) -> dict:
     return {p.name: p.default for p in node_schema(node)}
 
 
+def read_only(node: str, name: str) -> bool:
+    """True when a run-time set of name on node cannot take effect (and is refused)."""
+    return name not in LIVE[node]
+
+
+def read_only_reason(node: str, name: str) -> str:
+    return f"{name} is read-only while the node runs ({WHY_FIXED.get(name, 'it is read when the node starts')})"
+
+
 def check_values(node: str, values: dict) -> dict:
     """Checked and coerced copy of values for node; ParamError names the first bad key."""
     table = {p.name: p for p in node_schema(node)}
     out = {}
     for key, value in values.items():
-        if key == "use_sim_time":
+        if is_ros_param(key):
             continue
         if key not in table:
             raise ParamError(f"unknown parameter {key!r} for {node}")
@@ -216,22 +289,90 @@ def check_values(node: str, values: dict) -> dict:
     return out
 
 
-def check_consistency(shared: dict):
-    """Cross-parameter rules the rates must obey."""
+def consistency_reason(shared: dict) -> str | None:
+    """Cross-parameter rules the rates must obey; None when they hold."""
     f_i, f_c, f_g = shared["control_rate_hz"], shared["camera_rate_hz"], shared["ground_truth_rate_hz"]
     for name, ratio in (("control_rate_hz / camera_rate_hz", f_i / f_c),
                         ("control_rate_hz / ground_truth_rate_hz", f_i / f_g),
                         ("duration_s * camera_rate_hz", shared["duration_s"] * f_c)):
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise ParamError(f"{name} = {ratio:g} must be a whole number >= 1")
+            return f"{name} = {ratio:g} must be a whole number >= 1"
+    return None
 
 
-def _node_key(key: str) -> str:
-    return key.strip("/").split("/")[-1] if key != "/**" else "/**"
+def check_consistency(shared: dict):
+    reason = consistency_reason(shared)
+    if reason:
+        raise ParamError(reason)
 
 
-def load_experiment(path: str, overrides: dict | None = None) -> dict:
-    """Read a ROS 2 parameter file: {node: {param: value}} with shared keys merged and checked."""
+def rules_reason(node: str, values: dict) -> str | None:
+    """Rules between a node's parameters (beyond each one's range); None when they hold."""
+    reason = consistency_reason(values)
+    if reason:
+        return reason
+    if node == "camera_node" and not values["travel_max_um"] > values["travel_min_um"]:
+        return (f"travel_max_um ({values['travel_max_um']}) must exceed travel_min_um "
+                f"({values['travel_min_um']})")
+    if node == "estimator_node" and not values["beta_min"] < 1.0 < values["beta_max"]:
+        return f"need beta_min < 1 < beta_max, got beta_min {values['beta_min']}, beta_max {values['beta_max']}"
+    return None
+
+
+def check_rules(node: str, values: dict):
+    reason = rules_reason(node, values)
+    if reason:
+        raise ParamError(f"{node}: {reason}")
+
+
+def from_schema(cls, values: dict | None = None, **fields):
+    """A core parameter dataclass (TrueStageParams, EstimatorParams, CameraParams) from its node's values.
+
+    cls names its node (SCHEMA_NODE) and the parameters whose names differ from its fields
+    (SCHEMA_NAMES, field -> parameter). values: the node's parameters (missing ones take the
+    schema's defaults); fields: values by field name on top. Everything is checked like a file.
+    """
+    node, names = cls.SCHEMA_NODE, cls.SCHEMA_NAMES
+    own = [f.name for f in dataclasses.fields(cls)]
+    full = defaults(node)
+    if values:
+        full.update({k: v for k, v in values.items() if k in full})
+    for name, value in fields.items():
+        if name not in own:
+            raise ParamError(f"{cls.__name__} has no field {name!r}")
+        full[names.get(name, name)] = value
+    full = check_values(node, full)
+    check_rules(node, full)
+    return cls(**{name: full[names.get(name, name)] for name in own})
+
+
+def _key_pattern(key: str):
+    """A parameter file's node key as ROS 2 matches it against a node's full name: `/**` stands for
+    any number of namespace levels, `*` for one name; a key without a leading / is under /."""
+    key = key if key.startswith("/") else "/" + key
+    out, i = "", 0
+    while i < len(key):
+        if key.startswith("/**", i):
+            out, i = out + r"(/\w+)*", i + 3
+        elif key[i] == "*":
+            out, i = out + r"\w+", i + 1
+        else:
+            out, i = out + re.escape(key[i]), i + 1
+    return re.compile(out)
+
+
+def _full_name(namespace: str, node: str) -> str:
+    namespace = "/" + namespace.strip("/") if namespace.strip("/") else ""
+    return f"{namespace}/{node}"
+
+
+def load_experiment(path: str, overrides: dict | None = None, namespace: str = "/") -> dict:
+    """Read a ROS 2 parameter file: {node: {param: value}} with shared keys merged and checked.
+
+    The blocks that apply to each node are those whose key matches the node's full name in
+    namespace, as in ROS 2 (`/**`, `/**/stage_node`, `stage_node` for / only), later blocks
+    over earlier ones.
+    """
     try:
         with open(path) as fh:
             doc = yaml.safe_load(fh)
@@ -239,26 +380,42 @@ def load_experiment(path: str, overrides: dict | None = None) -> dict:
         raise ParamError(f"cannot read parameter file {path}: {exc}") from exc
     if not isinstance(doc, dict):
         raise ParamError(f"{path}: not a ROS 2 parameter file (expected a mapping of node names)")
-    blocks = {}
+    shared_names = {p.name for p in SHARED}
+    blocks = []  # (key, node or None for every node, pattern, values) in file order
     for key, block in doc.items():
-        name = _node_key(str(key))
-        if name != "/**" and name not in NODES:
-            raise ParamError(f"{path}: unknown node {key!r} (known: /**, {', '.join(NODES)})")
+        key = str(key)
+        name = key.rstrip("/").split("/")[-1]
+        if "*" in name:
+            name = None
+        elif name not in NODES:
+            raise ParamError(f"{path}: unknown node {key!r} (known: /**, {', '.join(NODES)}, "
+                             f"each also as /**/name)")
         if not isinstance(block, dict) or set(block) != {"ros__parameters"}:
             raise ParamError(f"{path}: block {key!r} must hold exactly one 'ros__parameters' mapping")
-        blocks[name] = dict(block["ros__parameters"] or {})
-    shared_names = {p.name for p in SHARED}
-    shared_raw = blocks.get("/**", {})
-    for key in shared_raw:
-        if key not in shared_names and key != "use_sim_time":
-            raise ParamError(f"{path}: unknown shared parameter {key!r} in /** (shared: {', '.join(sorted(shared_names))})")
+        values = dict(block["ros__parameters"] or {})
+        if name is None:
+            for k in values:
+                if k not in shared_names and not is_ros_param(k):
+                    raise ParamError(f"{path}: unknown shared parameter {k!r} in {key} "
+                                     f"(shared: {', '.join(sorted(shared_names))})")
+        else:
+            check_values(name, values)  # a block for another namespace is checked too
+        blocks.append((key, name, _key_pattern(key), values))
     out = {}
     for node in NODES:
+        full = _full_name(namespace, node)
+        mine = [b for b in blocks if b[1] in (None, node) and b[2].fullmatch(full)]
+        missed = [b[0] for b in blocks if b[1] == node and b not in mine]
+        if missed and not any(b[1] == node for b in mine):
+            raise ParamError(f"{path}: no block applies to {full} (its block {missed[0]!r} is for another "
+                             f"namespace; use /**/{node} for any)")
+        merged = {}
+        for b in mine:
+            merged.update(b[3])
         values = defaults(node)
-        merged = {**shared_raw, **blocks.get(node, {})}
         values.update(check_values(node, merged))
         if overrides:
             values.update(check_values(node, {k: v for k, v in overrides.items() if k in values}))
+        check_rules(node, values)
         out[node] = values
-    check_consistency(out["ilc_node"])
     return out

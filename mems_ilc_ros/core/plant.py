@@ -5,7 +5,8 @@ Arrays of stages are handled throughout: inputs have shape (n_stages, K).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -44,6 +45,17 @@ def static_slope(u):
     """h'(u) = g'(u) u + g(u), um/V."""
     u = np.asarray(u, dtype=float)
     return np.polyval(GAIN_POLY_DERIV, u) * u + np.polyval(GAIN_POLY, u)
+
+
+def monotonic_limit_v() -> float:
+    """Upper end of the increasing branch of h(u): the first root of h'(u) above U_MONOTONIC, V.
+
+    Past it the static map folds back (h' < 0), so its inverse and the convergence bound
+    0 < gamma h'(u) < 2 are meaningless there: no voltage limit may exceed it.
+    """
+    roots = np.roots(np.polyder(np.append(GAIN_POLY, 0.0)))  # h(u) = g(u) u as one polynomial
+    real = roots[np.abs(roots.imag) < 1e-9].real
+    return float(real[real > U_MONOTONIC + 1e-6].min())
 
 
 def inverse_static_map(x_um, v_max=V_MAX_DEFAULT):
@@ -133,17 +145,22 @@ class NominalModel:
 
 @dataclass
 class TrueStageParams:
-    """How the simulated device differs from the fit (calibration notes: c = 0.97, s = 0.02/V)."""
+    """How the simulated device differs from the fit; built from stage_node's parameters
+    (core/params.py: from_schema), which hold the values and their checks."""
 
-    gain: float = 0.97                 # hidden uniform gain factor c
-    shape_slope_per_v: float = 0.02    # shape error s: static map c h(u) (1 + s (u - shape_pivot_v))
-    shape_pivot_v: float = 4.5
-    pole_rad_s: float = POLE_RAD_S     # true pole (the fit says 85 rad/s)
-    wear_per_trial: float = 0.0        # relative gain loss per trial (contact wear)
-    contact_spread: float = 0.0        # relative std of a seeded per-trial contact-resistance factor
-    stage_gain_spread: float = 0.0     # relative std of a per-stage fixed gain (arrays)
-    stage_shape_spread_per_v: float = 0.0  # std of the per-stage shape slope around shape_slope_per_v
-    stage_wear_spread: float = 0.0     # relative std of the per-stage wear rate around wear_per_trial
+    SCHEMA_NODE: ClassVar[str] = "stage_node"
+    SCHEMA_NAMES: ClassVar[dict] = {"gain": "true_gain", "shape_slope_per_v": "true_shape_slope_per_v",
+                                    "shape_pivot_v": "true_shape_pivot_v", "pole_rad_s": "true_pole_rad_s"}
+
+    gain: float                      # hidden uniform gain factor c
+    shape_slope_per_v: float         # shape error s: static map c h(u) (1 + s (u - shape_pivot_v))
+    shape_pivot_v: float
+    pole_rad_s: float                # true pole (the fit says 85 rad/s)
+    wear_per_trial: float            # relative gain loss per trial (contact wear)
+    contact_spread: float            # relative std of a seeded per-trial contact-resistance factor
+    stage_gain_spread: float         # relative std of a per-stage fixed gain (arrays)
+    stage_shape_spread_per_v: float  # std of the per-stage shape slope around shape_slope_per_v
+    stage_wear_spread: float         # relative std of the per-stage wear rate around wear_per_trial
 
 
 @dataclass
@@ -161,7 +178,7 @@ class TrueStage:
     """Simulated device: exact ZOH simulation at the control rate with hidden model error."""
 
     dt: float
-    params: TrueStageParams = field(default_factory=TrueStageParams)
+    params: TrueStageParams
     n_stages: int = 1
     seed: int = 0
     v_max: float = V_MAX_DEFAULT

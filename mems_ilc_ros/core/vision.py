@@ -7,6 +7,7 @@ one frame can show an array of stages.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -23,38 +24,26 @@ class VisionError(ValueError):
 
 @dataclass
 class CameraParams:
-    um_per_px: float = 0.35
-    width_px: int = 1280
-    height_px: int = 1024
-    blur_sigma_px: float = 1.2          # optical blur (Gaussian PSF)
-    background_dn: float = 40.0
-    pattern_dn: float = 150.0           # brightness of the device above the background
-    shot_noise_gain: float = 0.25       # shot-noise variance per DN of signal
-    read_noise_dn: float = 2.0
-    jitter_um: float = 0.22             # scene vibration (std of a common frame offset, x and y)
-    score_threshold: float = 0.5
-    travel_min_um: float = -5.0         # where the matcher looks for a tip along x
-    travel_max_um: float = 75.0
-    search_margin_um: float = 4.0       # extra search margin (x) and lateral window (y)
-    drop_rate: float = 0.0              # fraction of frames lost (never delivered)
-    occlusion_rate: float = 0.0         # fraction of frames with the tips hidden (dust, glare)
+    """camera_node's parameters (core/params.py: from_schema, which holds the values and their checks)."""
 
-    def validate(self):
-        checks = [
-            (self.um_per_px > 0, "um_per_px must be > 0"),
-            (self.width_px >= 64 and self.height_px >= 64, "frame must be at least 64x64 px"),
-            (self.blur_sigma_px >= 0.3, "blur_sigma_px must be >= 0.3"),
-            (self.shot_noise_gain >= 0 and self.read_noise_dn >= 0 and self.jitter_um >= 0,
-             "noise levels must be >= 0"),
-            (0 < self.score_threshold < 1, "score_threshold must be in (0, 1)"),
-            (self.travel_max_um > self.travel_min_um, "travel_max_um must exceed travel_min_um"),
-            (self.search_margin_um > 0, "search_margin_um must be > 0"),
-            (0 <= self.drop_rate <= 1 and 0 <= self.occlusion_rate <= 1, "drop_rate, occlusion_rate must be in [0, 1]"),
-        ]
-        for ok, msg in checks:
-            if not ok:
-                raise VisionError(msg)
-        return self
+    SCHEMA_NODE: ClassVar[str] = "camera_node"
+    SCHEMA_NAMES: ClassVar[dict] = {}
+
+    um_per_px: float
+    width_px: int
+    height_px: int
+    blur_sigma_px: float          # optical blur (Gaussian PSF)
+    background_dn: float
+    pattern_dn: float             # brightness of the device above the background
+    shot_noise_gain: float        # shot-noise variance per DN of signal
+    read_noise_dn: float
+    jitter_um: float              # scene vibration (std of a common frame offset, x and y)
+    score_threshold: float
+    travel_min_um: float          # where the matcher looks for a tip along x
+    travel_max_um: float
+    search_margin_um: float       # extra search margin (x) and lateral window (y)
+    drop_rate: float              # fraction of frames lost (never delivered)
+    occlusion_rate: float         # fraction of frames with the tips hidden (dust, glare)
 
 
 @dataclass(frozen=True)
@@ -153,7 +142,6 @@ class Renderer:
     pattern: TipPattern = field(default_factory=TipPattern)
 
     def __post_init__(self):
-        self.params.validate()
         self.rest_px = np.atleast_2d(np.asarray(self.rest_px, dtype=float))
 
     def _profiles(self, x_um_samples, y_um, cols, rows):
@@ -250,7 +238,6 @@ class Matcher:
     pattern: TipPattern = field(default_factory=TipPattern)
 
     def __post_init__(self):
-        self.params.validate()
         self.rest_px = np.atleast_2d(np.asarray(self.rest_px, dtype=float))
         p = self.params
         upp = p.um_per_px
@@ -324,7 +311,6 @@ class Camera:
     render_noise: bool = True
 
     def __post_init__(self):
-        self.params.validate()
         self.rest_px = array_layout(self.n_stages, self.params)
         self.renderer = Renderer(self.params, self.rest_px)
         self.matcher = Matcher(self.params, self.rest_px)
