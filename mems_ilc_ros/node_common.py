@@ -9,11 +9,11 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from .core import auth
-from .core.params import ParamError, check_consistency, node_schema
+from .core.params import ParamError, is_ros_param, node_schema, read_only, read_only_reason, rules_reason
 
 
-def _descriptor(p) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=p.description, read_only=p.read_only)
+def _descriptor(p, fixed: bool) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=p.description, read_only=fixed)
     if p.choices:
         d.additional_constraints = "one of: " + ", ".join(map(str, p.choices))
     if p.min is not None and p.max is not None:
@@ -22,34 +22,36 @@ def _descriptor(p) -> ParameterDescriptor:
         elif p.kind is int:
             d.integer_range = [IntegerRange(from_value=int(p.min), to_value=int(p.max), step=1)]
     elif p.positive:
-        d.additional_constraints = "> 0"
+        d.additional_constraints = "> 0" + (f", <= {p.max:g}" if p.max is not None else "")
     elif p.min is not None:
         d.additional_constraints = f">= {p.min}"
+    if fixed:
+        d.additional_constraints = (d.additional_constraints + "; " if d.additional_constraints else "") + \
+            "read-only while the node runs"
     return d
-
-
-SHARED_RATES = ("n_stages", "control_rate_hz", "camera_rate_hz", "ground_truth_rate_hz", "duration_s")
 
 
 class ExperimentNode(Node):
     """A node whose parameters are its block of an experiment file (core/params.py).
 
-    Unknown keys in the parameter file are a start-up error naming the key. A parameter set at
-    run time is checked like the file; a rejected value keeps the old one. The shared rates are
-    read-only once the node runs.
+    Unknown keys in the parameter file are a start-up error naming the key (rclpy's own, such as
+    use_sim_time or qos_overrides.*, are accepted). A parameter set at run time is checked like the
+    file in the on-set callback and applied in the post-set callback (params_changed); a rejected
+    value keeps the old one. A parameter that cannot take effect while the node runs (params.LIVE)
+    is read-only: its descriptor says so and a set is refused with the reason.
     """
 
     schema_name = ""
 
     def __init__(self, node_name: str, **kwargs):
-        super().__init__(node_name, **kwargs)
+        # every stage is a simulator of its own: its sim time is `clock` in its namespace (/clock at the
+        # root), so two graphs in two namespaces keep their own time (rclpy's time source reads /clock)
+        cli_args = list(kwargs.pop("cli_args", None) or [])
+        super().__init__(node_name, cli_args=cli_args + ["--ros-args", "-r", "/clock:=clock"], **kwargs)
         self._schema = {p.name: p for p in node_schema(self.schema_name)}
         for p in self._schema.values():
-            desc = _descriptor(p)
-            if p.name in SHARED_RATES:
-                desc.read_only = True
-            self.declare_parameter(p.name, p.default, desc)
-        unknown = sorted(set(self._parameter_overrides) - set(self._schema) - {"use_sim_time"})
+            self.declare_parameter(p.name, p.default, _descriptor(p, read_only(self.schema_name, p.name)))
+        unknown = sorted(n for n in self._parameter_overrides if n not in self._schema and not is_ros_param(n))
         if unknown:
             raise ParamError(f"{self.get_name()}: unknown parameter(s) {', '.join(map(repr, unknown))} "
                              f"in the parameter file or command line")
@@ -58,29 +60,52 @@ class ExperimentNode(Node):
             reason = self._schema[name].check(value)
             if reason:
                 raise ParamError(f"{self.get_name()}: {reason}")
-        check_consistency(self.p)
+        reason = rules_reason(self.schema_name, self.p)
+        if reason:
+            raise ParamError(f"{self.get_name()}: {reason}")
         # the run's key: tags every message this node publishes and checks every one it acts on
         self.key = auth.load_key(self.p["auth_key_file"]) if self.p["auth_key_file"] else None
         self.add_on_set_parameters_callback(self._on_set)
+        self.add_post_set_parameters_callback(self._on_post_set)
+
+    # rclpy's descriptor check refuses a read-only parameter before the on-set callback runs, with
+    # a reason that does not say why: the node answers first, with its own
+    def set_parameters_atomically(self, parameter_list) -> SetParametersResult:
+        return self._read_only_refusal(parameter_list) or super().set_parameters_atomically(parameter_list)
+
+    def set_parameters(self, parameter_list) -> list:
+        return [self.set_parameters_atomically([prm]) for prm in parameter_list]
+
+    def _read_only_refusal(self, params) -> SetParametersResult | None:
+        for prm in params:
+            if prm.name in self._schema and read_only(self.schema_name, prm.name):
+                return SetParametersResult(successful=False, reason=read_only_reason(self.schema_name, prm.name))
+        return None
 
     def _on_set(self, params) -> SetParametersResult:
+        """Validation only: nothing changes here (that is _on_post_set's job)."""
+        refused = self._read_only_refusal(params)
+        if refused:
+            return refused
         new = dict(self.p)
         for prm in params:
-            if prm.name == "use_sim_time":
-                continue
             spec = self._schema.get(prm.name)
             if spec is None:
-                return SetParametersResult(successful=False, reason=f"unknown parameter {prm.name!r}")
+                continue  # rclpy's own (use_sim_time): rclpy applies it
             reason = spec.check(prm.value)
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
             new[prm.name] = spec.coerce(prm.value)
-        reason = self.validate_params(new)
+        reason = rules_reason(self.schema_name, new) or self.validate_params(new)
         if reason:
             return SetParametersResult(successful=False, reason=reason)
-        self.p = new
-        self.params_changed()
         return SetParametersResult(successful=True)
+
+    def _on_post_set(self, params):
+        changed = {prm.name: self._schema[prm.name].coerce(prm.value) for prm in params if prm.name in self._schema}
+        if changed:
+            self.p = {**self.p, **changed}
+            self.params_changed()
 
     def validate_params(self, values: dict) -> str | None:
         """Node-specific cross checks of a candidate parameter set; None when acceptable."""

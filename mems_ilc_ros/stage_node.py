@@ -53,20 +53,32 @@ class StageNode(ExperimentNode):
         self._sim_stale = False     # parameters changed during a trial: rebuild before the next one
         self._ready = False         # readers matched since start-up
         self._seen_readers = None
-        rtf = self.p["real_time_factor"]
-        period = self.p["tick_s"] / rtf if rtf > 0 else 1e-4
-        self._timer = self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._timer = self.create_timer(self.tick_period_s(), self._tick,
+                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # the hardware ceiling: [0, v_max_v] and the policy, fixed at start (params.LIVE leaves v_max_v out)
+        self.limits = {"v_min_v": 0.0, "v_max_v": self.p["v_max_v"]}
         self._status(wire.OK, "idle", {})
+
+    def tick_period_s(self) -> float:
+        """Wall time between ticks: tick_s of sim time at real_time_factor, or as fast as it goes (0)."""
+        rtf = self.p["real_time_factor"]
+        return self.p["tick_s"] / rtf if rtf > 0 else 1e-4
 
     def params_changed(self):
         # a trial under way keeps the model it started with; the change applies from the next trial
         self._sim_stale = self._trial is not None
         if not self._sim_stale:
             self.sim = StageSim.from_params(self.p)
+        # real_time_factor and tick_s: the timer runs at the new period from its next tick
+        period_ns = int(round(self.tick_period_s() * 1e9))
+        if self._timer.timer_period_ns != period_ns:
+            self._timer.timer_period_ns = period_ns
 
     def _status(self, level, message, values):
-        # `boot` tells one start of this node from the next (the ILC re-runs a trial a restart cut short)
-        self.pub_status.publish(wire.status_msg("stage_node", level, message, dict(values, boot=self._boot)))
+        # `boot` tells one start of this node from the next (the ILC re-runs a trial a restart cut short);
+        # the limits travel on every status, so the ILC can compare them with its own when it connects
+        self.pub_status.publish(wire.status_msg("stage_node", level, message, dict(
+            values, boot=self._boot, interlock_policy=self.p["interlock_policy"], **self.limits), key=self.key))
 
     def _reject(self, reason: str, meta: dict):
         self.get_logger().error(f"feedforward rejected: {reason}")
