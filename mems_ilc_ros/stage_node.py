@@ -60,16 +60,24 @@ class StageNode(ExperimentNode):
         self._sim_stale = False     # parameters changed during a trial: rebuild before the next one
         self._ready = False         # readers matched since start-up
         self._seen_readers = None
-        rtf = self.p["real_time_factor"]
-        period = self.p["tick_s"] / rtf if rtf > 0 else 1e-4
-        self._timer = self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._timer = self.create_timer(self.tick_period_s(), self._tick,
+                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._status(wire.OK, "idle", "idle", {})
+
+    def tick_period_s(self) -> float:
+        """Wall time between ticks: tick_s of sim time at real_time_factor, or as fast as it goes (0)."""
+        rtf = self.p["real_time_factor"]
+        return self.p["tick_s"] / rtf if rtf > 0 else 1e-4
 
     def params_changed(self):
         # a trial under way keeps the model it started with; the change applies from the next trial
         self._sim_stale = self._trial is not None
         if not self._sim_stale:
             self.sim = StageSim.from_params(self.p)
+        # real_time_factor and tick_s: the timer runs at the new period from its next tick
+        period_ns = int(round(self.tick_period_s() * 1e9))
+        if self._timer.timer_period_ns != period_ns:
+            self._timer.timer_period_ns = period_ns
 
     def _status(self, level, message, state, values):
         """stage/status: the state as a value, the limits the stage enforces, what it refused, and `boot`,

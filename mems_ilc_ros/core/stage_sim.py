@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .params import from_schema
 from .plant import InputError, TrialTruth, TrueStage, TrueStageParams, exposure_times
 from .rates import Rates
 from .rng import stream
@@ -39,12 +40,7 @@ class StageSim:
     @classmethod
     def from_params(cls, p: dict):
         rates = Rates.from_params(p)
-        tp = TrueStageParams(gain=p["true_gain"], shape_slope_per_v=p["true_shape_slope_per_v"],
-                             shape_pivot_v=p["true_shape_pivot_v"], pole_rad_s=p["true_pole_rad_s"],
-                             wear_per_trial=p["wear_per_trial"], contact_spread=p["contact_spread"],
-                             stage_gain_spread=p["stage_gain_spread"],
-                             stage_shape_spread_per_v=p["stage_shape_spread_per_v"],
-                             stage_wear_spread=p["stage_wear_spread"])
+        tp = from_schema(TrueStageParams, p)
         stage = TrueStage(rates.grid.dt, tp, p["n_stages"], p["seed"], p["v_max_v"], p["first_stage_index"])
         return cls(rates, stage, p["exposure_s"], p["exposure_samples"], p["trigger_jitter_s"], p["seed"],
                    p["interlock_policy"])
