@@ -4,7 +4,9 @@
 and starts <prefix>/lib/mems_ilc_ros/stage_node. This test does the same with
 ament_index_python, without a home-made `ros2`.
 """
+import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -31,8 +33,12 @@ def install(tmp_path_factory):
     colcon = _colcon()
     root = tmp_path_factory.mktemp("colcon")
     src = root / "src" / "mems_ilc_ros"
-    files = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
+    # what a user copies into src/: the tracked files and new ones not yet committed (not the ignored)
+    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=REPO,
+                           capture_output=True, text=True, check=True).stdout.split()
     for f in files:
+        if not os.path.isfile(os.path.join(REPO, f)):  # deleted in the work tree
+            continue
         (src / f).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(os.path.join(REPO, f), src / f)
     listed = subprocess.run([colcon, "list", "--base-paths", str(root / "src")], capture_output=True, text=True,
@@ -66,6 +72,64 @@ def test_layout_and_ament_index(install):
         assert os.access(install / "mems_ilc_ros" / "lib" / "mems_ilc_ros" / n, os.X_OK)
     assert "paper_d_sine4hz_kf_beta.yaml" in out
     assert (install / "mems_ilc_ros" / "share" / "ament_index" / "resource_index" / "packages" / "mems_ilc_ros").exists()
+    share = install / "mems_ilc_ros" / "share" / "mems_ilc_ros"
+    assert (share / "LICENSE").read_text() == open(os.path.join(REPO, "LICENSE")).read()
+    assert "Apache License" in (share / "LICENSE").read_text()
+    assert (share / "launch" / "experiment.launch.xml").read_text() == open(
+        os.path.join(REPO, "launch", "experiment.launch.xml")).read()
+
+
+def test_the_installed_launch_file_names_the_installed_executables_and_experiments(install, tmp_path):
+    """What `ros2 launch mems_ilc_ros experiment.launch.xml` resolves in the install space, read by
+    the package's own reader from the installed copy (the one ros2 launch would find)."""
+    env, site = _env(install)
+    code = ("import json;from mems_ilc_ros import launch_file as L;f=L.default_launch_file();"
+            "print(json.dumps([L.__file__,f,[[p.name,p.namespace,p.path,p.params_files,p.params]"
+            " for p in L.processes(f,{'experiment':'paper_b_sine4hz_10hz','namespace':'lab1'})]]))")
+    mod, path, procs = json.loads(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                                                 text=True, check=True, cwd=tmp_path).stdout)
+    prefix = install / "mems_ilc_ros"
+    assert mod.startswith(str(site))
+    assert path == str(prefix / "share" / "mems_ilc_ros" / "launch" / "experiment.launch.xml")
+    assert [p[0] for p in procs] == list(NODES)
+    exp = str(prefix / "share" / "mems_ilc_ros" / "config" / "experiments" / "paper_b_sine4hz_10hz.yaml")
+    for name, ns, exe, files, params in procs:
+        assert ns == "/lab1"
+        assert exe == str(prefix / "lib" / "mems_ilc_ros" / name)
+        assert files == [exp]
+        assert params["use_sim_time"] is (name != "stage_node")
+
+
+def _count(text, where):
+    m = re.search(r"(\d+) tests?, (\d+) errors?, (\d+) failures?, (\d+) skipped", text)
+    assert m, f"no test count in {where}: {text}"
+    return tuple(int(x) for x in m.groups())
+
+
+def test_colcon_test_runs_the_pytest_suite_and_reports_its_count(install):
+    """`colcon test` runs pytest (setup.py's tests_require names it) on a fast subset of the suite,
+    and `colcon test-result` reports as many tests as pytest collects for that subset, all passed."""
+    colcon = _colcon()
+    root = install.parent
+    subset = ["test/test_progress.py", "test/test_references.py"]
+    collected = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider",
+                                *subset], cwd=root / "src" / "mems_ilc_ros", capture_output=True, text=True)
+    n = int(re.search(r"(\d+) tests? collected", collected.stdout).group(1))
+    assert n > 0
+    run = subprocess.run([colcon, "--log-base", str(root / "log"), "test", "--base-paths", str(root / "src"),
+                          "--build-base", str(root / "build"), "--install-base", str(root / "install"),
+                          "--packages-select", "mems_ilc_ros", "--event-handlers", "console_direct+",
+                          "--pytest-args", *subset], cwd=root, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert f"{n} passed" in run.stdout, run.stdout[-3000:]  # pytest's own line, through colcon
+    junit = root / "build" / "mems_ilc_ros" / "pytest.xml"
+    assert junit.exists()
+    result = subprocess.run([colcon, "test-result", "--test-result-base", str(root / "build"), "--all"],
+                            cwd=root, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert _count(result.stdout, "colcon test-result") == (n, 0, 0, 0)
+    summary = [line for line in result.stdout.splitlines() if line.startswith("Summary:")]
+    assert summary and _count(summary[0], "the summary") == (n, 0, 0, 0)
 
 
 @pytest.mark.parametrize("name", NODES)
