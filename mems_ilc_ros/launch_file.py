@@ -198,15 +198,19 @@ def _typed(text: str, where: str):
     return value
 
 
+_PLAIN = re.compile(r"[A-Za-z_/][A-Za-z0-9_./-]*")
+_YAML_WORDS = {"y", "n", "yes", "no", "on", "off", "true", "false", "null", "nan", "inf"}
+
+
 def _ros_arg_value(value) -> str:
     """A typed value as rcl reads it back from `-p name:=value` (YAML)."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (int, float)):
         return repr(value)
-    if yaml.safe_load(value) == value and ":" not in value and "#" not in value:
-        return value
-    return "'" + value.replace("'", "''") + "'"
+    # a string stays plain only where no YAML reader (1.1 or 1.2) could take it for anything else
+    plain = _PLAIN.fullmatch(value) and value.lower() not in _YAML_WORDS
+    return value if plain else "'" + value.replace("'", "''") + "'"
 
 
 def _namespace_ok(ns: str, where: str) -> str:

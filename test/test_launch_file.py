@@ -215,6 +215,33 @@ def test_scoped_groups_lets_conditions_and_nested_namespaces(tmp_path):
                                                                             "/x/camera_node", "/rel/ilc_node"]
 
 
+@pytest.mark.parametrize("text, typed, arg", [
+    ("true", True, "true"), ("False", False, "false"), ("15", 15, "15"), ("0.0002", 0.0002, "0.0002"),
+    ("1e-5", "1e-5", "'1e-5'"),  # YAML 1.1 (PyYAML, as launch_ros) reads this as a string
+    ("/tmp/run_1/bag", "/tmp/run_1/bag", "/tmp/run_1/bag"), ("/tmp/run 1", "/tmp/run 1", "'/tmp/run 1'"),
+    ("'7'", "7", "'7'"), ("'*x'", "*x", "'*x'"), ("'yes'", "yes", "'yes'"), ("estimator", "estimator", "estimator"),
+    ("'it''s: ok'", "it's: ok", "'it''s: ok'"),
+])
+def test_parameter_values_are_typed_as_launch_ros_does_and_quoted_for_rcl(tmp_path, text, typed, arg):
+    body = f'<launch><node pkg="mems_ilc_ros" exec="stage_node"><param name="x" value="{text}"/></node></launch>'
+    (p,) = processes(_write(tmp_path, body), {})
+    assert p.params["x"] == typed and type(p.params["x"]) is type(typed)
+    assert p.argv[-1] == f"x:={arg}"
+    # rcl reads the -p value back as the same value and type
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.node import Node
+    ctx = Context()
+    rclpy.init(context=ctx, args=["--ros-args", "-p", p.argv[-1]], domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+    try:
+        node = Node("typing_probe", context=ctx, automatically_declare_parameters_from_overrides=True)
+        value = node.get_parameter("x").value
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    assert value == typed and type(value) is type(typed)
+
+
 def test_the_module_prints_the_command_lines():
     out = subprocess.run([os.path.join(os.path.dirname(os.sys.executable), "python"), "-m",
                           "mems_ilc_ros.launch_file", LAUNCH, "namespace:=lab1", "record:=false"],
