@@ -266,8 +266,9 @@ class _Reader:
             if child.tag not in allowed:
                 raise LaunchError(f"{self.where(el)}: child <{child.tag}> is not supported here"
                                   + (f" (allowed: {', '.join(sorted(allowed))})" if allowed else ""))
-        if (el.text or "").strip():
-            raise LaunchError(f"{self.where(el)}: unexpected text {el.text.strip()!r}")
+        for text in [el.text] + [child.tail for child in el]:
+            if (text or "").strip():
+                raise LaunchError(f"{self.where(el)}: unexpected text {text.strip()!r}")
 
     def run(self) -> list[Proc]:
         try:
@@ -278,6 +279,8 @@ class _Reader:
             raise LaunchError(f"{self.path}: not well-formed XML: {exc}") from None
         if root.tag != "launch":
             raise LaunchError(f"{self.path}: the root must be <launch>, not <{root.tag}>")
+        for el in root.iter():  # the whole file, also what a condition leaves out (record:=false)
+            self.check(el)
         declared = [el.get("name") for el in root.iter("arg")]
         unknown = sorted(set(self.given) - set(declared))
         if unknown:
@@ -392,6 +395,16 @@ def processes(launch_path: str, args: dict) -> list[Proc]:
     """The node processes launch_path starts with these launch arguments ({'namespace': 'lab1', ...}),
     in the file's order. Raises LaunchError naming the element at fault."""
     return _Reader(os.fspath(launch_path), dict(args or {})).run()
+
+
+def graph_processes(params_file: str, record: bool, namespace: str = "", start: bool = False,
+                    launch_path: str | None = None) -> dict[str, Proc]:
+    """{node name: Proc} of the package's launch file run with a run's effective parameter file:
+    what a one-process-per-node run starts (start=False: the caller calls ilc/start)."""
+    procs = processes(launch_path or default_launch_file(),
+                      {"params_file": os.path.abspath(params_file), "record": bool(record),
+                       "namespace": namespace, "start": bool(start)})
+    return {p.name: p for p in procs}
 
 
 def main(argv=None) -> int:

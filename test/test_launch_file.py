@@ -101,6 +101,17 @@ def test_params_file_overrides_the_experiment(tmp_path):
     assert all(p.params_files == [str(f)] for p in procs)
 
 
+def test_graph_processes_runs_the_package_launch_file_with_a_runs_parameter_file(tmp_path):
+    f = tmp_path / "graph_params.yaml"
+    f.write_text("/**:\n  ros__parameters: {seed: 3}\n")
+    procs = launch_file.graph_processes(str(f), record=True)
+    assert list(procs) == NODES
+    assert all(p.params_files == [str(f)] and p.namespace == "" for p in procs.values())
+    assert procs["ilc_node"].params["autostart"] is False
+    assert list(launch_file.graph_processes(str(f), record=False, namespace="lab2")) == NODES[:4]
+    assert launch_file.graph_processes(str(f), record=False, namespace="lab2")["stage_node"].fqn == "/lab2/stage_node"
+
+
 def test_find_pkg_share_uses_the_ament_index_when_the_package_is_in_it(tmp_path, monkeypatch):
     prefix = tmp_path / "install"
     (prefix / "share" / "ament_index" / "resource_index" / "packages").mkdir(parents=True)
@@ -170,6 +181,9 @@ NODE = '<node pkg="mems_ilc_ros" exec="stage_node" name="stage_node"/>'
     ('<robot/>', r"the root must be <launch>, not <robot>"),
     ('<launch><node pkg="mems_ilc_ros" exec="stage_node"></launch>', r"not well-formed XML"),
     ('<launch>stray text</launch>', r"unexpected text 'stray text'"),
+    (f'<launch>{NODE} stray</launch>', r"<launch>: unexpected text 'stray'"),
+    ('<launch><node pkg="mems_ilc_ros" exec="stage_node" name="a" if="false"><parm name="x" value="1"/></node>'
+     '</launch>', r"child <parm> is not supported here \(allowed: param\)"),  # even where a condition is false
 ])
 def test_anything_outside_the_subset_is_refused_naming_it(tmp_path, body, match):
     with pytest.raises(LaunchError, match=match) as err:
