@@ -12,10 +12,9 @@ from std_srvs.srv import Trigger
 from conftest import RosHarness, small_params
 from mems_ilc_ros import wire
 from mems_ilc_ros.core.learner import Learner
-from mems_ilc_ros.core.rates import Rates
+from mems_ilc_ros.core.rates import Rates, frames_to_samples
 from mems_ilc_ros.core.stage_sim import StageSim
 from mems_ilc_ros.core.build import camera_from_params, estimator_from_params
-                                          frames_to_samples)
 from mems_ilc_ros.core.params import ParamError
 
 

@@ -197,6 +197,7 @@ ILC = [
        "learning)", min=1.0, max=100.0),
     _p("wait_timeout_s", 10.0, "wall time to wait for a trial's data before declaring what is missing",
        positive=True),
+    _p("autostart", False, "start the experiment by itself once the graph is connected (else call ilc/start)"),
     _p("state_file", "", "where ilc_node keeps its state after every trial (atomically); on start-up an existing "
        "file resumes the experiment. Empty: no state kept"),
 ]

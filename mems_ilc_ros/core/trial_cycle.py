@@ -479,6 +479,8 @@ class TrialCycle:
             trial, u, attempt = self._resume
             self._resume = None
             return self._send(ev.now, trial, u, attempt)
+        if self.p["autostart"] and self.phase is Phase.IDLE and self.run == 0 and ev.connected:
+            return self._on_start(Start(ev.now))  # once, at start-up; after a reset ilc/start starts
         if self.phase is Phase.STARTING:
             return self._begin(ev.now)
         if self.phase is Phase.CONFIRMING:
