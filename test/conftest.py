@@ -35,7 +35,10 @@ def small_params(mode="estimator", trials=3, beta=True, duration_s=0.5, seed=0, 
 
 
 class RosHarness:
-    """A fresh rclpy Context per test (the rclpy/test pattern), nodes on one executor."""
+    """A fresh rclpy Context per test (the rclpy/test pattern), nodes on one executor, and the run's
+    key, which the tests' own messages carry (tagged() below) like a node of the run."""
+
+    current_key = None
 
     def __init__(self, tmp_path, params=None):
         import rclpy
@@ -47,7 +50,10 @@ class RosHarness:
         from mems_ilc_ros.core.auth import create_key_file
 
         self.params = params if params is not None else small_params()
+        from mems_ilc_ros.core.auth import load_key
+
         self.key_file = create_key_file(str(tmp_path / "auth.key"))
+        self.key = RosHarness.current_key = load_key(self.key_file)
         for values in self.params.values():
             values.setdefault("auth_key_file", self.key_file)
             if not values["auth_key_file"]:
@@ -97,3 +103,8 @@ def ros(tmp_path):
     h = RosHarness(tmp_path)
     yield h
     h.close()
+
+
+def tagged(codec, *args, **kwargs):
+    """A message made by a wire codec with the current harness's key: as a node of the run makes it."""
+    return codec(*args, key=RosHarness.current_key, **kwargs)

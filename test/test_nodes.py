@@ -9,7 +9,7 @@ from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float64MultiArray, Header
 from std_srvs.srv import Trigger
 
-from conftest import RosHarness, small_params
+from conftest import RosHarness, small_params, tagged
 from mems_ilc_ros import wire
 from mems_ilc_ros.core.learner import Learner
 from mems_ilc_ros.core.rates import Rates, frames_to_samples
@@ -25,7 +25,7 @@ def collect(h, topic, msg_type, qos=wire.STREAM_QOS):
 
 
 def ff_msg(p, u, trial=1, run=1, rate=None):
-    return wire.series_msg({"run": run, "trial": trial, "attempt": 1, "t0_ns": 0,
+    return tagged(wire.series_msg, {"run": run, "trial": trial, "attempt": 1, "t0_ns": 0,
                             "rate_hz": rate or p["control_rate_hz"], "start": 0}, u)
 
 
@@ -96,8 +96,8 @@ def test_camera_renders_matches_and_stamps_with_the_trigger(ros):
     pub = peer.create_publisher(Float64MultiArray, "sim/exposure", wire.STREAM_QOS)
     meta = {"run": 1, "trial": 2, "attempt": 1, "frame": 3, "t0_ns": 5_000_000_000, "rate_hz": 10.0, "start": 3}
     ros.spin_until(lambda: pub.get_subscription_count() > 0, 5)
-    pub.publish(wire.series_msg(meta, np.full((1, 5), 20.0), wire.UM))
-    pub.publish(wire.series_msg(dict(meta, frame=4, start=4), np.full((1, 5), 500.0), wire.UM))  # out of view
+    pub.publish(tagged(wire.series_msg, meta, np.full((1, 5), 20.0), wire.UM))
+    pub.publish(tagged(wire.series_msg, dict(meta, frame=4, start=4), np.full((1, 5), 500.0), wire.UM))  # out of view
     assert ros.spin_until(lambda: len(meas) == 2)
     m0, t0, x0, s0 = wire.parse_measurement(meas[0])
     assert t0 == 5_000_000_000 + 300_000_000 and m0["frame"] == "3" and m0["trial"] == "2"
@@ -122,8 +122,7 @@ def test_camera_matches_frames_from_another_driver(tmp_path):
         trig = peer.create_publisher(Header, "stage/camera_trigger", wire.STREAM_QOS)
         img = peer.create_publisher(Image, "driver/image", wire.SENSOR_QOS)
         h.spin_until(lambda: img.get_subscription_count() > 0 and trig.get_subscription_count() > 0, 5)
-        hdr = Header(frame_id="run=1 trial=1 attempt=1 frame=2")
-        wire.set_stamp(hdr.stamp, 1_200_000_000)
+        hdr = tagged(wire.trigger_msg, {"run": 1, "trial": 1, "attempt": 1, "frame": 2}, 1_200_000_000)
         trig.publish(hdr)
         h.spin_until(lambda: False, 0.2)
         frame = camera_from_params(p["camera_node"]).frame(np.full((1, 1), 33.0), 1, 2)
@@ -157,10 +156,10 @@ def test_estimator_node_equals_the_core_estimator(ros):
     y[0, 2] = np.nan  # a rejected frame
     base = {"run": 7, "trial": 1, "attempt": 1, "t0_ns": 0}
     for k0 in range(0, rates.steps, 100):
-        pa.publish(wire.series_msg(dict(base, rate_hz=1000.0, start=k0), u[:, k0:k0 + 100]))
+        pa.publish(tagged(wire.series_msg, dict(base, rate_hz=1000.0, start=k0), u[:, k0:k0 + 100]))
     for f in reversed(range(len(rates.frame_steps))):  # any order
-        pm.publish(wire.measurement_msg(dict(base, frame=f), f * 100_000_000, y[:, f], [0.99]))
-    pd.publish(wire.status_msg("stage_node", wire.OK, "done", dict(base)))
+        pm.publish(tagged(wire.measurement_msg, dict(base, frame=f), f * 100_000_000, y[:, f], [0.99]))
+    pd.publish(tagged(wire.status_msg, "stage_node", wire.OK, "done", dict(base)))
     assert ros.spin_until(lambda: est_out and beta_out)
     core = estimator_from_params(ep).run(u, frames_to_samples(y, rates), np.ones(1))
     np.testing.assert_allclose(wire.parse_series(est_out[0], wire.UM)[1], core.x_smooth, atol=1e-9)
@@ -181,9 +180,9 @@ def test_estimator_waits_for_missing_frames_then_runs_with_what_it_has(tmp_path)
         pd = peer.create_publisher(DiagnosticStatus, "stage/trial_done", wire.STREAM_QOS)
         h.spin_until(lambda: pd.get_subscription_count() > 0, 5)
         base = {"run": 1, "trial": 1, "attempt": 1, "t0_ns": 0}
-        pa.publish(wire.series_msg(dict(base, rate_hz=1000.0, start=0), np.full((1, rates.steps), 4.0)))
-        pm.publish(wire.measurement_msg(dict(base, frame=1), 0, [20.0], [0.9]))
-        pd.publish(wire.status_msg("stage_node", wire.OK, "done", dict(base)))
+        pa.publish(tagged(wire.series_msg, dict(base, rate_hz=1000.0, start=0), np.full((1, rates.steps), 4.0)))
+        pm.publish(tagged(wire.measurement_msg, dict(base, frame=1), 0, [20.0], [0.9]))
+        pd.publish(tagged(wire.status_msg, "stage_node", wire.OK, "done", dict(base)))
         assert not h.spin_until(lambda: out, 0.3)  # still waiting for the other frames
         assert h.spin_until(lambda: out, 3.0)
 
@@ -198,6 +197,7 @@ def test_ilc_node_runs_a_trial_cycle_like_the_core(ros):
     rates = Rates.from_params(ip)
     ff = collect(ros, "ilc/feedforward", Float64MultiArray, wire.LATCHED_QOS)
     metrics = collect(ros, "ilc/metrics", DiagnosticStatus)
+    pubs = _peer_publishers(ros, peer)
     start = peer.create_client(Trigger, "ilc/start")
     assert ros.spin_until(start.service_is_ready, 5)
     fut = start.call_async(Trigger.Request())
@@ -211,18 +211,14 @@ def test_ilc_node_runs_a_trial_cycle_like_the_core(ros):
     y = truth.x[:, rates.frame_steps] + 0.1
     x_est = truth.x + 0.05
     base = {"run": run, "trial": 1, "attempt": 1, "t0_ns": 0}
-    pubs = {t: peer.create_publisher(m, t, wire.STREAM_QOS) for t, m in (
-        ("stage/ground_truth", Float64MultiArray), ("camera/measurement", JointState),
-        ("estimator/estimate", Float64MultiArray), ("estimator/beta", Float64MultiArray),
-        ("stage/trial_done", DiagnosticStatus))}
-    ros.spin_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 5)
-    pubs["stage/ground_truth"].publish(wire.series_msg(dict(base, rate_hz=100.0, start=0),
-                                                       truth.x[:, rates.truth_steps], wire.UM))
+    pubs["stage/applied_voltage"].publish(tagged(wire.series_msg, dict(base, rate_hz=1000.0, start=0), truth.u_applied))
+    pubs["stage/ground_truth"].publish(tagged(wire.series_msg, dict(base, rate_hz=100.0, start=0),
+                                              truth.x[:, rates.truth_steps], wire.UM))
     for f in range(len(rates.frame_steps)):
-        pubs["camera/measurement"].publish(wire.measurement_msg(dict(base, frame=f), 0, y[:, f], [0.9]))
-    pubs["estimator/estimate"].publish(wire.series_msg(dict(base, rate_hz=1000.0, start=0), x_est, wire.UM))
-    pubs["estimator/beta"].publish(wire.series_msg(dict(base, correction=1), np.array([[0.97]])))
-    pubs["stage/trial_done"].publish(wire.status_msg("stage_node", wire.OK, "done", dict(base)))
+        pubs["camera/measurement"].publish(tagged(wire.measurement_msg, dict(base, frame=f), 0, y[:, f], [0.9]))
+    pubs["estimator/estimate"].publish(tagged(wire.series_msg, dict(base, rate_hz=1000.0, start=0), x_est, wire.UM))
+    pubs["estimator/beta"].publish(tagged(wire.beta_msg, base, [0.97], True, [False]))
+    pubs["stage/trial_done"].publish(tagged(wire.status_msg, "stage_node", wire.OK, "done", dict(base)))
     assert ros.spin_until(lambda: len(ff) >= 2 and metrics)
     learner = Learner.from_params(ip)
     expect = learner.learn(u1, y, x_est)
@@ -242,9 +238,9 @@ def test_ilc_node_runs_a_trial_cycle_like_the_core(ros):
         assert not f2.result().results[0].successful and f2.result().results[0].reason
         assert ilc.get_parameter("gamma").value == ip["gamma"]
     # an accepted change keeps what the run has learnt
-    ilc.learner.frozen_stages = ["test"]
+    ilc.cycle.learner.frozen_stages = ["test"]
     assert ilc.set_parameters([Parameter("gamma", value=0.05)])[0].successful
-    assert ilc.learner.gamma == 0.05 and ilc.learner.frozen == "test" and len(ilc.learner.measured) == 1
+    assert ilc.cycle.learner.gamma == 0.05 and ilc.cycle.learner.frozen == "test" and len(ilc.cycle.learner.measured) == 1
     assert not ilc.set_parameters([Parameter("n_stages", value=2)])[0].successful  # not during a run
     # reset: a new run starts from the first input again
     reset = peer.create_client(Trigger, "ilc/reset")
@@ -256,12 +252,16 @@ def test_ilc_node_runs_a_trial_cycle_like_the_core(ros):
     assert not wire.parse_series(ff[-1])[1].any()
 
 
+STAGE_IDLE = {"state": "idle", "boot": "stage-1", "v_min_v": 0.0, "v_max_v": 10.0, "interlock_policy": "clip"}
+
+
 def _peer_publishers(ros, peer):
-    pubs = {t: peer.create_publisher(m, t, wire.STREAM_QOS) for t, m in (
-        ("stage/ground_truth", Float64MultiArray), ("camera/measurement", JointState),
-        ("estimator/estimate", Float64MultiArray), ("estimator/beta", Float64MultiArray),
-        ("stage/trial_done", DiagnosticStatus))}
+    """The peers' publishers; the stage's status (its limits, equal to the ILC's) goes out first."""
+    pubs = {name: wire.publisher(peer, name) for name in (
+        "stage/ground_truth", "stage/applied_voltage", "camera/measurement", "estimator/estimate",
+        "estimator/beta", "stage/trial_done", "stage/status")}
     ros.spin_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 5)
+    pubs["stage/status"].publish(tagged(wire.status_msg, "stage_node", wire.OK, "idle", STAGE_IDLE))
     return pubs
 
 
@@ -272,13 +272,14 @@ def _play(pubs, sim, rates, ff_msg_, noise=0.1):
     base["t0_ns"] = 0
     truth = sim.run(u, int(meta["trial"]))
     y = truth.x[:, rates.frame_steps] + noise
-    pubs["stage/ground_truth"].publish(wire.series_msg(dict(base, rate_hz=100.0, start=0),
+    pubs["stage/applied_voltage"].publish(tagged(wire.series_msg, dict(base, rate_hz=1000.0, start=0), truth.u_applied))
+    pubs["stage/ground_truth"].publish(tagged(wire.series_msg, dict(base, rate_hz=100.0, start=0),
                                                        truth.x[:, rates.truth_steps], wire.UM))
     for f in range(len(rates.frame_steps)):
-        pubs["camera/measurement"].publish(wire.measurement_msg(dict(base, frame=f), 0, y[:, f], [0.9]))
-    pubs["estimator/estimate"].publish(wire.series_msg(dict(base, rate_hz=1000.0, start=0), truth.x + 0.05, wire.UM))
-    pubs["estimator/beta"].publish(wire.series_msg(dict(base, correction=1), np.array([[0.97]])))
-    pubs["stage/trial_done"].publish(wire.status_msg("stage_node", wire.OK, "done", dict(base)))
+        pubs["camera/measurement"].publish(tagged(wire.measurement_msg, dict(base, frame=f), 0, y[:, f], [0.9]))
+    pubs["estimator/estimate"].publish(tagged(wire.series_msg, dict(base, rate_hz=1000.0, start=0), truth.x + 0.05, wire.UM))
+    pubs["estimator/beta"].publish(tagged(wire.beta_msg, base, [0.97], True, [False]))
+    pubs["stage/trial_done"].publish(tagged(wire.status_msg, "stage_node", wire.OK, "done", dict(base)))
     return meta, u
 
 
@@ -297,10 +298,10 @@ def test_ilc_counts_a_trial_only_once_the_recorder_has_it_on_disk(tmp_path):
         rec = peer.create_publisher(DiagnosticStatus, "trial_recorder/status", wire.STATUS_QOS)
 
         def recorder(message, boot, **keys):
-            rec.publish(wire.status_msg("trial_recorder", wire.OK, message, dict(boot=boot, **keys)))
+            rec.publish(tagged(wire.status_msg, "trial_recorder", wire.OK, message, dict(boot=boot, **keys)))
         pubs = _peer_publishers(ros, peer)
         recorder("recording", "A", complete="")
-        assert ros.spin_until(lambda: ilc.recorder_boot == "A", 5)
+        assert ros.spin_until(lambda: ilc.cycle.recorder_boot == "A", 5)
         start = peer.create_client(Trigger, "ilc/start")
         assert ros.spin_until(start.service_is_ready, 5)
         fut = start.call_async(Trigger.Request())
@@ -309,21 +310,21 @@ def test_ilc_counts_a_trial_only_once_the_recorder_has_it_on_disk(tmp_path):
         run = int(meta["run"])
         assert ros.spin_until(lambda: metrics, 5)
         # learnt, but not counted: no trial 2 until the recorder confirms trial 1
-        assert not ros.spin_until(lambda: len(ff) > 1, 0.3) and ilc.records == []
+        assert not ros.spin_until(lambda: len(ff) > 1, 0.3) and ilc.cycle.records == []
         recorder("recorded", "A", recorded=f"{run}:1:1")
-        assert ros.spin_until(lambda: len(ff) == 2, 5) and len(ilc.records) == 1
+        assert ros.spin_until(lambda: len(ff) == 2, 5) and len(ilc.cycle.records) == 1
         meta2, u2 = _play(pubs, sim, rates, ff[-1])
-        assert ros.spin_until(lambda: len(metrics) == 2, 5) and len(ilc.learner.measured) == 2
+        assert ros.spin_until(lambda: len(metrics) == 2, 5) and len(ilc.cycle.learner.measured) == 2
         # the recorder restarts and its bag holds trial 1 only: trial 2 again, same input, step undone
         recorder("recording", "B", complete=f"{run}:1:1")
         assert ros.spin_until(lambda: len(ff) == 3, 5)
         meta3, u3 = wire.parse_series(ff[-1])
         assert (meta3["trial"], meta3["attempt"]) == ("2", "2") and np.array_equal(u3, u2)
-        assert len(ilc.learner.measured) == 1 and len(ilc.records) == 1
+        assert len(ilc.cycle.learner.measured) == 1 and len(ilc.cycle.records) == 1
         # nobody confirms within wait_timeout_s: an error naming the recorder, the step undone
         _play(pubs, sim, rates, ff[-1])
         assert ros.spin_until(lambda: status and "trial_recorder did not confirm" in status[-1].message, 5)
-        assert ilc.state == "error" and len(ilc.learner.measured) == 1
+        assert ilc.cycle.phase.value == "error" and len(ilc.cycle.learner.measured) == 1
         # ilc/start plays it again with the same input; this time it is confirmed and counted
         fut = start.call_async(Trigger.Request())
         assert ros.spin_until(lambda: fut.done() and len(ff) == 4, 5)
@@ -332,14 +333,14 @@ def test_ilc_counts_a_trial_only_once_the_recorder_has_it_on_disk(tmp_path):
         _play(pubs, sim, rates, ff[-1])
         assert ros.spin_until(lambda: len(metrics) == 4, 5)
         recorder("recorded", "B", recorded=f"{run}:2:3")
-        assert ros.spin_until(lambda: len(ff) == 5 and len(ilc.records) == 2, 5)
-        assert [r.attempts for r in ilc.records] == [1, 3]
+        assert ros.spin_until(lambda: len(ff) == 5 and len(ilc.cycle.records) == 2, 5)
+        assert [r.attempts for r in ilc.cycle.records] == [1, 3]
         # the recorder says trial 3 reached it incomplete: played again at once, the step undone
         _play(pubs, sim, rates, ff[-1])
-        assert ros.spin_until(lambda: len(metrics) == 5, 5) and len(ilc.learner.measured) == 3
+        assert ros.spin_until(lambda: len(metrics) == 5, 5) and len(ilc.cycle.learner.measured) == 3
         recorder("incomplete", "B", incomplete=f"{run}:3:1")
         assert ros.spin_until(lambda: len(ff) == 6, 5)
-        assert wire.parse_series(ff[-1])[0]["attempt"] == "2" and len(ilc.learner.measured) == 2
+        assert wire.parse_series(ff[-1])[0]["attempt"] == "2" and len(ilc.cycle.learner.measured) == 2
         assert wire.status_values(metrics[-1])["record_frames"] == str(len(rates.frame_steps))
 
 
