@@ -94,10 +94,10 @@ def bench_experiment_d(processes: bool):
     t0 = time.perf_counter()
     core = run_core(params)
     t_core = time.perf_counter() - t0
-    run_graph(path, params, record=False)  # warm-up of the graph in this process
-    graph = run_graph(path, params, record=False)
+    run_graph(params, record=False)  # warm-up of the graph in this process
+    graph = run_graph(params, record=False)
     t_graph = graph["wall_s"]["trials"]
-    t_rec = run_graph(path, params, record=True)["wall_s"]["trials"]
+    t_rec = run_graph(params, record=True)["wall_s"]["trials"]
     same = max(abs(a[k] - b[k]) for a, b in zip(core["trials"], graph["trials"])
                for k in ("rms_100hz_um", "rms_estimator_um"))
     rows = [("experiment D, core backend", t_core, "s", f"RTF {sim_s / t_core:.1f}x"),
@@ -107,7 +107,7 @@ def bench_experiment_d(processes: bool):
             ("experiment D, graph in one process, recording the bag", t_rec, "s",
              f"RTF {sim_s / t_rec:.1f}x; with / without recording {t_rec / t_graph:.2f}")]
     if processes:
-        wall = run_graph(path, params, processes=True, record=False)["wall_s"]
+        wall = run_graph(params, processes=True, record=False)["wall_s"]
         t_proc = wall["trials"]
         rows.append(("experiment D, graph with one process per node", t_proc, "s",
                      f"RTF {sim_s / t_proc:.1f}x; graph/core {t_proc / t_core:.2f}; "
@@ -144,7 +144,7 @@ def bench_scaling(sizes=(1, 4, 16, 64)):
             er = est.run(u, y, np.ones(n))
             learner.learn(u, y[:, ::100], er.x_smooth)
         per_trial = _best(trial, repeat=3, number=3)
-        wall = run_graph(path, params, record=False)["wall_s"]["trials"]
+        wall = run_graph(params, record=False)["wall_s"]["trials"]
         rows.append((f"{n:3d} stages: matching one 1280x1024 frame", match * 1e3, "ms",
                      "[goal <= 50 ms at 64]" if n == 64 else ""))
         rows.append((f"{n:3d} stages: estimator + ILC per 2-s trial", per_trial * 1e3, "ms", ""))

@@ -2,69 +2,212 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
 import signal
 import sys
 import time
+import traceback
 from concurrent.futures import ProcessPoolExecutor
 
 from . import paper as paper_mod
 from .core.params import ParamError, load_experiment
 
 
-def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: str | None,
-             progress=None, domain_id: int | None = None, record: bool | None = None) -> dict:
-    overrides = {"seed": seed} if seed is not None else None
-    params = load_experiment(config, overrides)
-    if backend == "core":
+class RunFailed(RuntimeError):
+    """A run of `paper` ended early; its directory holds the record (the message says where)."""
+
+
+class RunRecord:
+    """The record of one run in DIR, made before its first trial: params.yaml, summary.json, logs/.
+
+    summary.json says `"running": true` until the run ends; then it holds every completed trial and,
+    when the run did not complete, `error` (one line) or `interrupted`. The room for the final
+    summary is taken when the run starts and the file stays open until it is written, so a disk
+    that fills up or a directory made read-only during the run still gets the record. What the
+    run writes on stderr (in-process node logs, the traceback of an error) goes to
+    DIR/logs/mems-ilc.log.
+    """
+
+    def __init__(self, out: str, config: str, seed: int | None):
+        self.out, self.config, self.seed = out, config, seed
+        self.logs = os.path.join(out, "logs")
+        self.log_path = os.path.join(self.logs, "mems-ilc.log")
+        self.summary_path = os.path.join(out, "summary.json")
+        self._fd = None
+
+    def create(self, params: dict):
+        """The directory (FileExistsError if it exists), params.yaml and the first summary.json."""
+        os.makedirs(self.out)
+        os.makedirs(self.logs)
+        shutil.copyfile(self.config, os.path.join(self.out, "params.yaml"))
+        if self.seed is not None:
+            with open(os.path.join(self.out, "params.yaml"), "a") as fh:
+                fh.write(f"# run with --seed {self.seed}\n")
+        with open(self.log_path, "a") as fh:
+            fh.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} mems-ilc: {self.config} into {self.out}\n")
+        ip = params["ilc_node"]
+        self._fd = os.open(self.summary_path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+        room = SUMMARY_ROOM + (ip["trials"] + 1) * (TRIAL_ROOM + STAGE_ROOM * ip["n_stages"])
+        self._put({"experiment": ip["experiment"], "seed": ip["seed"], "running": True, "trials": []}, room)
+
+    def _put(self, doc: dict, room: int = 0):
+        data = (json.dumps(doc, indent=2) + "\n").encode()
+        data += b" " * max(0, room - len(data))  # JSON allows the trailing blanks
+        view, done = memoryview(data), 0
+        while done < len(data):
+            done += os.pwrite(self._fd, view[done:], done)
+        os.ftruncate(self._fd, len(data))
+        os.fsync(self._fd)
+
+    def finish(self, summary: dict):
+        try:
+            self._put(summary)
+        finally:
+            os.close(self._fd)
+            self._fd = None
+
+    @contextlib.contextmanager
+    def stderr_to_log(self):
+        """stderr, at fd 2 (rcl's and the in-process nodes' log output) and sys.stderr, into the log."""
+        sys.stderr.flush()
+        saved = os.dup(2)
+        log = open(self.log_path, "a", buffering=1)
+        os.dup2(log.fileno(), 2)
+        old, sys.stderr = sys.stderr, log
+        try:
+            yield
+        finally:
+            sys.stderr = old
+            with contextlib.suppress(OSError):
+                log.close()
+            os.dup2(saved, 2)
+            os.close(saved)
+
+    def log_traceback(self):
+        """The exception being handled, into the log (a full disk may refuse it: then it is lost)."""
+        with contextlib.suppress(OSError), open(self.log_path, "a") as fh:
+            traceback.print_exc(file=fh)
+
+
+# summary.json's room taken at the start: bytes for the head, per trial, per stage of a trial
+SUMMARY_ROOM, TRIAL_ROOM, STAGE_ROOM = 4096, 800, 400
+
+
+class _CoreRun:
+    """run_core with the completed trials kept, so a run cut short still has its record."""
+
+    problems = ()
+
+    def __init__(self, params, progress):
+        self.params, self.progress, self.trials = params, progress, []
+
+    def run(self) -> dict:
         from .core.experiment import run_core
-        summary = run_core(params, progress)
-    else:
-        from .graph import run_graph
-        summary = run_graph(config, params, processes=processes, progress=progress, domain_id=domain_id,
-                            run_dir=out, record=record)
-    if out:
-        _write_run(out, config, seed, summary)
-    return summary
+        return run_core(self.params, self.progress, on_trial=self.trials.append)
+
+    def summary(self) -> dict:
+        ip = self.params["ilc_node"]
+        return {"experiment": ip["experiment"], "seed": ip["seed"], "backend": "core", "trials": list(self.trials),
+                "final": dict(self.trials[-1]) if self.trials else None}
 
 
-def _write_run(out, config, seed, summary):
-    if out:
-        os.makedirs(out, exist_ok=True)
-        shutil.copyfile(config, os.path.join(out, "params.yaml"))
-        if seed is not None:
-            with open(os.path.join(out, "params.yaml"), "a") as fh:
-                fh.write(f"# run with --seed {seed}\n")
-        with open(os.path.join(out, "summary.json"), "w") as fh:
-            json.dump(summary, fh, indent=2)
+class Interrupted(KeyboardInterrupt):
+    def __init__(self, signum):
+        super().__init__(f"signal {signum}")
+        self.signum = signum
+
+
+def _terminate(signum, _frame):
+    raise Interrupted(signum)  # SIGTERM unwinds like Ctrl-C
+
+
+def _runner(params, backend, processes, out, progress, domain_id=None, record=None, network=False):
+    if backend == "core":
+        return _CoreRun(params, progress)
+    from .graph import GraphRun
+    return GraphRun(params, processes=processes, progress=progress, domain_id=domain_id, run_dir=out,
+                    record=record, network=network)
+
+
+def _execute(runner, rec: RunRecord) -> tuple[dict, int, str]:
+    """Run, then write summary.json whatever happened: (summary, exit code, the one line to show)."""
+    from .graph import GraphInterrupted, one_line
+    summary, signum, error = None, None, None
+    with rec.stderr_to_log():
+        try:
+            summary = runner.run()
+        except (GraphInterrupted, KeyboardInterrupt) as exc:
+            signum = getattr(exc, "signum", signal.SIGINT)
+        except Exception as exc:  # noqa: BLE001 - every way a run ends gets its record
+            error = one_line(exc)
+            rec.log_traceback()
+    extra = [p for p in runner.problems if p not in (error or "")]
+    if summary is None:
+        summary = runner.summary()
+        if extra:
+            error = "; ".join(([error] if error else []) + extra)
+    if signum is not None:
+        summary["interrupted"], summary["signal"] = True, int(signum)
+    if error is not None:
+        summary["error"] = error
+    n = len(summary["trials"])
+    how = error if error is not None else (f"interrupted by signal {int(signum)}" if signum is not None else "")
+    try:
+        rec.finish(summary)
+    except OSError as exc:
+        return summary, 1, (f"{how + ' ' if how else ''}after {n} completed trials, but {rec.summary_path} "
+                            f"could not be written: {one_line(exc)}")
+    if signum is not None:
+        return summary, 130, (f"interrupted by signal {int(signum)} after {n} completed trials; {rec.summary_path} holds them"
+                              + (f" ({error})" if error else ""))
+    if error is not None:
+        return summary, 1, f"{error} (after {n} completed trials: {rec.summary_path}; traceback in {rec.log_path})"
+    return summary, 0, ""
+
+
+def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: str, progress=None,
+             domain_id: int | None = None, record: bool | None = None, network: bool = False):
+    """One run into the new directory `out`: (summary, exit code, the line to show when it failed)."""
+    params = load_experiment(config, {"seed": seed} if seed is not None else None)
+    rec = RunRecord(out, config, seed)
+    rec.create(params)
+    return _execute(_runner(params, backend, processes, out, progress, domain_id, record, network), rec)
 
 
 def _job(args):
     key, config, seed, backend, processes, out, domain_id, record = args
     t0 = time.perf_counter()
-    summary = _run_one(config, seed, backend, processes, out, None, domain_id, record)
+    summary, code, line = _run_one(config, seed, backend, processes, out, None, domain_id, record)
+    if code:
+        raise RunFailed(f"{key} seed {seed}: {line}")
     return key, seed, summary, time.perf_counter() - t0
 
 
 def cmd_run(ns) -> int:
+    """One run; every way it ends leaves summary.json (see README, How a run ends)."""
+    if os.path.lexists(ns.out):
+        raise ValueError(f"{ns.out} exists: choose a new --out directory (a run directory is never reused)")
+
     def progress(line):
         print(line, flush=True)
-    if ns.backend == "graph" and os.path.exists(os.path.join(ns.out, "bag")):
-        raise ValueError(f"{ns.out}/bag exists: choose a new --out directory (bags are never overwritten)")
-    from .graph import GraphInterrupted
-    signal.signal(signal.SIGTERM, _terminate)  # SIGTERM unwinds like Ctrl-C
+    old = signal.signal(signal.SIGTERM, _terminate)
     try:
-        summary = _run_one(ns.config, ns.seed, ns.backend, ns.processes, ns.out, progress,
-                           record=False if ns.no_record else None)
-    except GraphInterrupted as exc:
-        done = exc.summary["trials"] if exc.summary else []
-        if exc.summary:
-            _write_run(ns.out, ns.config, ns.seed, dict(exc.summary, interrupted=True))
-        print(f"interrupted by signal {exc.signum} after {len(done)} completed trials; "
-              f"summary.json and the bag hold them", file=sys.stderr)
-        return 130
+        summary, code, line = _run_one(ns.config, ns.seed, ns.backend, ns.processes, ns.out, progress,
+                                       record=False if ns.no_record else None, network=ns.network)
+    except FileExistsError:
+        raise ValueError(f"{ns.out} exists: choose a new --out directory (a run directory is never reused)") from None
+    except OSError as exc:
+        from .graph import one_line
+        print(f"mems-ilc: error: cannot make the run directory {ns.out}: {one_line(exc)}", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    if code:
+        print(f"mems-ilc: {'' if code == 130 else 'error: '}{line}", file=sys.stderr)
+        return code
     print(f"wrote {os.path.join(ns.out, 'summary.json')}  (experiment {summary['experiment']}, "
           f"seed {summary['seed']}, backend {summary['backend']})")
     if os.path.isdir(os.path.join(ns.out, "bag")):
@@ -72,8 +215,14 @@ def cmd_run(ns) -> int:
     return 0
 
 
-def _terminate(signum, _frame):
-    raise KeyboardInterrupt(f"signal {signum}")
+def cmd_key(ns) -> int:
+    from .core.auth import create_key_file
+    try:
+        create_key_file(ns.path)
+    except FileExistsError:
+        raise ValueError(f"{ns.path} exists: a key file is never overwritten") from None
+    print(f"wrote a new key to {ns.path} (mode 0600); give it to every node as auth_key_file")
+    return 0
 
 
 def cmd_report(ns) -> int:
@@ -94,7 +243,7 @@ def cmd_paper(ns) -> int:
     for i, exp in enumerate(paper_mod.EXPERIMENTS + paper_mod.BEYOND + paper_mod.ARRAYS):
         for s in seeds:
             out = os.path.join(ns.out, f"{os.path.splitext(exp.config)[0]}_seed{s}")
-            if ns.backend == "graph" and os.path.exists(os.path.join(out, "bag")):
+            if os.path.lexists(out):
                 shutil.rmtree(out)  # `paper` owns its run directories and starts them afresh
             jobs.append((exp.key, os.path.join(cdir, exp.config), s, ns.backend, ns.processes, out,
                          None if ns.backend == "core" else 100 + len(jobs) % 100, False if ns.no_record else None))
@@ -137,7 +286,7 @@ def cmd_arrays(ns) -> int:
         from .graph import run_graph
 
         def run(p):
-            return run_graph(ns.config, p, record=False)
+            return run_graph(p, record=False)
     quiet = noise_off(params)
     print(f"{params['ilc_node']['experiment']}: {n} devices, backend {ns.backend}", flush=True)
     t0 = time.perf_counter()
@@ -200,6 +349,8 @@ def main(argv=None) -> int:
                    help="graph: the ROS 2 node graph (records DIR/bag); core: the ROS-free library")
     r.add_argument("--processes", action="store_true", help="graph: each node in its own OS process")
     r.add_argument("--no-record", action="store_true", help="graph: leave the trial recorder out")
+    r.add_argument("--network", action="store_true",
+                   help="graph: discover nodes on the subnet (default: this machine only)")
     r.set_defaults(func=cmd_run)
     rp = sub.add_parser("report", help="figures and table of a run, from its bag alone")
     rp.add_argument("dir", help="a run directory written by `mems-ilc run` (holds bag/)")
@@ -230,6 +381,9 @@ def main(argv=None) -> int:
     so.add_argument("--trials", type=int, default=500)
     so.add_argument("--seed", type=int, default=0)
     so.set_defaults(func=cmd_soak)
+    k = sub.add_parser("key", help="write a new run key file (mode 0600) for nodes started by hand")
+    k.add_argument("path")
+    k.set_defaults(func=cmd_key)
     ns = ap.parse_args(argv)
     if getattr(ns, "processes", False) and ns.backend != "graph":
         ap.error("--processes needs --backend graph")
@@ -238,6 +392,9 @@ def main(argv=None) -> int:
     except (ParamError, ValueError, FileNotFoundError) as exc:
         print(f"mems-ilc: error: {exc}", file=sys.stderr)
         return 2
+    except RunFailed as exc:
+        print(f"mems-ilc: error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

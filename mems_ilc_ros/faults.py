@@ -102,7 +102,7 @@ def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jit
     faulty["camera_node"].update(drop_rate=drop_rate, occlusion_rate=occlusion_rate)
     faulty["stage_node"]["trigger_jitter_s"] = jitter_s
     progress("fault-free run of experiment D ...")
-    ref = run_graph(path, clean, run_dir=os.path.join(out, "fault_free"), record=False)
+    ref = run_graph(clean, run_dir=os.path.join(out, "fault_free"), record=False)
     burst = malformed_feedforwards(faulty["ilc_node"], 1, burst_trial)
     sent, events = [], []
     chaos = _kill_hook(kill, kill_after, 1.0, events, progress) if kill else None
@@ -119,7 +119,7 @@ def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jit
     progress(f"faulty run (one process per node): {drop_rate:.0%} lost frames, {occlusion_rate:.0%} occluded, "
              f"trigger jitter {jitter_s * 1e3:.1f} ms, {len(burst)} malformed feedforward messages during trial "
              f"{burst_trial}, {kill or 'no node'} killed during trial {kill_after + 1} ...")
-    res = run_graph(path, faulty, processes=True, run_dir=run_dir, record=True, on_spin=inject)
+    res = run_graph(faulty, processes=True, run_dir=run_dir, record=True, on_spin=inject)
     rates = Rates.from_params(faulty["ilc_node"])
     from .report import read_bag, summary_from_bag
     bag = read_bag(os.path.join(run_dir, "bag"))  # everything below is counted from the bag alone
@@ -183,7 +183,7 @@ def run_soak(trials: int = 500, seed: int = 0, every: int = 50, progress=print) 
             samples.append((done, proc.memory_info().rss))
             progress(f"trial {done:4d}/{trials}: RSS {samples[-1][1] / 2**20:.1f} MiB, "
                      f"rms100 {driver.records[max(driver.records)]['rms_100hz_um']:.3f} um")
-    res = run_graph(path, params, record=False, on_spin=sample)
+    res = run_graph(params, record=False, on_spin=sample)
     samples.append((len(res["trials"]), proc.memory_info().rss))
     return {"samples": samples, "summary": res}
 
@@ -206,7 +206,7 @@ def run_kill(out: str, node: str, seed: int = 0, after_trial: int = 5, down_s: f
     params = _resilient(load_experiment(path, {"seed": seed}), out)
     params["stage_node"]["real_time_factor"] = stage_rtf  # a trial lasts long enough to be cut in the middle
     events = []
-    res = run_graph(path, params, processes=True, run_dir=out, record=True,
+    res = run_graph(params, processes=True, run_dir=out, record=True,
                     on_spin=_kill_hook(node, after_trial, down_s, events, progress))
     bag = read_bag(os.path.join(out, "bag"))
     from_bag = summary_from_bag(bag)

@@ -14,6 +14,7 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import rclpy
@@ -29,6 +30,9 @@ from . import wire
 from .core.auth import create_key_file
 from .core.params import GRAPH_NODES, NODES
 from .ilc_node import summary_from_metrics
+from .node_common import PARENT_PID_ENV
+
+DISCOVERY_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 
 PACKAGE = "mems_ilc_ros"
 
@@ -115,12 +119,26 @@ def find_executable(name: str) -> str:
 
 
 class Driver(Node):
-    def __init__(self, context, recording=False):
+    """The lab user: calls ilc/start, collects ilc/metrics, follows ilc/status.
+
+    The run is finished when ilc/status says state `done` and the driver holds the metrics of the
+    `done_trials` it names; the number of trials is read from ilc/status (`trials`), so a `trials`
+    lowered at run time ends the run where ilc_node ends it. Once a run is under way, ilc/status
+    back at `idle` or with another `run` number means the run was reset (or ilc_node restarted
+    without its state file): `reset` then holds (completed trials, True for an ilc/reset).
+    """
+
+    def __init__(self, context, recording=False, total=0):
         super().__init__("mems_ilc_driver", context=context)
         self.recording = recording
         self.records = {}
         self.state = None
         self.status = ""
+        self.total = total
+        self.done_trials = None
+        self.started = False  # ilc/start was called: from now on ilc/status is followed
+        self.run = None       # the run number ilc_node gave this run
+        self.reset = None
         self.errors = []
         self.notes = []
         self.stage_state = ("", {})
@@ -144,10 +162,28 @@ class Driver(Node):
 
     def _on_status(self, msg):
         v = wire.status_values(msg)
-        self.state = v.get("state")
         self.status = msg.message
         if wire.level_of(msg) >= 2:
             self.errors.append(f"ilc_node: {msg.message}")
+        if "state" not in v:  # a note (a trial repeated, a resume), not a change of state
+            return
+        try:
+            run = int(v.get("run", -1))
+            self.total = int(v.get("trials", self.total))
+            self.done_trials = int(v["done_trials"]) if "done_trials" in v else None
+        except ValueError:
+            return self.errors.append(f"ilc_node: unreadable ilc/status values {v}")
+        self.state = v["state"]
+        if not self.started:
+            return
+        if self.run is None and self.state == "running":
+            self.run = run
+        elif self.run is not None and self.reset is None and (self.state == "idle" or run != self.run):
+            self.reset = (len(self.records), run > self.run)
+
+    def finished(self) -> bool:
+        need = self.total if self.done_trials is None else self.done_trials
+        return self.state == "done" and len(self.records) >= need
 
     def _on_recorder(self, msg):
         self.recorded_metrics = int(wire.status_values(msg).get("ilc_metrics", 0))
@@ -173,10 +209,10 @@ class Driver(Node):
         return out
 
 
-def _progress_printer(total, progress):
+def _progress_printer(driver, progress):
     def show(s):
         est = s["rms_estimator_um"]
-        parts = [f"trial {s['trial']:3d}/{total}", f"rms10 {s['rms_10hz_um']:.3f} um",
+        parts = [f"trial {s['trial']:3d}/{driver.total}", f"rms10 {s['rms_10hz_um']:.3f} um",
                  f"rms100 {s['rms_100hz_um']:.3f} um", f"max {s['max_abs_100hz_um']:.2f} um"]
         if est is not None:
             parts.append(f"est {est:.3f} um")
@@ -196,162 +232,323 @@ class GraphHandle:
     restart: Callable[[str], None]
 
 
-def _summary(ip, processes, driver, t_launch, t_start) -> dict:
-    trials = [driver.records[j] for j in sorted(driver.records)]
-    return {"experiment": ip["experiment"], "seed": ip["seed"], "backend": "graph",
-            "processes": bool(processes), "trials": trials, "final": dict(trials[-1]) if trials else None,
-            "wall_s": {"startup": t_start - t_launch, "trials": time.monotonic() - t_start}}
+def one_line(exc: BaseException) -> str:
+    """An exception as one line of text: its type where the message alone would not say what it is."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if isinstance(exc, (GraphError, ValueError)) else f"{type(exc).__name__}: {text}"
 
 
-def run_graph(config: str, params: dict, processes: bool = False, progress=None, domain_id=None,
-              run_dir: str | None = None, startup_timeout_s: float = 30.0, record: bool | None = None,
-              on_spin=None) -> dict:
-    """Run every trial through the graph; returns the same summary dict as the core runner.
+class GraphRun:
+    """One run of an experiment through the node graph: the nodes in this process, or one process each.
+
+        run = GraphRun(params, processes=True, run_dir="runs/d")
+        summary = run.run()        # start(), play(), close(); or call them one by one
+
+    start() writes RUN_DIR/auth.key (the run's key) and graph_params.yaml, starts the nodes and waits
+    until the graph is connected; play() calls ilc/start and spins until ilc/status says done;
+    close() shuts the graph down, the recorder last, and returns what went wrong on the way (a node
+    that exited with an error, a bag that is not closed and readable). summary() gives the completed
+    trials at any time, so a run that ends early still has its record.
+
+    Started nodes discover only on localhost (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless
+    network=True (SUBNET). In processes mode each node runs in a session of its own, so a
+    terminal's Ctrl-C reaches only this process, which then stops the nodes in order; a node also
+    ends when this process dies (node_common.run_node).
+    """
+
+    STARTUP_TIMEOUT_S = 30.0  # the default wait for a connected graph
+    STOP_TIMEOUT_S = 10.0     # a node that has not exited this long after SIGINT is killed
+    RECORDER_STOP_S = 30.0    # the recorder closes the bag; it gets longer
+    CATCH_UP_S = 5.0          # at shut-down, the recorder may confirm trials the driver has seen
+
+    def __init__(self, params: dict, processes: bool = False, progress=None, domain_id=None,
+                 run_dir: str | None = None, startup_timeout_s: float | None = None, record: bool | None = None,
+                 on_spin=None, network: bool = False):
+        self.params = {k: dict(v) for k, v in params.items()}
+        self.ip = self.params["ilc_node"]
+        self.processes = bool(processes)
+        self.record = bool(self.params["trial_recorder"]["record"] if record is None else record)
+        self.progress, self.on_spin = progress, on_spin
+        self.domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0")) if domain_id is None else int(domain_id)
+        self.run_dir, self.tmp = run_dir, None
+        self.startup_timeout_s = self.STARTUP_TIMEOUT_S if startup_timeout_s is None else startup_timeout_s
+        self.discovery = "SUBNET" if network else "LOCALHOST"
+        self.ctx = self.executor = self.driver = self.handle = None
+        self.nodes, self.children, self.killed = [], {}, set()
+        self.stop = _StopFlag()
+        self.t_launch = self.t_start = None
+        self.problems = []
+        self._closed = False
+        self._env_before = None
+
+    # ---- start-up
+    def _prepare_files(self):
+        if self.run_dir is None:
+            self.tmp = self.run_dir = tempfile.mkdtemp(prefix="mems_ilc_")
+        os.makedirs(self.run_dir, exist_ok=True)
+        if self.processes:
+            os.makedirs(os.path.join(self.run_dir, "logs"), exist_ok=True)
+        rec = self.params["trial_recorder"]
+        if self.record:
+            rec["bag_path"] = self.bag_path
+        rec["record"] = self.record
+        key_file = os.path.join(self.run_dir, "auth.key")  # the run's key: only its own nodes can drive the stage
+        if not os.path.exists(key_file):
+            create_key_file(key_file)
+        for node in self.params:
+            self.params[node]["auth_key_file"] = os.path.abspath(key_file)
+        self.param_file = write_param_file(self.params, os.path.join(self.run_dir, "graph_params.yaml"))
+
+    @property
+    def bag_path(self) -> str:
+        return os.path.abspath(os.path.join(self.run_dir, "bag"))
+
+    @property
+    def names(self) -> tuple:
+        return GRAPH_NODES + (("trial_recorder",) if self.record else ())
+
+    def start(self):
+        """Files, rclpy, the nodes; returns once the graph is connected (GraphError names what is not)."""
+        self.t_launch = time.monotonic()
+        self._prepare_files()
+        self._env_before = os.environ.get(DISCOVERY_ENV)
+        os.environ[DISCOVERY_ENV] = self.discovery  # read by rcl at init, here and in every child
+        self.ctx = Context()
+        # no rclpy signal handlers: Ctrl-C / SIGTERM set a flag read between callbacks, and the
+        # graph stays up while the recorder writes what is in flight and closes the bag
+        rclpy.init(context=self.ctx, args=["--ros-args", "--params-file", self.param_file],
+                   domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.stop.install()
+        if self.processes:
+            for name in self.names:
+                self._launch(name)
+        else:
+            self._create_nodes()
+        self.driver = Driver(self.ctx, recording=self.record, total=self.ip["trials"])
+        if self.progress:
+            self.driver.progress = _progress_printer(self.driver, self.progress)
+        for n in self.nodes + [self.driver]:
+            self.executor.add_node(n)
+        self.handle = GraphHandle(self.driver, self.executor, self.kill, self.restart)
+        self._wait_connected()
+
+    def _create_nodes(self):
+        from .camera_node import CameraNode
+        from .estimator_node import EstimatorNode
+        from .ilc_node import IlcNode
+        from .stage_node import StageNode
+        from .trial_recorder import TrialRecorder
+        classes = {"stage_node": StageNode, "camera_node": CameraNode, "estimator_node": EstimatorNode,
+                   "ilc_node": IlcNode, "trial_recorder": TrialRecorder}
+        for name in self.names:
+            self.nodes.append(classes[name](context=self.ctx))
+
+    def _launch(self, name, mode="w"):
+        log = open(self._log(name), mode)
+        env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain_id), **{DISCOVERY_ENV: self.discovery,
+                                                                     PARENT_PID_ENV: str(os.getpid())})
+        try:
+            proc = subprocess.Popen([find_executable(name), "--ros-args", "--params-file", self.param_file],
+                                    env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                    start_new_session=True)  # the terminal's Ctrl-C is for mems-ilc alone
+        except BaseException:
+            log.close()
+            raise
+        self.children[name] = (proc, log)
+
+    def _log(self, name):
+        return os.path.join(self.run_dir, "logs", f"{name}.log")
+
+    def _check_children(self):
+        for name, (proc, _log) in self.children.items():
+            if name not in self.killed and proc.poll() is not None:
+                raise GraphError(f"{name} exited with code {proc.returncode} (log: {self._log(name)})")
+
+    def _wait_connected(self):
+        deadline = time.monotonic() + self.startup_timeout_s
+        while True:
+            if self.stop.signum:
+                raise GraphInterrupted(self.stop.signum, self.summary())
+            self.executor.spin_once(timeout_sec=0.05)
+            self._check_children()
+            missing = self.driver.missing_connections()
+            if not missing and self.driver.start.service_is_ready():
+                break
+            if time.monotonic() > deadline:
+                what = missing + ([] if self.driver.start.service_is_ready() else ["service ilc/start (ilc_node)"])
+                raise GraphError(f"graph not connected after {self.startup_timeout_s:.0f} s: " + "; ".join(what))
+        settle = time.monotonic() + (0.5 if self.processes else 0.05)
+        while time.monotonic() < settle:  # let the publishers see the subscribers too
+            self.executor.spin_once(timeout_sec=0.02)
+
+    # ---- an on_spin hook's tools (processes mode)
+    def kill(self, name):
+        """SIGKILL one node's process: nothing of it gets to clean up."""
+        proc, log = self.children[name]
+        self.killed.add(name)
+        proc.kill()
+        proc.wait()
+        log.close()
+
+    def restart(self, name):
+        self._launch(name, "a")
+        self.killed.discard(name)
+
+    # ---- the trials
+    def play(self) -> dict:
+        """ilc/start, then spin until ilc/status says done; GraphError names why it cannot finish."""
+        self.t_start = time.monotonic()
+        self.driver.started = True
+        fut = self.driver.start.call_async(Trigger.Request())
+        self.executor.spin_until_future_complete(fut, timeout_sec=10.0)
+        if not fut.done() or not fut.result().success:
+            raise GraphError(f"ilc/start failed: {fut.result().message if fut.done() else 'no answer'}")
+        stall = 3 * self.ip["wait_timeout_s"] + self.ip["duration_s"] + 30.0
+        self.driver.last_progress = time.monotonic()
+        while not self.driver.finished():
+            self._step(stall)
+        if self.record:  # the bag holds every trial before the graph goes down
+            if not self._catch_up(10.0):
+                raise GraphError(f"trial_recorder wrote {self.driver.recorded_metrics} of "
+                                 f"{len(self.driver.records)} trials")
+        return self.summary()
+
+    def _step(self, stall):
+        d = self.driver
+        if self.stop.signum:
+            raise GraphInterrupted(self.stop.signum, self.summary())
+        self.executor.spin_once(timeout_sec=0.05)
+        if self.on_spin:
+            self.on_spin(self.handle)
+        self._check_children()
+        if d.errors:
+            raise GraphError("; ".join(dict.fromkeys(d.errors + d.notes[-3:])))
+        if d.reset is not None:
+            done, by_reset = d.reset
+            raise GraphError(f"ilc/reset mid-run after {done} trials" if by_reset else
+                             f"ilc_node went back to idle (restarted without state_file?) after {done} trials")
+        if time.monotonic() - d.last_progress > stall:
+            raise GraphError(f"no trial completed for {stall:.0f} s; ilc_node says: {d.status!r}")
+
+    def _catch_up(self, timeout_s) -> bool:
+        """Spin until the recorder confirms every trial the driver has seen (or timeout_s passes)."""
+        end = time.monotonic() + timeout_s
+        while self.driver.recorded_metrics < len(self.driver.records) and time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.02)
+        return self.driver.recorded_metrics >= len(self.driver.records)
+
+    def summary(self) -> dict:
+        """The completed trials so far, as summary.json holds them (the same dict as the core runner's)."""
+        records = self.driver.records if self.driver is not None else {}
+        trials = [records[j] for j in sorted(records)]
+        now = time.monotonic()
+        t_launch = self.t_launch if self.t_launch is not None else now
+        t_start = self.t_start if self.t_start is not None else now
+        return {"experiment": self.ip["experiment"], "seed": self.ip["seed"], "backend": "graph",
+                "processes": self.processes, "trials": trials, "final": dict(trials[-1]) if trials else None,
+                "wall_s": {"startup": t_start - t_launch, "trials": now - t_start}}
+
+    # ---- shut-down
+    def close(self) -> list:
+        """Shut the graph down (safe to call twice); returns the problems found on the way, one line each."""
+        if self._closed:
+            return self.problems
+        self._closed = True
+        self.stop.restore()
+        if self.record and self.driver is not None and self.executor is not None:
+            self._catch_up(self.CATCH_UP_S if self.processes else 2.0)
+        if self.executor is not None:
+            self.executor.shutdown()
+        self._destroy(self.nodes)
+        self._stop_children()
+        if self.driver is not None:
+            self._destroy([self.driver])
+        if self.ctx is not None:
+            rclpy.try_shutdown(context=self.ctx)
+        self._restore_env()
+        if self.record and self.t_start is not None:
+            self._check_bag()
+        if self.tmp:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+        return self.problems
+
+    def _destroy(self, nodes):
+        """In-process nodes in the order given (the recorder is last in self.nodes and closes the bag)."""
+        for n in nodes:
+            try:
+                n.destroy_node()
+            except Exception as exc:  # noqa: BLE001 - every node is destroyed, every failure reported
+                self.problems.append(f"{n.get_name()} failed at shut-down: {one_line(exc)}")
+
+    def _stop_children(self):
+        """SIGINT to the graph's nodes, then to the recorder once they are down; wait for each."""
+        graph = [n for n in self.children if n != "trial_recorder"]
+        for group in (graph, [n for n in self.children if n == "trial_recorder"]):
+            for name in group:
+                proc, _log = self.children[name]
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGINT)
+            for name in group:
+                self._reap(name)
+
+    def _reap(self, name):
+        proc, log = self.children[name]
+        timeout = self.RECORDER_STOP_S if name == "trial_recorder" else self.STOP_TIMEOUT_S
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            self.problems.append(f"{name} did not stop within {timeout:.0f} s of SIGINT and was killed")
+        if name not in self.killed and proc.returncode != 0:
+            self.problems.append(f"{name} exited with code {proc.returncode} (log: {self._log(name)})")
+        if not log.closed:
+            log.close()
+
+    def _restore_env(self):
+        if self._env_before is None:
+            os.environ.pop(DISCOVERY_ENV, None)
+        else:
+            os.environ[DISCOVERY_ENV] = self._env_before
+
+    def _check_bag(self):
+        """A finished bag: rosbags' AnyReader opens it, and it holds the metrics of every trial."""
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+        try:
+            with AnyReader([Path(self.bag_path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+                metrics = sum(c.msgcount for c in reader.connections if c.topic.endswith("ilc/metrics"))
+        except Exception as exc:  # noqa: BLE001 - whatever the reader says, the bag is not usable
+            self.problems.append(f"the bag {self.bag_path} is not closed and readable ({one_line(exc)})")
+            return
+        done = len(self.driver.records) if self.driver is not None else 0
+        if metrics < done:
+            self.problems.append(f"the bag {self.bag_path} holds {metrics} of {done} trials")
+
+    def run(self) -> dict:
+        """start(), play() and close(); the summary, or the error with the graph shut down.
+
+        A problem found at shut-down (see close) is a GraphError even after every trial completed."""
+        try:
+            self.start()
+            summary = self.play()
+        except BaseException:
+            self.close()
+            raise
+        problems = self.close()
+        if problems:
+            raise GraphError("; ".join(problems))
+        return summary
+
+
+def run_graph(params: dict, processes: bool = False, progress=None, domain_id=None, run_dir: str | None = None,
+              startup_timeout_s: float | None = None, record: bool | None = None, on_spin=None,
+              network: bool = False) -> dict:
+    """Run every trial through the graph (GraphRun); returns the same summary dict as the core runner.
 
     With recording (the trial_recorder's `record` parameter, unless `record` says otherwise) the
     bag goes to RUN_DIR/bag.
     """
-    params = {k: dict(v) for k, v in params.items()}
-    ip = params["ilc_node"]
-    if record is None:
-        record = params["trial_recorder"]["record"]
-    total = ip["trials"]
-    tmp = None
-    if run_dir is None:
-        tmp = tempfile.mkdtemp(prefix="mems_ilc_")
-        run_dir = tmp
-    os.makedirs(run_dir, exist_ok=True)
-    if record:
-        params["trial_recorder"]["bag_path"] = os.path.abspath(os.path.join(run_dir, "bag"))
-    params["trial_recorder"]["record"] = bool(record)
-    names = GRAPH_NODES + (("trial_recorder",) if record else ())
-    key_file = os.path.join(run_dir, "auth.key")  # the run's key: only its own nodes can drive the stage
-    if not os.path.exists(key_file):
-        create_key_file(key_file)
-    for node in params:
-        params[node]["auth_key_file"] = os.path.abspath(key_file)
-    pfile = write_param_file(params, os.path.join(run_dir, "graph_params.yaml"))
-    if domain_id is None:
-        domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0"))
-    t_launch = time.monotonic()
-    ctx = Context()
-    # no rclpy signal handlers: Ctrl-C / SIGTERM unwind through `finally` with the graph still up,
-    # so the recorder can write what is in flight and close the bag
-    rclpy.init(context=ctx, args=["--ros-args", "--params-file", pfile], domain_id=domain_id,
-               signal_handler_options=SignalHandlerOptions.NO)
-    nodes, children = [], {}
-    driver = None
-    executor = SingleThreadedExecutor(context=ctx)
-    stop = _StopFlag().install()
-    try:
-        killed = set()
-
-        def launch(name, mode="w"):
-            log = open(os.path.join(run_dir, "logs", f"{name}.log"), mode)
-            children[name] = (subprocess.Popen([find_executable(name), "--ros-args", "--params-file", pfile],
-                                               env=dict(os.environ, ROS_DOMAIN_ID=str(domain_id)), stdout=log,
-                                               stderr=subprocess.STDOUT), log)
-
-        if processes:
-            os.makedirs(os.path.join(run_dir, "logs"), exist_ok=True)
-            for name in names:
-                launch(name)
-        else:
-            from .camera_node import CameraNode
-            from .estimator_node import EstimatorNode
-            from .ilc_node import IlcNode
-            from .stage_node import StageNode
-            from .trial_recorder import TrialRecorder
-            classes = {"stage_node": StageNode, "camera_node": CameraNode, "estimator_node": EstimatorNode,
-                       "ilc_node": IlcNode, "trial_recorder": TrialRecorder}
-            for name in names:
-                nodes.append(classes[name](context=ctx))
-        driver = Driver(ctx, recording=record)
-        if progress:
-            driver.progress = _progress_printer(total, progress)
-        for n in nodes + [driver]:
-            executor.add_node(n)
-
-        def check_children():
-            for name, (proc, _log) in children.items():
-                if name not in killed and proc.poll() is not None:
-                    raise GraphError(f"{name} exited with code {proc.returncode} "
-                                     f"(log: {os.path.join(run_dir, 'logs', name + '.log')})")
-
-        deadline = time.monotonic() + startup_timeout_s
-        while True:
-            if stop.signum:
-                raise GraphInterrupted(stop.signum, None)
-            executor.spin_once(timeout_sec=0.05)
-            check_children()
-            missing = driver.missing_connections()
-            if not missing and driver.start.service_is_ready():
-                break
-            if time.monotonic() > deadline:
-                what = missing + ([] if driver.start.service_is_ready() else ["service ilc/start (ilc_node)"])
-                raise GraphError("graph not connected after "
-                                 f"{startup_timeout_s:.0f} s: " + "; ".join(what))
-        settle = time.monotonic() + (0.5 if processes else 0.05)
-        while time.monotonic() < settle:  # let the publishers see the subscribers too
-            executor.spin_once(timeout_sec=0.02)
-        def kill(name):
-            """SIGKILL one node's process (processes mode): nothing of it gets to clean up."""
-            proc, log = children[name]
-            killed.add(name)
-            proc.kill()
-            proc.wait()
-            log.close()
-
-        def restart(name):
-            launch(name, "a")
-            killed.discard(name)
-
-        handle = GraphHandle(driver, executor, kill, restart)
-        t_start = time.monotonic()
-        fut = driver.start.call_async(Trigger.Request())
-        executor.spin_until_future_complete(fut, timeout_sec=10.0)
-        if not fut.done() or not fut.result().success:
-            raise GraphError(f"ilc/start failed: {fut.result().message if fut.done() else 'no answer'}")
-        stall = 3 * ip["wait_timeout_s"] + ip["duration_s"] + 30.0
-        driver.last_progress = time.monotonic()
-        while not (driver.state == "done" and len(driver.records) >= total):
-            if stop.signum:
-                raise GraphInterrupted(stop.signum, _summary(ip, processes, driver, t_launch, t_start))
-            executor.spin_once(timeout_sec=0.05)
-            if on_spin:
-                on_spin(handle)
-            check_children()
-            if driver.errors:
-                raise GraphError("; ".join(dict.fromkeys(driver.errors + driver.notes[-3:])))
-            if time.monotonic() - driver.last_progress > stall:
-                raise GraphError(f"no trial completed for {stall:.0f} s; ilc_node says: {driver.status!r}")
-        if record:  # the bag holds every trial before the graph goes down
-            end = time.monotonic() + 10.0
-            while driver.recorded_metrics < len(driver.records) and time.monotonic() < end:
-                executor.spin_once(timeout_sec=0.02)
-            if driver.recorded_metrics < len(driver.records):
-                raise GraphError(f"trial_recorder wrote {driver.recorded_metrics} of {len(driver.records)} trials")
-        return _summary(ip, processes, driver, t_launch, t_start)
-    finally:
-        stop.restore()
-        if record and driver is not None and not processes:
-            end = time.monotonic() + 2.0  # let the recorder write every trial the driver has seen
-            while driver.recorded_metrics < len(driver.records) and time.monotonic() < end:
-                executor.spin_once(timeout_sec=0.02)
-        executor.shutdown()
-        for n in nodes:
-            n.destroy_node()
-        rclpy.try_shutdown(context=ctx)
-        for name, (proc, log) in children.items():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        for name, (proc, log) in children.items():
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-            if not log.closed:
-                log.close()
-        if tmp:
-            shutil.rmtree(tmp, ignore_errors=True)
+    return GraphRun(params, processes=processes, progress=progress, domain_id=domain_id, run_dir=run_dir,
+                    startup_timeout_s=startup_timeout_s, record=record, on_spin=on_spin, network=network).run()

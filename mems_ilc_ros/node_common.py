@@ -1,12 +1,18 @@
 """What every node of the graph shares: parameters from the one schema, and its main()."""
 from __future__ import annotations
 
+import ctypes
+import os
+import signal
 import sys
+import time
+import traceback
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 from .core import auth
 from .core.params import ParamError, check_consistency, node_schema
@@ -90,21 +96,93 @@ class ExperimentNode(Node):
         """Called after an accepted parameter change (the new values are in self.p)."""
 
 
+PARENT_PID_ENV = "MEMS_ILC_PARENT_PID"  # set by mems-ilc for the nodes it starts: end with it
+PARENT_WATCH_S = 0.2  # how often a started node checks that mems-ilc still runs
+_PR_SET_PDEATHSIG = 1
+
+
+class _Stop:
+    """SIGINT / SIGTERM, or the death of the mems-ilc that started the node, end the spin loop."""
+
+    def __init__(self):
+        self.why = None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum, _frame):
+        self.why = f"signal {signum}"
+
+
+def _die_with_parent(parent: int) -> bool:
+    """The kernel sends SIGTERM when the parent dies (SIGKILL included); False if it is gone already."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the parent watch in the spin loop remains
+        pass
+    return os.getppid() == parent
+
+
+def _spin(node, stop: _Stop, parent: int | None):
+    """Spin until a signal, rclpy shutdown, or (parent set) the parent process is gone."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    next_watch = time.monotonic() + PARENT_WATCH_S
+    try:
+        while stop.why is None and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+            if parent is not None and time.monotonic() > next_watch:
+                next_watch = time.monotonic() + PARENT_WATCH_S
+                if os.getppid() != parent:
+                    stop.why = f"parent process {parent} exited"
+    finally:
+        executor.remove_node(node)
+        executor.shutdown()
+
+
+def _safe_stop(node):
+    """The node's last act before it is destroyed (stage_node: the output to 0 V), with rclpy still up."""
+    safe_stop = getattr(node, "safe_stop", None)
+    if callable(safe_stop):
+        try:
+            safe_stop()
+        except Exception:  # the node still has to be destroyed; the traceback goes to its log
+            traceback.print_exc()
+            return 1
+    return 0
+
+
 def run_node(node_cls, args=None) -> int:
-    """main() of every node: spin until Ctrl-C or shutdown, then clean up."""
-    rclpy.init(args=args)
+    """main() of every node: spin until SIGINT / SIGTERM / shutdown, then stop safely and clean up.
+
+    The node's own handlers take the signals (not rclpy's), so after a signal the context is still
+    up: node.safe_stop() (if the node has one) runs first and can still publish, then the node is
+    destroyed (the recorder closes its bag). A node started by mems-ilc (MEMS_ILC_PARENT_PID in its
+    environment) also ends this way when mems-ilc dies, even by SIGKILL: PR_SET_PDEATHSIG sends it
+    SIGTERM, and a watch of os.getppid() every PARENT_WATCH_S covers systems without prctl.
+    Exit code 0 after a signal, 2 for bad parameters or a bag path it cannot use, 1 for an error.
+    """
+    stop = _Stop()
+    parent = int(os.environ[PARENT_PID_ENV]) if os.environ.get(PARENT_PID_ENV) else None
+    if parent is not None and not _die_with_parent(parent):
+        return 0  # mems-ilc ended before this node got going
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     code = 0
     try:
         node = node_cls()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        _spin(node, stop, parent)
+        if stop.why:
+            node.get_logger().info(f"stopping: {stop.why}")
+    except ExternalShutdownException:
         pass
-    except (ParamError, ValueError) as exc:  # auth.AuthError is a ValueError
+    except (ParamError, ValueError, OSError) as exc:  # auth.AuthError is a ValueError
         print(f"{node_cls.__name__}: error: {exc}", file=sys.stderr)
+        traceback.print_exc()
         code = 2
     finally:
         if node is not None:
+            code = _safe_stop(node) or code
             node.destroy_node()
         rclpy.try_shutdown()
     return code

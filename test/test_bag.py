@@ -19,7 +19,7 @@ from mems_ilc_ros.report import read_bag, report, summary_from_bag
 def recorded(tmp_path_factory):
     d = tmp_path_factory.mktemp("run")
     p = small_params(trials=3, seed=5)
-    summary = run_graph(None, p, run_dir=str(d), record=True)
+    summary = run_graph(p, run_dir=str(d), record=True)
     (d / "summary.json").write_text(json.dumps(summary))
     return d, p, summary
 
@@ -94,7 +94,7 @@ def test_summary_recomputed_from_the_bag_equals_summary_json(recorded):
 def test_recording_images_on_request(tmp_path):
     p = small_params(trials=1)
     p["trial_recorder"]["record_images"] = True
-    run_graph(None, p, run_dir=str(tmp_path), record=True)
+    run_graph(p, run_dir=str(tmp_path), record=True)
     run = read_bag(str(tmp_path / "bag"))
     assert run.counts["/camera/image_raw"] == len(Rates.from_params(p["ilc_node"]).frame_steps)
 

@@ -71,7 +71,7 @@ def test_faulty_run_learns_with_the_frames_it_has_and_graph_equals_core(tmp_path
     core = run_core(p)
     rms = [t["rms_100hz_um"] for t in core["trials"]]
     assert rms[-1] < 0.3 * rms[0]
-    assert_same(core, run_graph(None, p, run_dir=str(tmp_path), record=False))
+    assert_same(core, run_graph(p, run_dir=str(tmp_path), record=False))
 
 
 def test_too_few_good_frames_repeat_the_trial_with_the_same_input(tmp_path):
@@ -79,7 +79,7 @@ def test_too_few_good_frames_repeat_the_trial_with_the_same_input(tmp_path):
     core = run_core(p)
     attempts = [t["attempts"] for t in core["trials"]]
     assert max(attempts) > 1 and len(core["trials"]) == 4
-    g = run_graph(None, p, run_dir=str(tmp_path), record=False)
+    g = run_graph(p, run_dir=str(tmp_path), record=False)
     assert [t["attempts"] for t in g["trials"]] == attempts
     assert_same(core, g)
 

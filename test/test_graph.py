@@ -37,21 +37,21 @@ def assert_same(core, graph, tol=1e-9):
 def test_graph_equals_core_for_the_paper_experiments(exp, experiments_dir, tmp_path):
     path = os.path.join(experiments_dir, exp.config)
     params = load_experiment(path, {"seed": 1})
-    assert_same(run_core(params), run_graph(path, params, run_dir=str(tmp_path)))
+    assert_same(run_core(params), run_graph(params, run_dir=str(tmp_path)))
 
 
 @pytest.mark.parametrize("exp", EXPERIMENTS, ids=[e.key for e in EXPERIMENTS])
 def test_graph_in_processes_equals_core_for_the_paper_experiments(exp, experiments_dir, tmp_path):
     path = os.path.join(experiments_dir, exp.config)
     params = load_experiment(path, {"seed": 2})
-    g = run_graph(path, params, processes=True, run_dir=str(tmp_path), record=False)
+    g = run_graph(params, processes=True, run_dir=str(tmp_path), record=False)
     assert g["processes"] is True
     assert_same(run_core(params), g)
 
 
 def test_graph_in_processes_equals_core(tmp_path):
     p = small_params(mode="estimator", trials=3, seed=4)
-    g = run_graph(None, p, processes=True, run_dir=str(tmp_path))
+    g = run_graph(p, processes=True, run_dir=str(tmp_path))
     assert g["processes"] is True
     assert_same(run_core(p), g)
     assert (tmp_path / "logs" / "stage_node.log").exists()
@@ -61,7 +61,7 @@ def test_array_of_stages_through_the_graph(tmp_path):
     from test_arrays import array_params
     from mems_ilc_ros.arrays import noise_off, per_stage, single_stage
     p = noise_off(array_params(n=3, trials=2))
-    g = run_graph(None, p, run_dir=str(tmp_path / "array"))
+    g = run_graph(p, run_dir=str(tmp_path / "array"))
     assert len(g["final"]["stages"]) == 3
     assert_same(run_core(p), g)
     # the report of an array: every device from the bag alone, equal to the live run
@@ -73,7 +73,7 @@ def test_array_of_stages_through_the_graph(tmp_path):
     assert (tmp_path / "array" / "report" / "array_error.png").exists()
     assert "each device" in (tmp_path / "array" / "report" / "table.md").read_text()
     # device 2 alone (first_stage_index 2) through the graph is device 2 of the array
-    alone = run_graph(None, single_stage(p, 2), run_dir=str(tmp_path / "alone"), record=False)
+    alone = run_graph(single_stage(p, 2), run_dir=str(tmp_path / "alone"), record=False)
     for a, b in zip(per_stage(g, 2), per_stage(alone, 0), strict=True):
         assert all(abs(a[k] - b[k]) <= 1e-6 for k in a), (a, b)
 
@@ -84,7 +84,7 @@ def test_missing_node_is_named(tmp_path, monkeypatch):
     monkeypatch.setattr(graph, "GRAPH_NODES", tuple(n for n in graph.GRAPH_NODES if n != "camera_node"))
     t0 = time.monotonic()
     with pytest.raises(GraphError, match="camera_node"):
-        run_graph(None, p, processes=True, run_dir=str(tmp_path), startup_timeout_s=8.0)
+        run_graph(p, processes=True, run_dir=str(tmp_path), startup_timeout_s=8.0)
     assert time.monotonic() - t0 < 40
 
 
@@ -95,4 +95,4 @@ def test_graph_equals_core_beyond_the_paper(name, experiments_dir, tmp_path):
     path = os.path.join(experiments_dir, name + ".yaml")
     params = load_experiment(path, {"seed": 0})
     params["ilc_node"]["trials"] = 6
-    assert_same(run_core(params), run_graph(path, params, run_dir=str(tmp_path), record=False))
+    assert_same(run_core(params), run_graph(params, run_dir=str(tmp_path), record=False))

@@ -310,8 +310,10 @@ def summary_dict(experiment: str, seed: int, backend: str, records: list) -> dic
             "final": dict(trials[-1]) if trials else None}
 
 
-def run_core(params: dict, progress=None) -> dict:
-    """Run every trial of an experiment in-process, without ROS. Returns the summary dict."""
+def run_core(params: dict, progress=None, on_trial=None) -> dict:
+    """Run every trial of an experiment in-process, without ROS. Returns the summary dict.
+
+    on_trial(summary of one trial) is called as each trial completes (a record of a run cut short)."""
     sp, cp, ep, ip = (params[n] for n in ("stage_node", "camera_node", "estimator_node", "ilc_node"))
     sim = StageSim.from_params(sp)
     cam = camera_from_params(cp)
@@ -355,6 +357,8 @@ def run_core(params: dict, progress=None) -> dict:
         rec = TrialRecord(trial, learner.score(truth.x, y_frames, x_est), beta_out, upd.clipped, attempt,
                           learner.frozen or "on", truth.clip.total)
         records.append(rec)
+        if on_trial:
+            on_trial(rec.summary())
         if progress:
             progress(progress_line(rec, ip["trials"], time.perf_counter() - t0))
         u = upd.u_next
