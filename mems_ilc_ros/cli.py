@@ -161,8 +161,8 @@ def _execute(runner, rec: RunRecord) -> tuple[dict, int, str]:
         return summary, 1, (f"{how + ' ' if how else ''}after {n} completed trials, but {rec.summary_path} "
                             f"could not be written: {one_line(exc)}")
     if signum is not None:
-        return summary, 130, (f"interrupted by signal {int(signum)} after {n} completed trials; {rec.summary_path} holds them"
-                              + (f" ({error})" if error else ""))
+        return summary, 130, (f"interrupted by signal {int(signum)} after {n} completed trials; "
+                              f"{rec.summary_path} holds them" + (f" ({error})" if error else ""))
     if error is not None:
         return summary, 1, f"{error} (after {n} completed trials: {rec.summary_path}; traceback in {rec.log_path})"
     return summary, 0, ""

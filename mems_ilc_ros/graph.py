@@ -1,8 +1,8 @@
-"""Run an experiment through the node graph: the four nodes in one process, or one process each.
+"""Run an experiment through the node graph: the nodes in one process, or one process each (GraphRun).
 
 A small driver node plays the lab user: it waits until the graph is connected, calls ilc/start,
 collects ilc/metrics and stops when ilc/status says done, or raises GraphError naming what is
-missing (a node that never came up, a trial that did not complete).
+missing (a node that never came up, a trial that did not complete, a reset mid-run).
 """
 from __future__ import annotations
 
@@ -455,9 +455,11 @@ class GraphRun:
         if self._closed:
             return self.problems
         self._closed = True
-        self.stop.restore()
         if self.record and self.driver is not None and self.executor is not None:
-            self._catch_up(self.CATCH_UP_S if self.processes else 2.0)
+            try:
+                self._catch_up(self.CATCH_UP_S if self.processes else 2.0)
+            except Exception as exc:  # noqa: BLE001 - an in-process node's callback failed; shut down anyway
+                self.problems.append(f"at shut-down: {one_line(exc)}")
         if self.executor is not None:
             self.executor.shutdown()
         self._destroy(self.nodes)
@@ -471,6 +473,7 @@ class GraphRun:
             self._check_bag()
         if self.tmp:
             shutil.rmtree(self.tmp, ignore_errors=True)
+        self.stop.restore()  # only now: a second Ctrl-C does not cut the shut-down short
         return self.problems
 
     def _destroy(self, nodes):
