@@ -343,6 +343,8 @@ def test_sigkill_of_mems_ilc_ends_every_node_it_started(tmp_path, experiments_di
     children = psutil.Process(proc.pid).children()
     names = sorted(os.path.basename(c.cmdline()[1]) for c in children)
     assert names == ["camera_node", "estimator_node", "ilc_node", "stage_node", "trial_recorder"]
+    for c in children:  # a session of its own: a terminal's Ctrl-C reaches mems-ilc alone
+        assert os.getsid(c.pid) == c.pid != os.getsid(proc.pid)
     for c in children:  # discovery on this machine only, unless --network
         assert c.environ()["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
         assert c.environ()["ROS_DOMAIN_ID"] == os.environ["ROS_DOMAIN_ID"]
