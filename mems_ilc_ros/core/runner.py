@@ -29,9 +29,9 @@ class _CoreGraph:
     the cycle's timeouts decide exactly as they would in the graph and the run stays deterministic.
     """
 
-    def __init__(self, params: dict, progress):
+    def __init__(self, params: dict, progress, on_trial=None):
         sp, cp, ep, ip = (params[n] for n in ("stage_node", "camera_node", "estimator_node", "ilc_node"))
-        self.ip, self.progress = ip, progress
+        self.ip, self.progress, self.on_trial = ip, progress, on_trial
         self.sim = StageSim.from_params(sp)
         self.cam = camera_from_params(cp)
         self.cycle = tc.TrialCycle(ip, warn=progress or print)
@@ -53,6 +53,8 @@ class _CoreGraph:
             self.play(a)
         elif isinstance(a, tc.PublishMetrics):
             self.summaries.append(a.summary)
+            if self.on_trial:
+                self.on_trial(a.summary)
             if self.progress:
                 self.progress(progress_line(a.summary, self.ip["trials"], time.perf_counter() - self.t0))
             self.t0 = time.perf_counter()
@@ -90,10 +92,12 @@ class _CoreGraph:
         return self.summaries
 
 
-def run_core(params: dict, progress=None) -> dict:
-    """Run every trial of an experiment in-process, without ROS. Returns the summary dict."""
+def run_core(params: dict, progress=None, on_trial=None) -> dict:
+    """Run every trial of an experiment in-process, without ROS. Returns the summary dict.
+
+    on_trial(summary of one trial) is called as each trial completes (a record of a run cut short)."""
     ip = params["ilc_node"]
-    summaries = _CoreGraph(params, progress).run()
+    summaries = _CoreGraph(params, progress, on_trial).run()
     return summary_dict(ip["experiment"], ip["seed"], "core", summaries)
 
 def summary_dict(experiment: str, seed: int, backend: str, trials: list) -> dict:
