@@ -152,7 +152,7 @@ def test_an_oserror_mid_run_keeps_the_completed_trials(tmp_path, monkeypatch, ca
 
 def test_the_core_backend_keeps_its_trials_on_an_error(tmp_path, monkeypatch, capfd, experiments_dir):
     from mems_ilc_ros.core import stage_sim
-    run = experiment.StageSim.run
+    run = stage_sim.StageSim.run
 
     def failing(self, u, trial):
         if trial == 4:
