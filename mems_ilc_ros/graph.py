@@ -10,7 +10,6 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -19,14 +18,13 @@ from typing import Callable
 
 import rclpy
 import yaml
-from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
-from . import wire
+from . import launch_file, wire
 from .core.auth import create_key_file, load_key
 from .core.params import GRAPH_NODES, NODES
 from .wire import summary_from_metrics
@@ -36,16 +34,17 @@ DISCOVERY_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 
 PACKAGE = "mems_ilc_ros"
 
-# topic -> (minimum subscribers, who should be listening) before a run may start
-CONNECTIONS = {
-    "ilc/feedforward": (1, "stage_node"),
-    "sim/exposure": (1, "camera_node"),
-    "stage/applied_voltage": (1, "estimator_node"),
-    "camera/measurement": (2, "estimator_node and ilc_node"),
-    "stage/ground_truth": (1, "ilc_node"),
-    "stage/trial_done": (2, "estimator_node and ilc_node"),
-    "estimator/estimate": (1, "ilc_node"),
-}
+def _connections() -> dict:
+    """topic -> (readers needed, who) before a run may start: the graph nodes that read it (wire.TOPICS)."""
+    out = {}
+    for t in wire.TOPICS.values():
+        readers = [r for r in t.subscribers if r in GRAPH_NODES]
+        if t.publisher in GRAPH_NODES and readers:
+            out[t.name] = (len(readers), " and ".join(readers))
+    return out
+
+
+CONNECTIONS = _connections()
 
 
 class GraphError(RuntimeError):
@@ -90,32 +89,11 @@ def write_param_file(params: dict, path: str) -> str:
     for node in NODES:
         values = dict(params[node])
         values["use_sim_time"] = node != "stage_node"  # stage_node publishes /clock
-        doc[node] = {"ros__parameters": values}
+        doc[f"/**/{node}"] = {"ros__parameters": values}  # any namespace the node runs in
     with open(path, "w") as fh:
         fh.write("# Effective parameters of this run (mems-ilc writes them; ros2 run can load them).\n")
         yaml.safe_dump(doc, fh, sort_keys=False)
     return path
-
-
-def find_executable(name: str) -> str:
-    """Where `ros2 run mems_ilc_ros <name>` would find it, else next to this Python (a venv's bin/)."""
-    try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_prefix
-        try:
-            exe = os.path.join(get_package_prefix(PACKAGE), "lib", PACKAGE, name)
-            if os.access(exe, os.X_OK):
-                return exe
-        except (PackageNotFoundError, ValueError, LookupError, OSError):  # OSError: no AMENT_PREFIX_PATH
-            pass
-    except ImportError:
-        pass
-    exe = os.path.join(os.path.dirname(sys.executable), name)
-    if os.access(exe, os.X_OK):
-        return exe
-    found = shutil.which(name)
-    if found:
-        return found
-    raise GraphError(f"executable {name!r} not found (install the package: make setup or colcon build)")
 
 
 class Driver(Node):
@@ -211,7 +189,7 @@ class Driver(Node):
     def missing_connections(self):
         out = []
         for topic, (need, who) in CONNECTIONS.items():
-            if self.recording:
+            if self.recording and wire.TOPICS[topic].recorded:
                 need, who = need + 1, who + " and trial_recorder"
             if self.count_subscribers(topic) < need:
                 out.append(f"{topic} has {self.count_subscribers(topic)} of {need} subscribers ({who})")
@@ -333,6 +311,7 @@ class GraphRun:
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.stop.install()
         if self.processes:
+            self.launch = launch_file.graph_processes(self.param_file, self.record)
             for name in self.names:
                 self._launch(name)
         else:
@@ -361,8 +340,8 @@ class GraphRun:
         env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain_id), **{DISCOVERY_ENV: self.discovery,
                                                                      PARENT_PID_ENV: str(os.getpid())})
         try:
-            proc = subprocess.Popen([find_executable(name), "--ros-args", "--params-file", self.param_file],
-                                    env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+            # the command line the package's launch file gives this node (launch_file.py reads it)
+            proc = subprocess.Popen(self.launch[name].argv, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                     start_new_session=True)  # the terminal's Ctrl-C is for mems-ilc alone
         except BaseException:
             log.close()
@@ -476,6 +455,7 @@ class GraphRun:
                 out[f"stage_{k[8:]}"] = int(v)
         last = self.driver.records[max(self.driver.records)] if self.driver.records else {}
         out.update({f"ilc_{k[8:]}": v for k, v in last.items() if k.startswith("refused_")})
+        out.update({f"ilc_{k}": v for k, v in last.items() if k.startswith("count_")})
         if self.driver.forged:
             out["driver_forged"] = self.driver.forged
         return out

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from . import wire
 
-from .core.trial_cycle import USED_KEYS as NEEDS, record_counts  # noqa: F401 (record_counts: the inverse)
+from .core.trial_cycle import USED_KEYS as NEEDS
 
 SERIES = {"stage/ground_truth": "truth", "stage/applied_voltage": "applied"}
 ONCE = {"estimator/estimate": "estimates", "estimator/beta": "betas"}

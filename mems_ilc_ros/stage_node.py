@@ -235,6 +235,7 @@ class StageNode(ExperimentNode):
     def safe_stop(self):
         """The stage's last act, on shutdown or when the node that started it dies: output 0 V."""
         self._trial, self._pending = None, None
+        self._timer.cancel()
         self.pub_applied.publish(wire.series_msg({"run": 0, "trial": 0, "attempt": 0, "t0_ns": 0, "safe": 1,
                                                   "rate_hz": self.p["control_rate_hz"], "start": 0},
                                                  [[0.0]] * self.p["n_stages"], key=self.key))

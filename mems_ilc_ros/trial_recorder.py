@@ -27,9 +27,6 @@ from rclpy.serialization import deserialize_message
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
-from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import Float64MultiArray, Header
 
 from . import wire
 from .node_common import ExperimentNode, run_node
@@ -37,25 +34,9 @@ from .recording import TrialLedger, read_unfinished, unfinished_bag
 from .wire import format_keys
 
 # topic, message class, rosbags type name, QoS of the subscription
-TOPICS = (
-    ("ilc/reference", Float64MultiArray, wire.LATCHED_SUB_QOS),
-    ("ilc/feedforward", Float64MultiArray, wire.LATCHED_SUB_QOS),
-    ("stage/applied_voltage", Float64MultiArray, wire.STREAM_QOS),
-    ("stage/ground_truth", Float64MultiArray, wire.STREAM_QOS),
-    ("stage/camera_trigger", Header, wire.STREAM_QOS),
-    ("sim/exposure", Float64MultiArray, wire.STREAM_QOS),
-    ("stage/trial_done", DiagnosticStatus, wire.STREAM_QOS),
-    ("stage/status", DiagnosticStatus, wire.STATUS_QOS),
-    ("camera/measurement", JointState, wire.STREAM_QOS),
-    ("estimator/estimate", Float64MultiArray, wire.STREAM_QOS),
-    ("estimator/beta", Float64MultiArray, wire.STREAM_QOS),
-    ("estimator/mean_residual", Float64MultiArray, wire.STREAM_QOS),
-    ("estimator/status", DiagnosticStatus, wire.STATUS_QOS),
-    ("ilc/metrics", DiagnosticStatus, wire.RESULTS_QOS),
-    ("ilc/status", DiagnosticStatus, wire.STATUS_QOS),
-    ("/clock", Clock, wire.STREAM_QOS),
-)
-IMAGES = ("camera/image_raw", Image, wire.SENSOR_QOS)
+# topic, message class, QoS of the subscription: every recorded topic of the graph (wire.TOPICS)
+TOPICS = tuple((t.name, t.type, t.sub_qos) for t in wire.TOPICS.values() if t.recorded)
+IMAGES = ("camera/image_raw", wire.TOPICS["camera/image_raw"].type, wire.TOPICS["camera/image_raw"].sub_qos)
 _QOS = {t: q for t, _c, q in TOPICS + (IMAGES,)}
 # what the ledger decodes to tell when a trial is wholly in the bag (recording.py)
 LEDGER_TOPICS = ("camera/measurement", "stage/ground_truth", "stage/applied_voltage", "estimator/estimate",

@@ -83,7 +83,8 @@ def _topics():
         ("ilc/status", D, ST, ST, "ilc_node", ("driver",), "the cycle's state and phase, refused counts"),
         ("stage/applied_voltage", F, S, S, "stage_node", ("estimator_node", "ilc_node"), "u(k) as applied (V)"),
         ("stage/ground_truth", F, S, S, "stage_node", ("ilc_node",), "the simulated device's x at f_g (m)"),
-        ("stage/camera_trigger", Header, S, S, "stage_node", (), "trigger instants (stamp), frame ids"),
+        ("stage/camera_trigger", Header, S, S, "stage_node", (),
+         "trigger instants (stamp), frame ids; read by camera_node with render: false"),
         ("sim/exposure", F, S, S, "stage_node", ("camera_node",), "tip positions over each exposure (m)"),
         ("stage/trial_done", D, S, S, "stage_node", ("estimator_node", "ilc_node"), "a trial played, interlock counts"),
         ("stage/status", D, ST, ST, "stage_node", ("ilc_node", "driver"), "state, limits, refused counts, boot"),
@@ -97,7 +98,8 @@ def _topics():
         ("trial_recorder/status", D, ST, ST, "trial_recorder", ("ilc_node", "driver"), "trials on disk"),
         ("/clock", Clock, S, S, "stage_node", ("sim",), "sim time"),
     ]
-    return {r[0]: Topic(*r, recorded=r[0] != "camera/image_raw") for r in rows}
+    # the recorder records every topic but the frames (record_images) and its own status
+    return {r[0]: Topic(*r, recorded=r[0] not in ("camera/image_raw", "trial_recorder/status")) for r in rows}
 
 
 TOPICS = _topics()
@@ -344,7 +346,7 @@ def metrics_msg(run: int, summary: dict, record: dict | None = None, key: bytes 
     refused_* counts, and record: what the trial's learning used (record_* counts, for the recorder)."""
     values = {"run": run, "trial": summary["trial"], "attempts": summary["attempts"], "learning": summary["learning"],
               "interlock_clipped": summary["interlock_clipped"], **(record or {})}
-    values.update({k: v for k, v in summary.items() if k.startswith("refused_")})
+    values.update({k: v for k, v in summary.items() if k.startswith(("refused_", "count_"))})
 
     def put(prefix, d):
         for name in METRIC_KEYS:
@@ -374,7 +376,7 @@ def summary_from_metrics(msg: DiagnosticStatus, key: bytes | None = None) -> dic
         out = {"trial": int(v["trial"]), "attempts": int(v["attempts"]), "learning": v["learning"],
                "interlock_clipped": int(v["interlock_clipped"])}
         out.update(get(""))
-        out.update({k: int(val) for k, val in v.items() if k.startswith("refused_")})
+        out.update({k: int(val) for k, val in v.items() if k.startswith(("refused_", "count_"))})
         stages = []
         while f"s{len(stages)}/beta" in v:
             stages.append(get(f"s{len(stages)}/"))
@@ -411,3 +413,22 @@ def image_array(msg) -> np.ndarray:
     if msg.step < msg.width or data.size < msg.step * msg.height:
         raise WireError("image data shorter than height x step")
     return data[:msg.step * msg.height].reshape(msg.height, msg.step)[:, :msg.width]
+
+
+def _qos_text(q) -> str:
+    if q is SENSOR_QOS:
+        return "sensor data (best effort)"
+    rel = "reliable" if q.reliability == ReliabilityPolicy.RELIABLE else "best effort"
+    dur = ", transient local" if q.durability == DurabilityPolicy.TRANSIENT_LOCAL else ""
+    return f"{rel}{dur}, depth {q.depth}"
+
+
+def topic_table() -> str:
+    """The README's topic table, made from TOPICS (test_wire checks that the README holds it)."""
+    rows = ["| topic | type | publisher -> readers | QoS (offered) | content |", "|---|---|---|---|---|"]
+    for t in TOPICS.values():
+        readers = ", ".join(t.subscribers + (("trial_recorder",) if t.recorded else ())) or "-"
+        kind = f"{t.type.__module__.split('.')[0]}/{t.type.__name__}"
+        rows.append(f"| `{t.name}` | {kind} | {t.publisher} -> {readers} | {_qos_text(t.qos)} | "
+                    f"{t.what.replace('|', '/')} |")
+    return "\n".join(rows)

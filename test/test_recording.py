@@ -7,8 +7,8 @@ import pytest
 from mems_ilc_ros import wire
 from mems_ilc_ros.wire import metrics_msg
 from mems_ilc_ros.wire import format_keys, parse_keys
-from mems_ilc_ros.recording import (TrialLedger, read_unfinished, record_counts,
-                                    unfinished_bag)
+from mems_ilc_ros.core.trial_cycle import record_counts
+from mems_ilc_ros.recording import TrialLedger, read_unfinished, unfinished_bag
 
 
 def _summary(trial, attempt=1):
@@ -57,7 +57,6 @@ def test_the_complete_chunks_of_a_cut_bag_are_read_back(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
     from rclpy.serialization import serialize_message
-    from std_msgs.msg import Float64MultiArray
 
     path = tmp_path / "bag"
     w = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)

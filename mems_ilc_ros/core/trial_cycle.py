@@ -204,6 +204,13 @@ class Reply:
 
 
 OK, WARN, ERROR = 0, 1, 2
+EVENTS = ("repeats", "resent")  # counts of what the cycle did; every other count is of something refused
+
+
+def count_values(counts) -> dict:
+    """The cycle's counts as the key values of ilc/status and ilc/metrics: count_<what it did> and
+    refused_<what it refused> (forged, malformed, applied_mismatch, frames_implausible, ...)."""
+    return {(f"count_{k}" if k in EVENTS else f"refused_{k}"): v for k, v in sorted(counts.items())}
 USED_KEYS = ("frames", "truth", "applied", "estimates", "betas")
 
 
@@ -297,7 +304,7 @@ class TrialCycle:
         values = {"state": run_state(self.phase), "phase": self.phase.value, "run": self.run,
                   "trial": self.trial, "attempt": self.attempt, "trials": self.p["trials"],
                   "done_trials": len(self.records)}
-        values.update({f"refused_{k}": v for k, v in sorted(self.counts.items())})
+        values.update(count_values(self.counts))
         values.update(extra)
         self._emit(Status(level, text, values))
 
@@ -563,7 +570,7 @@ class TrialCycle:
         rates = self.learner.rates
         used = record_counts(self.buf.frames_received, len(rates.truth_steps), rates.steps, int(estimator),
                              int(estimator and self.beta is not None))
-        summary = dict(rec.summary(), **{f"refused_{k}": v for k, v in sorted(self.counts.items())})
+        summary = dict(rec.summary(), **count_values(self.counts))
         self._emit(PublishMetrics(self.run, summary, used))
         self.awaiting = _Awaiting(self.key, rec, upd.u_next, before, summary, used, now, self.sent_boot)
         self.phase = Phase.CONFIRMING

@@ -1,0 +1,85 @@
+"""The protocol module: tags, codecs and the topic table that the nodes, the recorder, the graph's
+connection check and the README share."""
+import os
+
+import numpy as np
+import pytest
+
+from mems_ilc_ros import graph, trial_recorder, wire
+from mems_ilc_ros.core import auth
+
+KEY = bytes(range(32))
+
+
+def test_every_codec_round_trips_and_refuses_a_changed_or_missing_tag():
+    u = np.linspace(0, 5, 12).reshape(2, 6)
+    msgs = {
+        "series": (wire.series_msg({"run": 1, "trial": 2}, u, key=KEY), lambda m, k: wire.parse_series(m, key=k)),
+        "measurement": (wire.measurement_msg({"run": 1, "frame": 3}, 5, [1.0, 2.0], [0.9, 0.8], key=KEY),
+                        lambda m, k: wire.parse_measurement(m, key=k)),
+        "status": (wire.status_msg("stage_node", wire.OK, "idle", {"state": "idle"}, key=KEY),
+                   lambda m, k: wire.status_values(m, key=k)),
+        "trigger": (wire.trigger_msg({"run": 1, "frame": 2}, 7, key=KEY), lambda m, k: wire.parse_trigger(m, key=k)),
+    }
+    for name, (msg, parse) in msgs.items():
+        parse(msg, KEY)  # the right key: accepted
+        with pytest.raises(wire.AuthFailure):
+            parse(msg, bytes(32))  # another run's key
+        parse(msg, None)  # without a key nothing is checked (tags stripped)
+    meta, back = wire.parse_series(msgs["series"][0], key=KEY)
+    assert meta == {"run": "1", "trial": "2"} and np.array_equal(back, u)
+    forged = msgs["series"][0]
+    forged.data[3] = 50.0  # one sample changed
+    with pytest.raises(wire.AuthFailure, match="wrong tag"):
+        wire.parse_series(forged, key=KEY)
+    untagged = wire.series_msg({"run": 1, "trial": 2}, u)
+    with pytest.raises(wire.AuthFailure, match="no tag"):
+        wire.parse_series(untagged, key=KEY)
+    st = msgs["status"][0]
+    st.values[0].value = "playing"
+    with pytest.raises(wire.AuthFailure):
+        wire.status_values(st, key=KEY)
+
+
+def test_beta_flags_and_metrics_travel_as_values():
+    meta, beta, correction, clamped = wire.parse_beta(wire.beta_msg({"run": 1, "trial": 1}, [0.9, 1.1], True,
+                                                                    [True, False]))
+    assert beta.tolist() == [0.9, 1.1] and correction is True and clamped.tolist() == [True, False]
+    summary = {"trial": 3, "attempts": 2, "learning": "on", "interlock_clipped": 0, "rms_10hz_um": 0.25,
+               "rms_100hz_um": 0.3, "max_abs_100hz_um": 1.5, "rms_estimator_um": None, "beta": 0.97,
+               "refused_forged": 4, "count_resent": 1}
+    back = wire.summary_from_metrics(wire.metrics_msg(1, summary, key=KEY), key=KEY)
+    assert back == summary
+    assert wire.metrics_key(wire.status_values(wire.metrics_msg(2, summary))) == (2, 3, 2)
+    assert wire.parse_keys(wire.format_keys([(1, 2, 3), (4, 5, 6)])) == {(1, 2, 3), (4, 5, 6)}
+    with pytest.raises(wire.WireError):
+        wire.parse_keys("1:2")
+
+
+def test_the_key_file_must_be_the_users_alone(tmp_path):
+    path = auth.create_key_file(str(tmp_path / "k"))
+    assert len(auth.load_key(path)) == 32 and oct(os.stat(path).st_mode & 0o777) == "0o600"
+    with pytest.raises(FileExistsError):
+        auth.create_key_file(path)
+    os.chmod(path, 0o644)
+    with pytest.raises(auth.AuthError, match="others may read it"):
+        auth.load_key(path)
+    bad = tmp_path / "bad"
+    bad.write_text("not hex\n")
+    os.chmod(bad, 0o600)
+    with pytest.raises(auth.AuthError, match="hex digits"):
+        auth.load_key(str(bad))
+    with pytest.raises(auth.AuthError, match="No such file"):
+        auth.load_key(str(tmp_path / "none"))
+
+
+def test_one_topic_table_serves_the_recorder_the_graph_and_the_readme():
+    recorded = {t for t, _c, _q in trial_recorder.TOPICS}
+    assert recorded == {n for n, t in wire.TOPICS.items() if t.recorded}
+    for topic, (need, who) in graph.CONNECTIONS.items():
+        t = wire.TOPICS[topic]
+        assert need == len([r for r in t.subscribers if r in graph.GRAPH_NODES]) and t.publisher in graph.GRAPH_NODES
+    readme = open(os.path.join(os.path.dirname(__file__), "..", "README.md")).read()
+    block = readme.split("<!-- topics: made by wire.topic_table(); test/test_wire.py checks it -->\n")[1]
+    assert block.split("\n<!-- /topics -->")[0] == wire.topic_table(), \
+        "README's topic table differs from wire.TOPICS: paste wire.topic_table() into it"
