@@ -47,7 +47,7 @@ def malformed_feedforwards(p: dict, run: int, trial: int) -> list:
 
 
 def _bag_counts(bag, frames_expected: int, v_max: float):
-    """Lost and rejected frames and unsafe applied samples of the bag's run (report.read_bag)."""
+    """Lost and rejected frames and unsafe applied samples of the bag's run (bag.read_bag)."""
     attempts = [td.buffer for td in bag.trials.values() if td.buffer.frames_received]
     lost = sum(frames_expected - b.frames_received for b in attempts)
     rejected = sum(b.rejected_frames() for b in attempts)
@@ -121,7 +121,7 @@ def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jit
              f"{burst_trial}, {kill or 'no node'} killed during trial {kill_after + 1} ...")
     res = run_graph(faulty, processes=True, run_dir=run_dir, record=True, on_spin=inject)
     rates = Rates.from_params(faulty["ilc_node"])
-    from .report import read_bag, summary_from_bag
+    from .bag import read_bag, summary_from_bag
     bag = read_bag(os.path.join(run_dir, "bag"))  # everything below is counted from the bag alone
     lost, rejected, unsafe = _bag_counts(bag, len(rates.frame_steps), faulty["ilc_node"]["v_max_v"])
     refused, played = bag.refused, bag.played
@@ -197,7 +197,7 @@ def run_kill(out: str, node: str, seed: int = 0, after_trial: int = 5, down_s: f
     is re-run as a new attempt. Returns the summary, the bag's completed trials and the attempts.
     """
     from .graph import run_graph
-    from .report import read_bag, summary_from_bag
+    from .bag import read_bag, summary_from_bag
 
     path = os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")
     if os.path.exists(out):

@@ -8,145 +8,10 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from . import wire
-from .core.assembly import TrialBuffer
-from .core.rates import Rates
-from .core.metrics import trial_metrics
-
-
-@dataclass
-class TrialData:
-    trial: int
-    attempt: int
-    buffer: TrialBuffer
-    estimate: np.ndarray | None = None
-    beta: np.ndarray | None = None
-    beta_correction: bool = False
-    completed: bool = False
-
-
-@dataclass
-class BagRun:
-    experiment: str
-    mode: str
-    run: int
-    rates: Rates
-    reference: np.ndarray            # (n, K+1) um
-    trials: dict = field(default_factory=dict)   # (trial, attempt) -> TrialData
-    counts: dict = field(default_factory=dict)   # topic -> messages in the bag (all runs)
-    malformed: int = 0                           # recorded messages that belong to no trial
-    played: int = 0                              # trial attempts the stage reported done (stage/trial_done)
-    refused: int = 0                             # feedforward refusals the stage reported (stage/status refused)
-
-    @property
-    def completed(self):
-        """The attempt that completed each trial, in trial order: the last attempt with ilc/metrics
-        (an earlier one has metrics too when a restarted recorder lost part of it and it was re-run)."""
-        last = {}
-        for td in self.trials.values():
-            if td.completed and (td.trial not in last or td.attempt > last[td.trial].attempt):
-                last[td.trial] = td
-        return [last[j] for j in sorted(last)]
-
-
-def read_bag(path: str) -> BagRun:
-    """The last run recorded in the bag at path (a rosbag2 directory)."""
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
-
-    msgs = []
-    counts = {}
-    with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
-        for conn, _t, raw in reader.messages():
-            counts[conn.topic] = counts.get(conn.topic, 0) + 1
-            if conn.topic in ("/clock", "/estimator/status", "/ilc/status", "/sim/exposure",
-                              "/stage/camera_trigger", "/camera/image_raw"):
-                continue
-            msgs.append((conn.topic, reader.deserialize(raw, conn.msgtype)))
-    refs = [(wire.parse_series(m, wire.UM)) for t, m in msgs if t == "/ilc/reference"]
-    if not refs:
-        raise ValueError(f"{path}: no /ilc/reference in the bag (was the run recorded from its start?)")
-    meta, ref = refs[-1]
-    run = int(meta["run"])
-    f_i = float(meta["rate_hz"])
-    rates = Rates.from_params({"control_rate_hz": f_i, "duration_s": (ref.shape[1] - 1) / f_i,
-                               "camera_rate_hz": float(meta["camera_rate_hz"]),
-                               "ground_truth_rate_hz": float(meta["truth_rate_hz"])})
-    out = BagRun(meta.get("experiment", "-"), meta.get("mode", "?"), run, rates, ref, counts=counts)
-    n = ref.shape[0]
-
-    def trial_of(m) -> TrialData | None:
-        if int(m.get("run", -1)) != run:
-            return None
-        key = wire.trial_key(m)[1:]
-        if key not in out.trials:
-            out.trials[key] = TrialData(key[0], key[1], TrialBuffer(n, rates))
-        return out.trials[key]
-
-    for topic, m in msgs:
-        if topic == "/stage/status":
-            out.refused += int(bool(wire.status_values(m).get("refused")))
-            continue
-        out.played += int(topic == "/stage/trial_done")
-        try:
-            _take(out, topic, m, trial_of)
-        except (wire.WireError, ValueError, KeyError):
-            out.malformed += 1  # recorded as it was sent (say, a malformed feedforward): not part of a trial
-    for topic, m in msgs:
-        if topic == "/ilc/metrics":
-            values = wire.status_values(m)
-            key = (int(values["trial"]), int(values.get("attempts", 1)))
-            if int(values.get("run", -1)) == run and key in out.trials:
-                out.trials[key].completed = True
-    return out
-
-
-def _take(out: BagRun, topic: str, m, trial_of):
-    """File one recorded message into its trial (metrics are read afterwards: bag order is receipt order)."""
-    if topic in ("/stage/trial_done", "/ilc/metrics", "/ilc/reference"):
-        return
-    if topic == "/camera/measurement":
-        meta, _t, x, score = wire.parse_measurement(m)
-        td = trial_of(meta)
-        if td:
-            td.buffer.add_frame(int(meta["frame"]), x, score)
-        return
-    meta, x = wire.parse_series(m)
-    td = trial_of(meta)
-    if td is None:
-        return
-    if topic == "/stage/ground_truth":
-        td.buffer.add_truth(int(meta["start"]), x / wire.UM)
-    elif topic == "/stage/applied_voltage":
-        td.buffer.add_applied(int(meta["start"]), x)
-    elif topic == "/estimator/estimate":
-        td.estimate = x / wire.UM
-    elif topic == "/estimator/beta":
-        td.beta, td.beta_correction = x[:, 0], meta.get("correction") == "1"
-
-
-def summary_from_bag(run: BagRun) -> dict:
-    """summary.json's trials, recomputed from the bag."""
-    trials = []
-    for td in run.completed:
-        x_est = td.estimate if run.mode == "estimator" else None
-        per = trial_metrics(run.reference, td.buffer.truth, td.buffer.frames, run.rates.n_per_frame,
-                            run.rates.n_per_truth, x_est)
-        row = {"trial": td.trial}
-        for key in per[0]:
-            vals = [m[key] for m in per]
-            row[key] = None if vals[0] is None else float(np.mean(vals))
-        beta = td.beta if (x_est is not None and td.beta_correction) else None
-        row["beta"] = None if beta is None else float(np.mean(beta))
-        if len(per) > 1:
-            row["stages"] = [dict(m, beta=None if beta is None else float(beta[i])) for i, m in enumerate(per)]
-        trials.append(row)
-    return {"experiment": run.experiment, "run": run.run, "trials": trials,
-            "final": dict(trials[-1]) if trials else None}
+from .bag import BagRun, read_bag, summary_from_bag
 
 
 def _plt():
@@ -156,88 +21,115 @@ def _plt():
     return plt
 
 
+@dataclass
+class _Figures:
+    """The last trial of one stage, and where its figures go."""
+
+    run: BagRun
+    summary: dict
+    out: str
+    stage: int
+    written: list = field(default_factory=list)
+
+    def __post_init__(self):
+        run, rates, stage = self.run, self.run.rates, self.stage
+        last = run.completed[-1]
+        self.t, self.rates = rates.grid.t, rates
+        self.tt, self.tf = self.t[rates.truth_steps], self.t[rates.frame_steps]
+        self.r = run.reference[stage]
+        self.x = last.buffer.truth[stage, rates.truth_steps]
+        self.y = last.buffer.frames[stage]
+        self.est = last.estimate[stage] if last.estimate is not None and run.mode == "estimator" else None
+        self.n = run.reference.shape[0]
+        self.rows = self.summary["trials"]
+        self.name = f"{run.experiment}, trial {last.trial}" + (f", device {stage} of {self.n}" if self.n > 1 else "")
+
+    def save(self, fig, fname):
+        path = os.path.join(self.out, fname)
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        _plt().close(fig)
+        self.written.append(path)
+
+    def tracking(self, plt):
+        """Fig. 5 / 8 / 10 / 11: reference and output."""
+        fig, ax = plt.subplots(figsize=(8, 4))
+        ax.plot(self.t, self.r, "k-", lw=1, label="reference")
+        ax.plot(self.tt, self.x, "-", color="tab:blue", lw=1.2, label="stage (ground truth, 100 Hz)")
+        ax.plot(self.tf, self.y, "o", color="tab:red", ms=4, label="camera (10 Hz)")
+        if self.est is not None:
+            ax.plot(self.t, self.est, "--", color="tab:green", lw=1, label="estimate x(k|kf)")
+        ax.set(xlabel="time (s)", ylabel="position (um)", title=f"Reference and output: {self.name}")
+        ax.legend(loc="best", fontsize=8)
+        self.save(fig, "tracking.png")
+
+    def error(self, plt):
+        """Fig. 9 / 12 / 13: error at 10 Hz and at 100 Hz (and the estimator's)."""
+        rates, tt, tf = self.rates, self.tt, self.tf
+        fig, ax = plt.subplots(figsize=(8, 4))
+        ax.plot(tt[1:], (self.r[rates.truth_steps] - self.x)[1:], "-", color="tab:blue", lw=1, label="r - x at 100 Hz")
+        ax.plot(tf[1:], (self.r[rates.frame_steps] - self.y)[1:], "o-", color="tab:red", ms=3, lw=0.8,
+                label="r - y at 10 Hz")
+        if self.est is not None:
+            ax.plot(tt[1:], (self.est[rates.truth_steps] - self.x)[1:], "-", color="tab:green", lw=1,
+                    label="estimator error")
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set(xlabel="time (s)", ylabel="error (um)", title=f"Error: {self.name} (k = 0 not scored)")
+        ax.legend(loc="best", fontsize=8)
+        self.save(fig, "error.png")
+
+    def rms_per_trial(self, plt):
+        """Fig. 6: RMS error against trial."""
+        rows = self.rows
+        j = [row["trial"] for row in rows]
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.semilogy(j, [row["rms_10hz_um"] for row in rows], "o-", label="RMS at 10 Hz (camera)")
+        ax.semilogy(j, [row["rms_100hz_um"] for row in rows], "s-", label="RMS at 100 Hz (ground truth)")
+        if rows[0]["rms_estimator_um"] is not None:
+            ax.semilogy(j, [row["rms_estimator_um"] for row in rows], "^-", label="estimator RMS")
+        ax.set(xlabel="trial", ylabel="RMS error (um)", title=f"RMS error per trial: {self.run.experiment}"
+               + (f" (mean of {self.n} devices)" if self.n > 1 else ""))
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+        self.save(fig, "rms_per_trial.png")
+
+    def estimate(self, plt):
+        """The estimate against measurement and truth, zoomed on 0.6 s to show the intersample behaviour."""
+        t, tt, tf = self.t, self.tt, self.tf
+        fig, ax = plt.subplots(figsize=(8, 4))
+        z, zt, zf = (v <= min(0.6, t[-1]) for v in (t, tt, tf))
+        ax.plot(t[z], self.est[z], "-", color="tab:green", lw=1.2, label="estimate x(k|kf), 1 kHz")
+        ax.plot(tt[zt], self.x[zt], ".", color="tab:blue", ms=5, label="ground truth, 100 Hz")
+        ax.plot(tf[zf], self.y[zf], "o", color="tab:red", ms=6, mfc="none", label="camera, 10 Hz")
+        ax.set(xlabel="time (s)", ylabel="position (um)", title=f"Estimate, measurement and truth: {self.name}")
+        ax.legend(fontsize=8)
+        self.save(fig, "estimate.png")
+
+    def beta(self, plt):
+        """beta per trial (eq. 21)."""
+        rows = self.rows
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ax.plot([row["trial"] for row in rows], [row["beta"] for row in rows], "o-")
+        ax.set(xlabel="trial", ylabel="beta", title=f"Gain correction beta (eq. 21): {self.run.experiment}")
+        ax.grid(True, alpha=0.3)
+        self.save(fig, "beta.png")
+
+
 def figures(run: BagRun, summary: dict, out: str, stage: int = 0) -> list:
     """PNG figures like the paper's, for one stage. Returns the written paths."""
     plt = _plt()
     os.makedirs(out, exist_ok=True)
-    written = []
-    last = run.completed[-1]
-    rates = run.rates
-    t = rates.grid.t
-    tt = t[rates.truth_steps]
-    tf = t[rates.frame_steps]
-    r = run.reference[stage]
-    x = last.buffer.truth[stage, rates.truth_steps]
-    y = last.buffer.frames[stage]
-    est = last.estimate[stage] if last.estimate is not None and run.mode == "estimator" else None
-    n = run.reference.shape[0]
-    name = f"{run.experiment}, trial {last.trial}" + (f", device {stage} of {n}" if n > 1 else "")
-
-    def save(fig, fname):
-        path = os.path.join(out, fname)
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
-
-    # Fig. 5 / 8 / 10 / 11: reference and output
-    fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(t, r, "k-", lw=1, label="reference")
-    ax.plot(tt, x, "-", color="tab:blue", lw=1.2, label="stage (ground truth, 100 Hz)")
-    ax.plot(tf, y, "o", color="tab:red", ms=4, label="camera (10 Hz)")
-    if est is not None:
-        ax.plot(t, est, "--", color="tab:green", lw=1, label="estimate x(k|kf)")
-    ax.set(xlabel="time (s)", ylabel="position (um)", title=f"Reference and output: {name}")
-    ax.legend(loc="best", fontsize=8)
-    save(fig, "tracking.png")
-
-    # Fig. 9 / 12 / 13: error at 10 Hz and at 100 Hz (and the estimator's)
-    fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(tt[1:], (r[rates.truth_steps] - x)[1:], "-", color="tab:blue", lw=1, label="r - x at 100 Hz")
-    ax.plot(tf[1:], (r[rates.frame_steps] - y)[1:], "o-", color="tab:red", ms=3, lw=0.8, label="r - y at 10 Hz")
-    if est is not None:
-        ax.plot(tt[1:], (est[rates.truth_steps] - x)[1:], "-", color="tab:green", lw=1, label="estimator error")
-    ax.axhline(0, color="k", lw=0.5)
-    ax.set(xlabel="time (s)", ylabel="error (um)", title=f"Error: {name} (k = 0 not scored)")
-    ax.legend(loc="best", fontsize=8)
-    save(fig, "error.png")
-
-    # Fig. 6: RMS error against trial
-    rows = summary["trials"]
-    j = [row["trial"] for row in rows]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.semilogy(j, [row["rms_10hz_um"] for row in rows], "o-", label="RMS at 10 Hz (camera)")
-    ax.semilogy(j, [row["rms_100hz_um"] for row in rows], "s-", label="RMS at 100 Hz (ground truth)")
-    if rows[0]["rms_estimator_um"] is not None:
-        ax.semilogy(j, [row["rms_estimator_um"] for row in rows], "^-", label="estimator RMS")
-    ax.set(xlabel="trial", ylabel="RMS error (um)",
-           title=f"RMS error per trial: {run.experiment}" + (f" (mean of {n} devices)" if n > 1 else ""))
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    save(fig, "rms_per_trial.png")
-    if n > 1:
-        written += array_figures(run, summary, out)
-
-    # estimate against measurement and truth, zoomed on 0.5 s to show the intersample behaviour
-    if est is not None:
-        fig, ax = plt.subplots(figsize=(8, 4))
-        z = t <= min(0.6, t[-1])
-        ax.plot(t[z], est[z], "-", color="tab:green", lw=1.2, label="estimate x(k|kf), 1 kHz")
-        zt = tt <= min(0.6, t[-1])
-        ax.plot(tt[zt], x[zt], ".", color="tab:blue", ms=5, label="ground truth, 100 Hz")
-        zf = tf <= min(0.6, t[-1])
-        ax.plot(tf[zf], y[zf], "o", color="tab:red", ms=6, mfc="none", label="camera, 10 Hz")
-        ax.set(xlabel="time (s)", ylabel="position (um)", title=f"Estimate, measurement and truth: {name}")
-        ax.legend(fontsize=8)
-        save(fig, "estimate.png")
-    # beta per trial
-    if rows[0]["beta"] is not None:
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        ax.plot(j, [row["beta"] for row in rows], "o-")
-        ax.set(xlabel="trial", ylabel="beta", title=f"Gain correction beta (eq. 21): {run.experiment}")
-        ax.grid(True, alpha=0.3)
-        save(fig, "beta.png")
-    return written
+    f = _Figures(run, summary, out, stage)
+    f.tracking(plt)
+    f.error(plt)
+    f.rms_per_trial(plt)
+    if f.n > 1:
+        f.written += array_figures(run, summary, out)
+    if f.est is not None:
+        f.estimate(plt)
+    if f.rows[0]["beta"] is not None:
+        f.beta(plt)
+    return f.written
 
 
 def array_figures(run: BagRun, summary: dict, out: str, most: int = 16) -> list:

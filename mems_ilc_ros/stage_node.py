@@ -132,6 +132,7 @@ class StageNode(ExperimentNode):
             return self._reject("sequence", reason, meta)
         self._pending = (run, trial, attempt, u)
         self._timer.reset()  # wake the player
+        self._status(wire.OK, "queued", "queued", {"run": run, "trial": trial, "attempt": attempt})
 
     def _out_of_sequence(self, run, trial, attempt):
         """Trials come in order: the next trial, a new attempt of the last one, or trial 1 of a new run."""

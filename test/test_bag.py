@@ -12,7 +12,8 @@ import pytest
 from conftest import small_params
 from mems_ilc_ros.core.rates import Rates
 from mems_ilc_ros.graph import run_graph
-from mems_ilc_ros.report import read_bag, report, summary_from_bag
+from mems_ilc_ros.bag import read_bag, summary_from_bag
+from mems_ilc_ros.report import report
 
 
 @pytest.fixture(scope="module")

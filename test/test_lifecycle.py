@@ -72,8 +72,8 @@ def summary_of(out):
 
 
 def bag_trials(out):
-    """The trials the bag holds whole, read with rosbags' AnyReader (report.read_bag)."""
-    from mems_ilc_ros.report import read_bag, summary_from_bag
+    """The trials the bag holds whole, read with rosbags' AnyReader (bag.read_bag)."""
+    from mems_ilc_ros.bag import read_bag, summary_from_bag
     return [t["trial"] for t in summary_from_bag(read_bag(str(out / "bag")))["trials"]]
 
 

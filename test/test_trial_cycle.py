@@ -182,7 +182,7 @@ def test_a_feedforward_not_seen_playing_is_sent_again():
     assert not of(c.handle(tc.Tick(1.0)), tc.Send)
     (again,) = of(c.handle(tc.Tick(tc.RESEND_AFTER_S + 0.1)), tc.Send)
     assert again.key == s.key and c.counts["resent"] == 1
-    c.handle(tc.StageStatus(2.2, "boot-1", "playing", s.key))
+    c.handle(tc.StageStatus(2.2, "boot-1", "queued", s.key))
     assert not of(c.handle(tc.Tick(9.0)), tc.Send)
 
 

@@ -11,8 +11,8 @@ drives the very same cycle with the simulated stage, camera and estimator, so th
 - a learnt trial counts only once the recorder confirms it is on disk (when a recorder is there);
   a lost one is taken back (the learner's step undone) and played again;
 - a run starts only when the stage's voltage limits equal the ILC's;
-- a feedforward not seen playing is sent again (a flood of forged messages may have pushed it out
-  of the stage's queue);
+- a feedforward the stage has not reported queued or playing is sent again (a flood of forged
+  messages may have pushed it out of the stage's queue);
 - every message that did not come from a node of the run is counted, never acted on.
 
 Times are monotonic seconds, given with each event, so tests run in milliseconds.
@@ -32,7 +32,7 @@ from .plant import POLE_RAD_S, static_map
 
 STATE_VERSION = 4  # 2: the learner's guard state per stage; 3: a pending trial's counts; 4: the phase names
 RESUME_SETTLE_S = 1.0  # a resumed ILC waits this long after reconnecting before it sends
-RESEND_AFTER_S = 2.0   # a feedforward not seen playing after this long is sent again
+RESEND_AFTER_S = 2.0   # a feedforward the stage has not reported queued after this long is sent again
 GAIN_BOUND = 2.0       # measurements beyond GAIN_BOUND * h(v_max) are outside what the device reaches
 REACH_MARGIN_UM = 5.0  # ... with this margin on either side
 
@@ -288,6 +288,7 @@ class TrialCycle:
         self.est = None
         self.beta = None
         self.sent_at = self.last_send_at = None
+        self.stage_has_it = False
         self.play_boot = None
         self.sent_boot = None
         self.started_at = None
@@ -405,6 +406,7 @@ class TrialCycle:
         self.buf = TrialBuffer(n, self.learner.rates)
         self.est = self.beta = None
         self.sent_at = self.last_send_at = now
+        self.stage_has_it = False
         self.play_boot = None
         self.sent_boot = self.recorder_boot
         self.phase = Phase.PLAYING
@@ -415,6 +417,8 @@ class TrialCycle:
     def _on_stagestatus(self, ev: StageStatus):
         if ev.limits is not None:
             self.stage_limits = tuple(ev.limits)
+        if ev.state in ("queued", "playing") and self._mine(ev.key):
+            self.stage_has_it = True  # the stage holds this trial's feedforward: no need to send it again
         if ev.state == "playing" and self.play_boot is None and self._mine(ev.key):
             self.play_boot = ev.boot
         restarted = ev.boot is not None and self.stage_boot is not None and ev.boot != self.stage_boot
@@ -492,10 +496,11 @@ class TrialCycle:
             return self._begin(ev.now)
         if self.phase is Phase.CONFIRMING:
             return self._check_recorded(ev.now, ev.recorder_present)
-        if self.phase is Phase.PLAYING and self.play_boot is None and ev.now - self.last_send_at >= RESEND_AFTER_S:
+        if self.phase is Phase.PLAYING and not self.stage_has_it and ev.now - self.last_send_at >= RESEND_AFTER_S:
             self.counts["resent"] += 1
             self.last_send_at = ev.now
-            self._emit(Log(WARN, f"trial {self.trial}: not seen playing after {RESEND_AFTER_S:.0f} s: sent again"),
+            self._emit(Log(WARN, f"trial {self.trial}: stage_node has not queued it after {RESEND_AFTER_S:.0f} s: "
+                                 "sent again"),
                        Send(self.key, self.u, self.beta_last))
         self._recorder_present = ev.recorder_present
         self._check(ev.now)
