@@ -145,7 +145,9 @@ def test_each_executable_starts_from_the_index_and_stops_on_sigint(install, name
                          check=True).stdout.strip()
     params = install / "mems_ilc_ros" / "share" / "mems_ilc_ros" / "config" / "experiments" / "paper_d_sine4hz_kf_beta.yaml"
     log = open(tmp_path / "node.log", "w")
-    args = [exe, "--ros-args", "--params-file", str(params)]
+    from mems_ilc_ros.core.auth import create_key_file
+    key_file = create_key_file(str(tmp_path / "auth.key"))  # the run's key: stage_node refuses to start without
+    args = [exe, "--ros-args", "--params-file", str(params), "-p", f"auth_key_file:={key_file}"]
     if name == "trial_recorder":
         args += ["-p", f"bag_path:={tmp_path / 'bag'}"]
     proc = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path)

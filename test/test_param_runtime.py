@@ -53,11 +53,11 @@ def camera_effect(node):
 
 
 def estimator_effect(node):
-    return {**node.p, **_fields(node.estimator.params), **_rates(node.rates)}
+    return {**node.p, **_fields(node.trials.estimator.params), **_rates(node.rates)}
 
 
 def ilc_effect(node):
-    ln = node.learner
+    ln = node.cycle.learner
     return {**node.p, **_rates(ln.rates), "gamma": ln.gamma, "mode": ln.mode, "first_input": ln.first,
             "v_max_v": ln.v_max, "min_good_frames": ln.min_good_frames, "divergence_trials": ln.divergence_trials,
             "divergence_factor": ln.divergence_factor, "ilc_law": ln.law, "q_cutoff_hz": ln.q_cutoff_hz,
@@ -198,8 +198,10 @@ def test_a_node_started_in_a_namespace_gets_its_block_and_accepts_rclpys_own_par
     from mems_ilc_ros.stage_node import StageNode
     base = open(os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")).read()
     f = tmp_path / "p.yaml"
+    key_file = auth.create_key_file(str(tmp_path / "auth.key"))
     f.write_text(base + "    use_sim_time: false\n    start_type_description_service: true\n"
-                 "    qos_overrides:\n      /parameter_events:\n        publisher:\n          depth: 100\n")
+                 "    qos_overrides:\n      /parameter_events:\n        publisher:\n          depth: 100\n"
+                 f"    auth_key_file: {key_file}\n")
     ctx = _init(["--ros-args", "-r", "__ns:=/lab1", "--params-file", str(f)])
     try:
         stage = StageNode(context=ctx)
