@@ -1,4 +1,6 @@
 """Each node alone, against a small test node that plays its peers (in-process executors)."""
+import os
+
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -84,6 +86,57 @@ def test_stage_plays_a_trial_and_never_applies_unsafe_voltages(ros):
     stage._trial = None
     assert stage._start_trial(1, 2, 1, np.full((1, rates.steps), 4.0))
     assert stage.sim.stage.params.gain == 0.9
+
+
+def test_stage_plays_only_feedforwards_with_the_runs_tag_and_counts_the_rest(ros):
+    from mems_ilc_ros.stage_node import StageNode
+    stage = ros.add(StageNode(context=ros.context))
+    peer = ros.node("peer")
+    sp = ros.params["stage_node"]
+    rates = Rates.from_params(sp)
+    for topic in ("stage/applied_voltage", "stage/ground_truth", "sim/exposure"):
+        collect(ros, topic, Float64MultiArray)
+    done = collect(ros, "stage/trial_done", DiagnosticStatus)
+    status = collect(ros, "stage/status", DiagnosticStatus, wire.STATUS_QOS)
+    pub = peer.create_publisher(Float64MultiArray, "ilc/feedforward", wire.LATCHED_QOS)
+    u = np.full((1, rates.steps), 4.0)
+    meta = {"run": 1, "trial": 1, "attempt": 1, "t0_ns": 0, "rate_hz": sp["control_rate_hz"], "start": 0}
+    forged = [wire.series_msg(meta, u * 5),                      # no tag: a peer without the key
+              wire.series_msg(meta, u * 5, key=bytes(32))]       # another key's tag
+    copied = ff_msg(sp, u)
+    copied.data[0] = 50.0                                        # the run's tag, the data changed
+    for msg in forged + [copied]:
+        pub.publish(msg)
+    assert ros.spin_until(lambda: sum(stage.refused.values()) == 3, 5)
+    ros.spin_until(lambda: False, 0.3)
+    assert done == [] and stage._trial is None and stage._pending is None  # nothing of them played
+    assert stage.refused == {"tag": 3}
+    pub.publish(ff_msg(sp, u))                                   # the run's own: played
+    assert ros.spin_until(lambda: len(done) == 1)
+    last = wire.status_values(status[-1], key=ros.key)          # every status carries the counts
+    assert last["refused_tag"] == "3" and last["v_max_v"] == repr(float(sp["v_max_v"]))
+
+
+def test_a_stage_without_a_key_refuses_to_start_unless_told_to(tmp_path):
+    from mems_ilc_ros.core.params import ParamError
+    from mems_ilc_ros.stage_node import StageNode
+    p = small_params()
+    import rclpy
+    from rclpy.context import Context
+    from mems_ilc_ros.graph import write_param_file
+    for allow, ok in ((False, False), (True, True)):
+        p["stage_node"]["allow_unauthenticated"] = allow
+        f = write_param_file({n: dict(v, auth_key_file="") for n, v in p.items()}, str(tmp_path / f"p{allow}.yaml"))
+        ctx = Context()
+        rclpy.init(context=ctx, args=["--ros-args", "--params-file", f], domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+        try:
+            if ok:
+                StageNode(context=ctx).destroy_node()
+            else:
+                with pytest.raises(ParamError, match="auth_key_file is empty"):
+                    StageNode(context=ctx)
+        finally:
+            rclpy.try_shutdown(context=ctx)
 
 
 # ---------------------------------------------------------------- camera_node
