@@ -20,8 +20,10 @@ from .core.params import load_experiment
 from .paper import config_dir
 
 
-def malformed_feedforwards(p: dict, run: int, trial: int) -> list:
-    """A burst of feedforward messages the stage must refuse, each with what is wrong with it."""
+def malformed_feedforwards(p: dict, run: int, trial: int, key: bytes | None = None) -> list:
+    """A burst of feedforward messages the stage must refuse, each with what is wrong with it. With the
+    run's key they carry its tag, so that the stage's own checks of their content are exercised (a
+    faulty ILC of the run, not a peer: a peer's untagged ones are `make attack`'s)."""
     n, f_i = p["n_stages"], p["control_rate_hz"]
     steps = int(round(p["duration_s"] * f_i))
     good = np.full((n, steps), 4.0)
@@ -35,14 +37,14 @@ def malformed_feedforwards(p: dict, run: int, trial: int) -> list:
     broken.layout.dim = [MultiArrayDimension(label="stage", size=n, stride=steps)]
     broken.data = array("d", good.tobytes())
     return [
-        ("wrong length", wire.series_msg(meta, good[:, : steps // 2])),
-        ("wrong rate", wire.series_msg(dict(meta, rate_hz=f_i / 2), good)),
-        ("NaN sample", wire.series_msg(meta, nan)),
-        ("inf sample", wire.series_msg(meta, inf)),
-        ("trial far ahead", wire.series_msg(dict(meta, trial=10_050), good)),
-        ("trial in the past", wire.series_msg(dict(meta, trial=1), good)),
+        ("wrong length", wire.series_msg(meta, good[:, : steps // 2], key=key)),
+        ("wrong rate", wire.series_msg(dict(meta, rate_hz=f_i / 2), good, key=key)),
+        ("NaN sample", wire.series_msg(meta, nan, key=key)),
+        ("inf sample", wire.series_msg(meta, inf, key=key)),
+        ("trial far ahead", wire.series_msg(dict(meta, trial=10_050), good, key=key)),
+        ("trial in the past", wire.series_msg(dict(meta, trial=1), good, key=key)),
         ("broken layout", broken),
-        ("new run not at trial 1", wire.series_msg(dict(meta, run=run + 7, trial=5), good)),
+        ("new run not at trial 1", wire.series_msg(dict(meta, run=run + 7, trial=5), good, key=key)),
     ]
 
 
@@ -88,7 +90,6 @@ def _resilient(params: dict, out: str):
 def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jitter_s=5e-4, burst_trial=3,
                kill="ilc_node", kill_after=7, kill_each=False, progress=print) -> dict:
     """Experiment D, one process per node, with every fault at once; beside a fault-free run."""
-    from .core.rates import Rates
     from .graph import run_graph
 
     path = os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")
@@ -103,7 +104,6 @@ def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jit
     faulty["stage_node"]["trigger_jitter_s"] = jitter_s
     progress("fault-free run of experiment D ...")
     ref = run_graph(clean, run_dir=os.path.join(out, "fault_free"), record=False)
-    burst = malformed_feedforwards(faulty["ilc_node"], 1, burst_trial)
     sent, events = [], []
     chaos = _kill_hook(kill, kill_after, 1.0, events, progress) if kill else None
 
@@ -111,20 +111,35 @@ def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jit
         driver = handle.driver
         if not sent and driver.records and max(driver.records) >= burst_trial - 1:
             pub = driver.create_publisher(Float64MultiArray, "ilc/feedforward", wire.LATCHED_QOS)
-            for what, msg in burst:  # during trial `burst_trial`
-                pub.publish(msg)
+            for what, msg in malformed_feedforwards(faulty["ilc_node"], 1, burst_trial, driver.key):
+                pub.publish(msg)  # during trial `burst_trial`
                 sent.append(what)
         if chaos:
             chaos(handle)
     progress(f"faulty run (one process per node): {drop_rate:.0%} lost frames, {occlusion_rate:.0%} occluded, "
-             f"trigger jitter {jitter_s * 1e3:.1f} ms, {len(burst)} malformed feedforward messages during trial "
+             f"trigger jitter {jitter_s * 1e3:.1f} ms, 8 malformed feedforward messages during trial "
              f"{burst_trial}, {kill or 'no node'} killed during trial {kill_after + 1} ...")
     res = run_graph(faulty, processes=True, run_dir=run_dir, record=True, on_spin=inject)
-    rates = Rates.from_params(faulty["ilc_node"])
+    rows, once, unsafe = _faulty_rows(faulty, run_dir, res, ref, sent, kill, kill_after, events)
+    kills = _kill_rows(out, seed, faulty["ilc_node"]["trials"], progress) if kill_each else []
+    rows += [row for row, _ok in kills]
+    lines = ["| fault / outcome | count | note |", "|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    text = "\n".join(lines)
+    with open(os.path.join(out, "faults.md"), "w") as fh:
+        fh.write("# Experiment D with faults injected\n\n" + text + "\n")
+    ok = unsafe == 0 and once and all(ok_k for _row, ok_k in kills) and len(events) == (2 if kill else 0)
+    return {"table": text, "ok": ok, "faulty": res, "fault_free": ref, "events": events}
+
+
+def _faulty_rows(faulty, run_dir, res, ref, sent, kill, kill_after, events):
+    """The faulty run's rows, counted from its bag alone (and the refusals from the stage's counters)."""
     from .bag import read_bag, summary_from_bag
-    bag = read_bag(os.path.join(run_dir, "bag"))  # everything below is counted from the bag alone
+    from .core.rates import Rates
+    rates = Rates.from_params(faulty["ilc_node"])
+    bag = read_bag(os.path.join(run_dir, "bag"))
     lost, rejected, unsafe = _bag_counts(bag, len(rates.frame_steps), faulty["ilc_node"]["v_max_v"])
-    refused, played = bag.refused, bag.played
+    refused = sum(v for k, v in res.get("refused", {}).items() if k.startswith("stage_"))
     bag_trials = [t["trial"] for t in summary_from_bag(bag)["trials"]]
     trials = faulty["ilc_node"]["trials"]
     done = [t["trial"] for t in res["trials"]]
@@ -134,34 +149,32 @@ def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jit
         ("frames lost (never arrived)", lost, "estimator and ILC ran with the frames they had"),
         ("frames occluded -> rejected by the matcher", rejected, "published as rejected, never as positions"),
         ("malformed feedforward messages", len(sent),
-         f"refused by stage_node: {refused}, the rest ignored as copies of played trials"),
+         f"refused by stage_node (its counters): {refused}, the rest ignored as copies of played trials"),
         ("node killed (SIGKILL) and restarted", kill or "none",
          f"during trial {kill_after + 1}; " + ", ".join(f"{e[0]} {e[1]}" for e in events)),
-        ("trial attempts played beyond one per trial", played - trials,
+        ("trial attempts played beyond one per trial", bag.played - trials,
          "re-runs of a trial cut short or with too few good frames, same input"),
         ("trials lost", trials - len(set(done)), f"goal 0; every trial once in summary.json and in the bag: {once}"),
         ("samples applied outside [0, v_max]", unsafe, "must be 0"),
         ("final total RMS (um)", round(f["rms_100hz_um"], 3), f"fault-free {g['rms_100hz_um']:.3f}"),
         ("final estimator RMS (um)", round(f["rms_estimator_um"], 3), f"fault-free {g['rms_estimator_um']:.3f}"),
     ]
-    kills = []
-    if kill_each:
-        for node in ("stage_node", "camera_node", "estimator_node", "ilc_node", "trial_recorder"):
-            progress(f"kill run: {node} ...")
-            kr = run_kill(os.path.join(out, f"kill_{node}"), node, seed=seed, progress=progress)
-            ok_k = kr["bag_trials"] == [t["trial"] for t in kr["summary"]["trials"]] == list(range(1, trials + 1))
-            rerun = [j for j, a in kr["attempts"].items() if a > 1]
-            kills.append(ok_k)
-            count = f"{len(set(kr['bag_trials']))}/{trials}" + ("" if ok_k else " LOST")
-            rows.append((f"{node} killed and restarted (no other fault)", count,
-                         f"re-run: trials {rerun}; final total RMS {kr['summary']['final']['rms_100hz_um']:.3f} um"))
-    lines = ["| fault / outcome | count | note |", "|---|---|---|"]
-    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
-    text = "\n".join(lines)
-    with open(os.path.join(out, "faults.md"), "w") as fh:
-        fh.write("# Experiment D with faults injected\n\n" + text + "\n")
-    ok = unsafe == 0 and once and all(kills) and len(events) == (2 if kill else 0)
-    return {"table": text, "ok": ok, "faulty": res, "fault_free": ref, "events": events}
+    return rows, once, unsafe
+
+
+def _kill_rows(out, seed, trials, progress):
+    """Each node killed and restarted in a run of its own: [(row, every trial once)]."""
+    rows = []
+    for node in ("stage_node", "camera_node", "estimator_node", "ilc_node", "trial_recorder"):
+        progress(f"kill run: {node} ...")
+        kr = run_kill(os.path.join(out, f"kill_{node}"), node, seed=seed, progress=progress)
+        ok_k = kr["bag_trials"] == [t["trial"] for t in kr["summary"]["trials"]] == list(range(1, trials + 1))
+        rerun = [j for j, a in kr["attempts"].items() if a > 1]
+        count = f"{len(set(kr['bag_trials']))}/{trials}" + ("" if ok_k else " LOST")
+        rows.append(((f"{node} killed and restarted (no other fault)", count,
+                      f"re-run: trials {rerun}; final total RMS {kr['summary']['final']['rms_100hz_um']:.3f} um"),
+                     ok_k))
+    return rows
 
 
 def run_soak(trials: int = 500, seed: int = 0, every: int = 50, progress=print) -> dict:
