@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 JOBS   ?= 2
 
-.PHONY: setup demo demo-core test bench faults clean
+.PHONY: setup demo demo-core test bench faults attack clean
 
 setup: $(STAMP)
 
@@ -33,6 +33,9 @@ bench: setup
 
 faults: setup
 	$(VENV)/bin/mems-ilc faults --out runs/faults --kill-each
+
+attack: setup
+	$(PY) -m mems_ilc_ros.attack --out runs/attack
 
 clean:
 	rm -rf $(VENV) build install log runs .pytest_cache
