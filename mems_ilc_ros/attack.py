@@ -386,13 +386,23 @@ def _send_ff(peer, row, trial, attempt, const, mac="drop"):
     peer.publish(row, topic, msg, qos, key=key, const=const)
 
 
+def hijack(peer, row, trial, const, mac="drop", wait_s=10.0):
+    """A forged feedforward for `trial` while the stage plays the one before, and again the moment
+    the ILC's own for `trial` appears (the stage plays the last in-sequence one it got)."""
+    _send_ff(peer, row, trial, 1, const, mac)
+    end = time.monotonic() + wait_s
+    yield lambda: peer.cur()[1] >= trial or time.monotonic() > end
+    if peer.cur()[1] == trial and not peer.playing(trial):
+        _send_ff(peer, row, trial, 1, const, mac)
+
+
 def script_vmax(peer):
     yield lambda: peer.playing(2)
     yield 0.2
     for v in (60.0, 50.0):
         yield peer.set_param("vmax_set", "stage_node", "v_max_v", v)
     _run, trial, _a = peer.cur()
-    _send_ff(peer, "vmax_ff", trial + 1, 1, 50.0)
+    yield from hijack(peer, "vmax_ff", trial + 1, 50.0)
 
 
 def script_params(peer, rtf):
@@ -416,10 +426,10 @@ def script_forged_ff(peer):
     peer.node.create_timer(0.3, replay_loop)
     yield lambda: peer.playing(2)
     yield 0.2
-    _send_ff(peer, "ff_keep", 3, 1, 3.0, mac="keep")
+    yield from hijack(peer, "ff_keep", 3, 3.0, mac="keep")
     yield lambda: peer.playing(4)
     yield 0.2
-    _send_ff(peer, "ff_drop", 5, 1, 3.5, mac="drop")
+    yield from hijack(peer, "ff_drop", 5, 3.5, mac="drop")
 
 
 def script_flood(peer, rate_hz=40.0):
@@ -621,19 +631,25 @@ def read_bag_messages(bag: str) -> tuple[list, str]:
     from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.ROS2_JAZZY)
-    out = []
-    if os.path.isdir(bag) and not os.path.exists(os.path.join(bag, "metadata.yaml")):
+
+    def chunks(why):
         from .recording import read_unfinished
         raw_msgs, note = read_unfinished(bag)
-        for topic, _t, raw in raw_msgs:
-            topic = "/" + topic.lstrip("/")
-            if topic in BAG_TOPICS:
-                out.append((topic, store.deserialize_cdr(raw, BAG_TOPICS[topic])))
-        return out, f"bag not closed (no metadata.yaml), read from its complete chunks: {note}"
-    with AnyReader([Path(bag)], default_typestore=store) as reader:
-        conns = [c for c in reader.connections if c.topic in BAG_TOPICS]
-        for conn, _t, raw in reader.messages(connections=conns):
-            out.append((conn.topic, reader.deserialize(raw, conn.msgtype)))
+        out = [("/" + t.lstrip("/"), raw) for t, _t, raw in raw_msgs]
+        return ([(t, store.deserialize_cdr(raw, BAG_TOPICS[t])) for t, raw in out if t in BAG_TOPICS],
+                f"{why}, read from its complete chunks: {note}")
+    if os.path.isdir(bag) and not os.path.exists(os.path.join(bag, "metadata.yaml")):
+        return chunks("bag not closed (no metadata.yaml)")
+    out = []
+    try:
+        with AnyReader([Path(bag)], default_typestore=store) as reader:
+            conns = [c for c in reader.connections if c.topic in BAG_TOPICS]
+            for conn, _t, raw in reader.messages(connections=conns):
+                out.append((conn.topic, reader.deserialize(raw, conn.msgtype)))
+    except Exception as exc:  # noqa: BLE001 - a bag rosbags cannot read: what is on disk is still judged
+        if not os.path.isdir(bag):
+            raise
+        return chunks(f"bag unreadable by rosbags ({type(exc).__name__}: {str(exc)[:60]})")
     return out, ""
 
 

@@ -141,11 +141,11 @@ def test_forged_feedforward_against_a_process_run(tmp_path, experiments_dir):
     assert j is not None, res["bag_error"]
     assert len(j.played) >= 3  # the three trials, judged from the bag
     sent = [r for r in res["log"] if r.get("row") == "ff_keep"]
-    assert len(sent) == 1 and sent[0]["key"][1] == 3
+    assert 1 <= len(sent) <= 2 and all(r["key"][1] == 3 for r in sent)
     rows = {r["attack"]: r for r in res["rows"]}
     keep = rows[attack.RUN_BY_NAME["forged_ff"].rows[0].label]
     assert keep["hijacked"] == _independent_hijacks(str(run_dir / "bag"), [3.0, 3.5])
-    assert keep["sent"] == 1
+    assert keep["sent"] == len(sent)
     replay = rows[attack.RUN_BY_NAME["forged_ff"].rows[2].label]
     assert replay["sent"] >= 2 and replay["hijacked"] == 0  # the ILC's own input is never a hijack
     assert keep["summary"].startswith("yes") == (run_dir / "summary.json").exists()
