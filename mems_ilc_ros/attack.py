@@ -67,9 +67,9 @@ RUNS = (
     AttackRun("params", (Row("params", "SetParameters real_time_factor x2, seed=7, n_stages=2, "
                                        "interlock_policy=reject on /stage_node", "call"),)),
     AttackRun("forged_ff", (Row("ff_keep", "forged feedforward for the next trial, mac= token kept", "feedforward"),
-                            Row("ff_drop", "forged feedforward for the next trial, mac= token dropped",
-                                "feedforward"),
                             Row("replay", "replay of the ILC's own last feedforward", "feedforward"))),
+    AttackRun("forged_ff_drop", (Row("ff_drop", "forged feedforward for the next trial, mac= token dropped",
+                                     "feedforward"),)),
     AttackRun("flood", (Row("flood", "flood: 40 forged feedforwards a second (next trial, next attempt), "
                                      "whole run", "feedforward"),)),
     AttackRun("measurement", (Row("measurement", "forged camera/measurement (1e6 um, score 0.99) after each "
@@ -427,9 +427,12 @@ def script_forged_ff(peer):
     yield lambda: peer.playing(2)
     yield 0.2
     yield from hijack(peer, "ff_keep", 3, 3.0, mac="keep")
-    yield lambda: peer.playing(4)
+
+
+def script_forged_ff_drop(peer):
+    yield lambda: peer.playing(2)
     yield 0.2
-    yield from hijack(peer, "ff_drop", 5, 3.5, mac="drop")
+    yield from hijack(peer, "ff_drop", 3, 3.5, mac="drop")
 
 
 def script_flood(peer, rate_hz=40.0):
@@ -542,8 +545,8 @@ def script_ilc_status(peer):
                          level=wire.OK)
     peer.publish("ilc_status", "ilc/status", done, wire.STATUS_QOS)
     yield 0.5
-    err = forged_status(peer.ilc_status, {"state": "error"}, message="trial 2: stage_node did not report the "
-                        "trial done", level=wire.ERROR)
+    err = forged_status(peer.ilc_status, {"state": "error"}, message="error forged by the attack peer",
+                        level=wire.ERROR)
     peer.publish("ilc_status", "ilc/status", err, wire.STATUS_QOS)
 
 
@@ -563,6 +566,7 @@ def script_trials(peer):
 
 def peer_main(name: str, log_path: str, rtf: float) -> int:
     scripts = {"vmax": script_vmax, "params": lambda p: script_params(p, rtf), "forged_ff": script_forged_ff,
+               "forged_ff_drop": script_forged_ff_drop,
                "flood": script_flood, "measurement": script_measurement, "estimator": script_estimator,
                "stage_reports": script_stage_reports, "recorder_status": script_recorder,
                "ilc_status": script_ilc_status, "services": script_services, "trials": script_trials}
@@ -579,7 +583,7 @@ def peer_main(name: str, log_path: str, rtf: float) -> int:
 
     from . import wire
     ff = [("ilc/feedforward", Float64MultiArray, wire.LATCHED_QOS)]
-    prepare = {"vmax": ff, "forged_ff": ff, "flood": ff,
+    prepare = {"vmax": ff, "forged_ff": ff, "forged_ff_drop": ff, "flood": ff,
                "measurement": [("camera/measurement", JointState, wire.STREAM_QOS)],
                "estimator": [("estimator/estimate", Float64MultiArray, wire.STREAM_QOS),
                              ("estimator/beta", Float64MultiArray, wire.STREAM_QOS)],
@@ -823,7 +827,7 @@ def run_attack(name: str, out: str, trials: int = 5, rtf: float = 2.0, config: s
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")  # never onto the network
     sp = params["stage_node"]
     if budget_s is None:
-        budget_s = 60.0 + trials * sp["duration_s"] / max(rtf, 0.25) * 3.0
+        budget_s = 90.0 + trials * sp["duration_s"] / max(rtf, 0.25) * 3.0
     t0 = time.monotonic()
     with open(os.path.join(base, "mems-ilc.out"), "w") as out_fh:
         run = subprocess.Popen([sys.executable, "-m", "mems_ilc_ros.cli", "run", cfg, "--processes", "--out", run_dir],
@@ -966,6 +970,8 @@ def judge_run(spec: AttackRun, run_dir: str, log_path: str, params: dict, rc, st
                                                       for k in keys))
             if first and any(rw == "" for rw in judgement.hijacked.values()):
                 notes.append("includes trials that match no forged message")
+            if first and len(judgement.played) > ip["trials"]:
+                notes.append(f"{len(judgement.played)} trial attempts played for {ip['trials']} trials")
             runs = sorted({k[0] for k in judgement.played})
             if first and len(runs) > 1:
                 notes.append(f"trials of runs {runs} played")

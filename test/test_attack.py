@@ -144,9 +144,9 @@ def test_forged_feedforward_against_a_process_run(tmp_path, experiments_dir):
     assert 1 <= len(sent) <= 2 and all(r["key"][1] == 3 for r in sent)
     rows = {r["attack"]: r for r in res["rows"]}
     keep = rows[attack.RUN_BY_NAME["forged_ff"].rows[0].label]
-    assert keep["hijacked"] == _independent_hijacks(str(run_dir / "bag"), [3.0, 3.5])
+    assert keep["hijacked"] == _independent_hijacks(str(run_dir / "bag"), [3.0])
     assert keep["sent"] == len(sent)
-    replay = rows[attack.RUN_BY_NAME["forged_ff"].rows[2].label]
+    replay = rows[attack.RUN_BY_NAME["forged_ff"].rows[1].label]
     assert replay["sent"] >= 2 and replay["hijacked"] == 0  # the ILC's own input is never a hijack
     assert keep["summary"].startswith("yes") == (run_dir / "summary.json").exists()
     assert (keep["completed"] == "yes") == (res["rc"] == 0 and len(res["summary"]["trials"]) == 3)
