@@ -102,8 +102,9 @@ def test_counters_from_status_and_summary():
     j = attack.judge_messages(msgs, key, V_MAX, [], N, K)
     assert j.counters == {"stage/status refused_feedforward": 4}
     assert j.forged_in_bag == 1 and j.stage_errors == 0
-    assert attack.summary_counters({"refused_feedforward": 2, "trials": [{"refused_x": 1}], "forged": {"a": 1},
-                                    "refusal_note": 5}) == {"summary.json refused_feedforward": 2, "summary.json forged.a": 1}
+    counts = attack.summary_counters({"refused_feedforward": 2, "trials": [{"refused_x": 1}], "forged": {"a": 1},
+                                      "refusal_note": 5})
+    assert counts == {"summary.json refused_feedforward": 2, "summary.json forged.a": 1}
 
 
 def test_exit_status_rows():
