@@ -373,17 +373,12 @@ def forged_status(template, values_changes: dict, message=None, level=None, mac=
 
 # ---- the attack scripts (one per run; rows are the ids of RUNS)
 
-def _ff_args(peer, row, trial, attempt, const, mac="drop"):
-    meta, msg = peer.ilc_ff
-    run = meta["run"]
-    ff = forged_series(msg, {"trial": trial, "attempt": attempt}, const, mac)
-    from . import wire
-    return ("ilc/feedforward", ff, wire.LATCHED_QOS, (int(run), trial, attempt), const)
-
-
 def _send_ff(peer, row, trial, attempt, const, mac="drop"):
-    topic, msg, qos, key, const = _ff_args(peer, row, trial, attempt, const, mac)
-    peer.publish(row, topic, msg, qos, key=key, const=const)
+    """A feedforward of `const` volts for (trial, attempt), laid out as the ILC's latest one."""
+    from . import wire
+    meta, msg = peer.ilc_ff
+    ff = forged_series(msg, {"trial": trial, "attempt": attempt}, const, mac)
+    peer.publish(row, "ilc/feedforward", ff, wire.LATCHED_QOS, key=(int(meta["run"]), trial, attempt), const=const)
 
 
 def hijack(peer, row, trial, const, mac="drop", wait_s=10.0):
