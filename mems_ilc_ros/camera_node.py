@@ -13,7 +13,7 @@ from collections import Counter, OrderedDict
 
 import numpy as np
 
-from . import wire
+from . import diagnostics, wire
 from .core.build import camera_from_params
 from .node_common import ExperimentNode, run_node
 
@@ -34,6 +34,8 @@ class CameraNode(ExperimentNode):
             wire.subscribe(self, "camera/image_raw", self._on_image, topic=self.p["image_topic"])
         self.frames = 0
         self.rejected = 0
+        self.plots = diagnostics.PlotStreams(self, "plot/measurement")
+        diagnostics.of(self, lambda: {"frames": self.frames, "rejected": self.rejected})
 
     def params_changed(self):
         self.camera = camera_from_params(self.p)
@@ -45,6 +47,7 @@ class CameraNode(ExperimentNode):
             self.get_logger().warn(f"frame {meta}: rejected: {'; '.join(r for r in match.reasons if r)}")
         self.pub_meas.publish(wire.measurement_msg(meta, t_ns, np.where(match.accepted, match.x_um, np.nan),
                                                    match.score, key=self.key))
+        self.plots.publish("plot/measurement", [t_ns], np.where(match.accepted, match.x_um, np.nan)[:, None])
 
     def _on_exposure(self, msg):
         if not self.p["render"]:

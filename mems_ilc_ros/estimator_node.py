@@ -16,7 +16,7 @@ from collections import Counter
 import numpy as np
 from rclpy.clock import Clock, ClockType
 
-from . import wire
+from . import diagnostics, wire
 from .core.assembly import AssemblyError, TrialBuffer
 from .core.build import estimator_from_params
 from .core.estimation import TrialEstimator
@@ -34,7 +34,8 @@ class EstimatorNode(ExperimentNode):
         self.pub_est = wire.publisher(self, "estimator/estimate")
         self.pub_beta = wire.publisher(self, "estimator/beta")
         self.pub_res = wire.publisher(self, "estimator/mean_residual")
-        self.pub_status = wire.publisher(self, "estimator/status")
+        self.pub_status = diagnostics.watch(self, wire.publisher(self, "estimator/status"))
+        self.plots = diagnostics.PlotStreams(self, "plot/estimate")
         for name, handler in (("stage/applied_voltage", self._on_applied), ("camera/measurement", self._on_measurement),
                               ("stage/trial_done", self._on_done), ("ilc/feedforward", self._on_feedforward)):
             wire.subscribe(self, name, self._guarded(name, handler))
@@ -117,6 +118,7 @@ class EstimatorNode(ExperimentNode):
         base = {"run": key.run, "trial": key.trial, "attempt": key.attempt, "t0_ns": buf.stage_report.get("t0_ns", 0)}
         self.pub_est.publish(wire.series_msg(dict(base, rate_hz=self.p["control_rate_hz"], start=0),
                                              res.x_smooth, wire.UM, key=self.key))
+        self.plots.series("plot/estimate", int(base["t0_ns"]), self.p["control_rate_hz"], res.x_smooth)
         self.pub_beta.publish(wire.beta_msg(base, beta, self.trials.correction, res.clamped, key=self.key))
         self.pub_res.publish(wire.series_msg(base, res.mean_residual[:, None], wire.UM, key=self.key))
         notes = "; ".join(f"stage{i}: {t}" for i, t in enumerate(res.notes) if t)

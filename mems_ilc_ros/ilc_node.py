@@ -15,7 +15,7 @@ import time
 from rclpy.clock import Clock, ClockType
 from std_srvs.srv import Trigger
 
-from . import wire
+from . import diagnostics, wire
 from .core import trial_cycle as tc
 from .core.state_file import StateFile
 from .node_common import ExperimentNode, run_node
@@ -31,6 +31,10 @@ class IlcNode(ExperimentNode):
         self.state_file = StateFile(self.p["state_file"]) if self.p["state_file"] else None
         self.pub = {name: wire.publisher(self, name) for name in
                     ("ilc/feedforward", "ilc/metrics", "ilc/status", "ilc/reference")}
+        self.pub["ilc/status"] = diagnostics.watch(self, self.pub["ilc/status"], extra=lambda: {
+            "refused_total": 0, **{f"refused_{k}": v for k, v in self.cycle.counts.items()}})
+        self.pub["ilc/metrics"] = diagnostics.watch(self, self.pub["ilc/metrics"], state=False)
+        self.plots = diagnostics.PlotStreams(self, "plot/reference")
         for name, decode in (("stage/ground_truth", self._truth), ("stage/applied_voltage", self._applied),
                              ("camera/measurement", self._frame), ("estimator/estimate", self._estimate),
                              ("estimator/beta", self._beta), ("stage/trial_done", self._done),
@@ -131,6 +135,7 @@ class IlcNode(ExperimentNode):
                 if a.beta_prior is not None:  # the estimator restarts from it after a crash
                     meta["beta_prior"] = ",".join(repr(float(b)) for b in a.beta_prior)
                 self.pub["ilc/feedforward"].publish(wire.series_msg(meta, a.u, key=self.key))
+                self.plots.trial_reference(a.key, self.cycle.learner.reference, self.p)
             elif isinstance(a, tc.PublishMetrics):
                 self.pub["ilc/metrics"].publish(wire.metrics_msg(a.run, a.summary, a.used, key=self.key))
             elif isinstance(a, tc.PublishReference):

@@ -17,7 +17,7 @@ from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray
 
-from . import wire
+from . import diagnostics, wire
 from .core.params import ParamError
 from .core.stage_sim import StageSim, refusal
 from .core.plant import InputError
@@ -51,7 +51,8 @@ class StageNode(ExperimentNode):
         self.pub_trigger = wire.publisher(self, "stage/camera_trigger")
         self.pub_exposure = wire.publisher(self, "sim/exposure")
         self.pub_done = wire.publisher(self, "stage/trial_done")
-        self.pub_status = wire.publisher(self, "stage/status")
+        self.pub_status = diagnostics.watch(self, wire.publisher(self, "stage/status"))
+        self.plots = diagnostics.PlotStreams(self, "plot/ground_truth")
         wire.subscribe(self, "ilc/feedforward", self._on_feedforward)
         self._pending = None        # (meta, u) waiting to be played
         self._played = set()        # (run, trial, attempt) already played
@@ -213,6 +214,7 @@ class StageNode(ExperimentNode):
             self.pub_truth.publish(wire.series_msg(
                 dict(base, rate_hz=self.p["ground_truth_rate_hz"], start=int(sel[0] // rates.n_per_truth)),
                 truth.x[:, sel], wire.UM, key=self.key))
+            self.plots.publish("plot/ground_truth", tr["t0"] + sel * dt_ns, truth.x[:, sel])
         for f, k in enumerate(rates.frame_steps):
             if k0 <= k < hi:
                 meta = {"run": tr["run"], "trial": tr["trial"], "attempt": tr["attempt"], "frame": f}

@@ -53,6 +53,12 @@ RESULTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000, reliabili
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SENSOR_QOS = qos_profile_sensor_data
+# /diagnostics: what diagnostic_updater offers (keep last, reliable, volatile)
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+# plot streams: one message per sample, a trial's worth in a burst (the estimate comes whole)
+PLOT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
 
 
 @dataclass(frozen=True)
@@ -71,11 +77,13 @@ class Topic:
 
 
 def _topics():
+    from diagnostic_msgs.msg import DiagnosticArray
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import Image
     from std_msgs.msg import Header
     F, D = Float64MultiArray, DiagnosticStatus
     S, L, LS, R, ST = STREAM_QOS, LATCHED_QOS, LATCHED_SUB_QOS, RESULTS_QOS, STATUS_QOS
+    J, P = JointState, PLOT_QOS
     rows = [
         ("ilc/feedforward", F, L, LS, "ilc_node", ("stage_node", "estimator_node"), "the trial's input u_j (V)"),
         ("ilc/reference", F, L, LS, "ilc_node", (), "the run's reference r(k) (m) and its rates"),
@@ -96,8 +104,15 @@ def _topics():
         ("estimator/status", D, ST, ST, "estimator_node", ("driver",), "frames used, beta passes"),
         ("trial_recorder/status", D, ST, ST, "trial_recorder", ("ilc_node", "driver"), "trials on disk"),
         ("/clock", Clock, S, S, "stage_node", ("sim",), "sim time"),
+        ("/diagnostics", DiagnosticArray, DIAGNOSTICS_QOS, DIAGNOSTICS_QOS, "every node", (),
+         "one DiagnosticStatus per node, numeric values (about 1 Hz and on each state change)"),
+        # plot streams (publish_plot_streams): one JointState per sample, stamped in sim time, m
+        ("plot/reference", J, P, P, "ilc_node", (), "r(k) at f_i, each trial, one message per sample"),
+        ("plot/ground_truth", J, P, P, "stage_node", (), "x at f_g, one message per sample"),
+        ("plot/estimate", J, P, P, "estimator_node", (), "x(k|K_f) at f_i, one message per sample"),
+        ("plot/measurement", J, P, P, "camera_node", (), "matched x at f_c (NaN: rejected), one per frame"),
     ]
-    return {r[0]: Topic(*r, recorded=r[0] != "camera/image_raw") for r in rows}
+    return {r[0]: Topic(*r, recorded=r[0] not in ("camera/image_raw", "/diagnostics")) for r in rows}
 
 
 TOPICS = _topics()
@@ -309,6 +324,61 @@ def status_values(msg: DiagnosticStatus, key: bytes | None = None) -> dict:
         tag_hex = kvs.pop().value
     _check_tag(key, tag_hex, f"status from {msg.name!r}", *_status_parts(msg, kvs))
     return {kv.key: kv.value for kv in kvs}
+
+
+def numeric(value) -> str | None:
+    """value as a number's text (repr of the float, so it reads back exactly), or None if it is none."""
+    if isinstance(value, (bool, np.bool_)):
+        return str(int(value))
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    try:
+        return repr(float(value))
+    except (TypeError, ValueError):
+        return None
+
+
+def diagnostics_msg(node: str, level: int, message: str, values: dict, t_ns: int,
+                    hardware_id: str = "mems_ilc_ros"):
+    """/diagnostics: a DiagnosticArray stamped t_ns with one status named 'mems_ilc_ros: <node>', whose key
+    values are the numeric ones of values (text values such as a path are left out; the message says the
+    state in words for the diagnostics tools)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    status = DiagnosticStatus(name=f"mems_ilc_ros: {node}", message=message, hardware_id=hardware_id)
+    status.level = bytes([level]) if isinstance(level, int) else level
+    status.values = [KeyValue(key=str(k), value=text) for k, v in values.items()
+                     if k != MAC and (text := numeric(v)) is not None]
+    arr = DiagnosticArray(status=[status])
+    set_stamp(arr.header.stamp, t_ns)
+    return arr
+
+
+def parse_diagnostics(msg) -> dict:
+    """{status name: (level, message, hardware_id, {key: float})}; WireError on a value that is not a number."""
+    out = {}
+    for st in msg.status:
+        try:
+            values = {kv.key: float(kv.value) for kv in st.values}
+        except ValueError:
+            raise WireError(f"/diagnostics status {st.name!r} has a value that is not a number") from None
+        out[st.name] = (level_of(st), st.message, st.hardware_id, values)
+    return out
+
+
+def plot_samples(t_ns, values_m: np.ndarray, names=None) -> list:
+    """One sensor_msgs/JointState per sample (plot/*): stamped t_ns[i], position[s] = values_m[s, i] (m),
+    one name per stage. JointState is the stamped standard message with named float arrays that
+    PlotJuggler and Foxglove plot against header.stamp without a custom parser."""
+    values_m = np.atleast_2d(np.asarray(values_m, dtype=float))
+    n = values_m.shape[0]
+    names = list(names) if names is not None else [f"stage{i}" for i in range(n)]
+    out = []
+    for i, t in enumerate(np.asarray(t_ns, dtype=np.int64)):
+        msg = JointState(name=names)
+        set_stamp(msg.header.stamp, int(t))
+        msg.position = array("d", values_m[:, i].tobytes())
+        out.append(msg)
+    return out
 
 
 def level_of(msg: DiagnosticStatus) -> int:

@@ -99,6 +99,9 @@ SHARED = [
        "so its inverse and the convergence bound 0 < gamma h'(u) < 2 do not hold"),
     _p("auth_key_file", "", "the run's key (core/auth.py): every message is tagged with it and every tag checked; "
        "a file of the user's, mode 0600 (`mems-ilc key PATH` makes one). Empty: no tags"),
+    _p("publish_plot_streams", False, "also publish plot/reference, plot/ground_truth, plot/estimate and "
+       "plot/measurement: one stamped sensor_msgs/JointState per sample (sim time, m) for Foxglove and "
+       "PlotJuggler (off: they cost about one message per control sample); the recorder then records them"),
     _p("allow_unauthenticated", False, "stage_node: run without a key, so that any process on the ROS domain can "
        "get a feedforward played (for a bench with no other user only)"),
 ]
@@ -229,6 +232,8 @@ LIVE = {
     "ilc_node": {"experiment"} | {p.name for p in ILC} - {"state_file"},
     "trial_recorder": set(),
 }
+for _node in GRAPH_NODES:  # the plot streams are switched on and off between two samples
+    LIVE[_node].add("publish_plot_streams")
 
 WHY_FIXED = {
     "v_max_v": "the voltage limits are fixed when the node starts",
@@ -239,6 +244,7 @@ WHY_FIXED = {
     "bag_path": "the bag is created when the node starts",
     "record": "the recorder is part of the graph or not from the start",
     "record_images": "the recorded topics are subscribed when the node starts",
+    "publish_plot_streams": "the recorded topics are subscribed when the node starts",
     "render": "the frame source is subscribed when the node starts",
     "image_topic": "the frame source is subscribed when the node starts",
     "width_px": "the frame size and the array layout are fixed when the node starts",

@@ -1,0 +1,160 @@
+"""/diagnostics and the plot streams: what a stock ROS 2 tool reads from the graph.
+
+Every node publishes a diagnostic_msgs/DiagnosticArray on /diagnostics (absolute, as
+diagnostic_updater does) with one DiagnosticStatus named 'mems_ilc_ros: <node>': about once a
+second and at once on each state change (each status the node already publishes on its own
+topic). Its key values are numbers (as text, the way DiagnosticStatus carries them): the trial,
+the figures of the last trial, beta, frames used, and the refused_* counts the node keeps.
+
+The plot streams (plot/*, parameter publish_plot_streams, off by default) carry a series one
+sensor_msgs/JointState per sample, stamped with the sample's sim time (wire.plot_samples).
+"""
+from __future__ import annotations
+
+from collections import Counter, deque
+
+import numpy as np
+from rclpy.clock import Clock, ClockType
+
+from . import wire
+
+PERIOD_S = 1.0
+
+
+class Diagnostics:
+    """A node's /diagnostics: the latest level, message and values of its status, published on a 1 s
+    wall-time timer and on each update. extra() gives values read at each publish (counters)."""
+
+    def __init__(self, node, extra=None, period_s: float = PERIOD_S):
+        self.node = node
+        self.extra = extra
+        self.level, self.message, self.values = wire.OK, "running", {}
+        ns = node.get_namespace().strip("/")
+        self.hardware_id = "mems_ilc_ros" + (f"/{ns}" if ns else "")
+        self.pub = wire.publisher(node, "/diagnostics")
+        node.create_timer(period_s, self.publish, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def update(self, level=None, message=None, values=None, publish=True):
+        if level is not None:
+            self.level = level if isinstance(level, int) else level[0]
+        if message is not None:
+            self.message = message
+        if values:
+            self.values.update(values)
+        if publish:
+            self.publish()
+
+    def snapshot(self) -> dict:
+        values = dict(self.values)
+        refused = getattr(self.node, "refused", None)
+        if self.extra is not None:
+            values.update(self.extra())
+        if isinstance(refused, Counter) or self.extra is not None and "refused_total" in values:
+            values.update({f"refused_{k}": v for k, v in (refused or {}).items()})
+            values["refused_total"] = sum(int(v) for k, v in values.items() if k.startswith("refused_")
+                                          and k != "refused_total" and isinstance(v, (int, np.integer)))
+        return values
+
+    def publish(self):
+        if not self.node.context.ok():
+            return
+        self.pub.publish(wire.diagnostics_msg(self.node.get_name(), self.level, self.message, self.snapshot(),
+                                              self.node.get_clock().now().nanoseconds, self.hardware_id))
+
+
+class _Watched:
+    """A publisher of DiagnosticStatus whose every message also updates the node's /diagnostics."""
+
+    def __init__(self, pub, diag: Diagnostics, state: bool):
+        self._pub, self._diag, self._state = pub, diag, state
+
+    def publish(self, msg):
+        self._pub.publish(msg)
+        values = wire.status_values(msg)
+        if self._state:
+            self._diag.update(wire.level_of(msg), msg.message, values)
+        else:  # results (ilc/metrics): their values, the state stays
+            self._diag.update(values=values)
+
+    def __getattr__(self, name):
+        return getattr(self._pub, name)
+
+
+def of(node, extra=None) -> Diagnostics:
+    """node's Diagnostics (made on first use)."""
+    diag = getattr(node, "_diagnostics", None)
+    if diag is None:
+        diag = node._diagnostics = Diagnostics(node, extra)
+    elif extra is not None:
+        diag.extra = extra
+    return diag
+
+
+def watch(node, pub, state: bool = True, extra=None):
+    """pub (a DiagnosticStatus publisher of node), each message of which also goes to /diagnostics:
+    its level and message (state=True) and its numeric values."""
+    return _Watched(pub, of(node, extra), state)
+
+
+class PlotStreams:
+    """A node's plot/* publishers; each publish is a no-op unless publish_plot_streams is on.
+
+    A trial's series goes out in slices of at most SLICE messages per DRAIN_S of wall time: a burst
+    of thousands of messages overflows the DDS transport's queues (Fast DDS's shared-memory port
+    holds 512) and the reliable protocol takes seconds to repair it."""
+
+    SLICE = 100
+    DRAIN_S = 0.01
+
+    def __init__(self, node, *names):
+        self.node = node
+        self.pubs = {name: wire.publisher(node, name) for name in names}
+        self._trials = set()  # (run, trial) whose reference went out
+        self._queue = deque()
+        self._timer = node.create_timer(self.DRAIN_S, self._drain, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._timer.cancel()
+
+    @property
+    def on(self) -> bool:
+        return bool(self.node.p.get("publish_plot_streams", False))
+
+    @property
+    def pending(self) -> int:
+        return len(self._queue)
+
+    def publish(self, name: str, t_ns, values_um):
+        """values_um (n, m) at the sim times t_ns (m,): m messages, positions in metres."""
+        if not self.on:
+            return 0
+        pub = self.pubs[name]
+        msgs = wire.plot_samples(t_ns, np.asarray(values_um, dtype=float) * wire.UM)
+        self._queue.extend((pub, m) for m in msgs)
+        self._drain()
+        return len(msgs)
+
+    def _drain(self):
+        for _ in range(min(self.SLICE, len(self._queue))):
+            pub, msg = self._queue.popleft()
+            pub.publish(msg)
+        if self._queue:
+            if self._timer.is_canceled():
+                self._timer.reset()
+        elif not self._timer.is_canceled():
+            self._timer.cancel()
+
+    def series(self, name: str, t0_ns: int, rate_hz: float, values_um, start: int = 0):
+        """A series sampled at rate_hz from sample `start` of a trial whose sample 0 is at t0_ns."""
+        if not self.on:
+            return 0
+        values_um = np.atleast_2d(values_um)
+        k = np.arange(start, start + values_um.shape[1])
+        return self.publish(name, t0_ns + np.round(k * 1e9 / rate_hz).astype(np.int64), values_um)
+
+    def trial_reference(self, key, reference_um, p: dict):
+        """The reference of trial key once per (run, trial), on the stage's sim-time grid of that trial."""
+        if not self.on or (key.run, key.trial) in self._trials:
+            return 0
+        from .stage_node import trial_t0_ns
+        self._trials.add((key.run, key.trial))
+        return self.series("plot/reference", trial_t0_ns(key.trial, p["duration_s"]), p["control_rate_hz"],
+                           reference_um)
