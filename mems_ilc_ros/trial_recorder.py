@@ -20,18 +20,22 @@ import os
 import shutil
 import time
 import uuid
+from io import BytesIO
+
+import yaml
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.clock import Clock as SteadyClock, ClockType
 from rclpy.serialization import deserialize_message
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2.storage_mcap import Channel as McapChannel, write_channel, write_string
 from rosbags.typesys import Stores, get_typestore
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float64MultiArray, Header
 
-from . import wire
+from . import diagnostics, wire
 from .node_common import ExperimentNode, run_node
 from .recording import TrialLedger, read_unfinished, unfinished_bag
 from .wire import format_keys
@@ -56,7 +60,8 @@ TOPICS = (
     ("/clock", Clock, wire.STREAM_QOS),
 )
 IMAGES = ("camera/image_raw", Image, wire.SENSOR_QOS)
-_QOS = {t: q for t, _c, q in TOPICS + (IMAGES,)}
+PLOTS = tuple((t, wire.TOPICS[t].type, wire.TOPICS[t].sub_qos) for t in wire.TOPICS if t.startswith("plot/"))
+_QOS = {t: q for t, _c, q in TOPICS + (IMAGES,) + PLOTS}
 # what the ledger decodes to tell when a trial is wholly in the bag (recording.py)
 LEDGER_TOPICS = ("camera/measurement", "stage/ground_truth", "stage/applied_voltage", "estimator/estimate",
                  "estimator/beta", "ilc/metrics")
@@ -74,11 +79,64 @@ def ros_type_name(cls) -> str:
     return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
 
 
+ROS_DISTRO = "jazzy"  # the distribution of the rclpy wheels (ros-jazzy-rclpy), as rosbag2 writes ROS_DISTRO
+
+
+def _qos_time(duration) -> QosTime:
+    """An rclpy Duration as rosbag2 writes it (infinite: 9223372036 s 854775807 ns, RMW_DURATION_INFINITE)."""
+    ns = int(duration.nanoseconds)
+    return QosTime(*divmod(ns, 1_000_000_000))
+
+
 def bag_qos(qos) -> Qos:
     """An rclpy QoS profile as rosbag2 metadata records it."""
-    zero = QosTime(0, 0)
     return Qos(QosHistory(int(qos.history)), int(qos.depth), QosReliability(int(qos.reliability)),
-               QosDurability(int(qos.durability)), zero, zero, QosLiveliness(int(qos.liveliness)), zero, False)
+               QosDurability(int(qos.durability)), _qos_time(qos.deadline), _qos_time(qos.lifespan),
+               QosLiveliness(int(qos.liveliness)), _qos_time(qos.liveliness_lease_duration),
+               bool(qos.avoid_ros_namespace_conventions))
+
+
+def rihs01_text(type_hash) -> str:
+    """rclpy's TypeHash (TopicEndpointInfo.topic_type_hash) as rosbag2 writes it: 'RIHS01_<hex>'."""
+    return f"RIHS{int(type_hash.version):02d}_{bytes(type_hash.value).hex()}"
+
+
+class JazzyWriter(Writer):
+    """rosbags' Writer with the metadata rosbag2 on Jazzy writes: ros_distro in metadata.yaml and in the
+    MCAP file's rosbag2 metadata record, and topic_type_hash beside offered_qos_profiles in each MCAP
+    channel's metadata (rosbags 0.11.9 writes the hash only into metadata.yaml)."""
+
+    def open(self):
+        super().open()
+        storage = self.storage
+        if self.storage_plugin is StoragePlugin.MCAP:
+            def add_connection(connection, offered_qos_profiles: str):
+                meta = BytesIO()
+                write_string(meta, "offered_qos_profiles")
+                write_string(meta, offered_qos_profiles)
+                write_string(meta, "topic_type_hash")
+                write_string(meta, connection.digest)
+                storage.channels.append(McapChannel(connection.id, connection.msgtype, connection.topic,
+                                                    connection.ext.serialization_format, meta.getvalue()))
+                storage.channel_stats[connection.id] = 0
+                write_channel(storage.chunk.bio, storage.channels[-1], storage.schemas)
+            storage.add_connection = add_connection
+        close = storage.close
+
+        def close_with_distro(version, metadata: str):
+            close(version, _with_distro(metadata))
+        storage.close = close_with_distro
+
+    def close(self):
+        super().close()
+        self.metapath.write_text(_with_distro(self.metapath.read_text()))
+
+
+def _with_distro(text: str) -> str:
+    """metadata.yaml's text (whole, or its rosbag2_bagfile_information block) with ros_distro set."""
+    doc = yaml.safe_load(text)
+    (doc.get("rosbag2_bagfile_information") or doc)["ros_distro"] = ROS_DISTRO
+    return yaml.safe_dump(doc, sort_keys=False)
 
 
 class TrialRecorder(ExperimentNode):
@@ -98,22 +156,23 @@ class TrialRecorder(ExperimentNode):
         self._dirty = False
         self._announced = False
         self._short_since = {}  # trial key -> when its metrics were found with messages missing
-        self._writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+        self._writer = JazzyWriter(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()
         try:
-            typestore = get_typestore(Stores.ROS2_JAZZY)
-            topics = TOPICS + ((IMAGES,) if self.p["record_images"] else ())
-            self._conns = {}
+            self._typestore = get_typestore(Stores.ROS2_JAZZY)
+            topics = TOPICS + ((IMAGES,) if self.p["record_images"] else ()) + \
+                (PLOTS if self.p["publish_plot_streams"] else ())
+            self._conns, self._bag_conns = {}, {}
             for topic, cls, qos in topics:
                 name = self.resolve_topic_name(topic)
-                self._conns[name] = (self._writer.add_connection(name, ros_type_name(cls), typestore=typestore,
-                                                                 offered_qos_profiles=[bag_qos(qos)]), topic, cls)
+                self._conns[name] = (None, topic, cls)  # the bag's connection: at the topic's first message
                 self.counts[name] = 0
             if killed:
                 self._write_recovered(recovered, killed)
             for name, (conn, topic, cls) in self._conns.items():
                 self.create_subscription(cls, topic, self._writer_for(conn, name, topic, cls), qos_of(topic), raw=True)
-            self.pub_status = self.create_publisher(DiagnosticStatus, "trial_recorder/status", wire.STATUS_QOS)
+            self.pub_status = diagnostics.watch(self, self.create_publisher(DiagnosticStatus, "trial_recorder/status",
+                                                                            wire.STATUS_QOS))
             # announce (with what the bag holds) once the publishers of the trial data are matched, so
             # that a trial played after the announcement is recorded from its first message
             self._started = time.monotonic()
@@ -168,12 +227,28 @@ class TrialRecorder(ExperimentNode):
                 if key in self._seen_metrics:  # a latched copy re-delivered to a restarted recorder
                     return False
                 self._seen_metrics.add(key)
-        self._writer.write(conn, t_ns, raw)
+        self._writer.write(self._connection(name, rel, cls), t_ns, raw)
         self.counts[name] += 1
         self._dirty = True
         if msg is not None:
             self.ledger.add(rel, msg)
         return True
+
+    def _connection(self, name, rel, cls):
+        """The bag's connection of topic name, made like rosbag2 does when it records a topic it has
+        discovered: the QoS its publishers offer and its type hash, from the graph
+        (get_publishers_info_by_topic); a topic with no publisher in the graph (messages taken over from
+        a killed recorder's bag) gets what the topic table says its publisher offers."""
+        conn = self._bag_conns.get(name)
+        if conn is None:
+            msgtype = ros_type_name(cls)
+            infos = self.get_publishers_info_by_topic(name)
+            qos = [bag_qos(i.qos_profile) for i in infos] or [bag_qos(wire.TOPICS[rel].qos)]
+            digest = rihs01_text(infos[0].topic_type_hash) if infos else self._typestore.hash_rihs01(msgtype)
+            msgdef, _ = self._typestore.generate_msgdef(msgtype, ros_version=2)
+            conn = self._bag_conns[name] = self._writer.add_connection(
+                name, msgtype, msgdef=msgdef, rihs01=digest, offered_qos_profiles=qos)
+        return conn
 
     def _writer_for(self, conn, name, rel, cls):
         def write(data: bytes):

@@ -1,0 +1,172 @@
+"""What stock ROS 2 tools read: /diagnostics from every node, the plot streams (on request only),
+and a bag whose metadata is what rosbag2 on Jazzy writes (distro, offered QoS, type hashes)."""
+import numpy as np
+import pytest
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from sensor_msgs.msg import JointState
+
+from conftest import RosHarness, small_params
+from mems_ilc_ros import wire
+from mems_ilc_ros.core.rates import Rates
+from mems_ilc_ros.stage_node import trial_t0_ns
+
+NAMES = ("stage_node", "camera_node", "estimator_node", "ilc_node", "trial_recorder")
+PLOTS = ("plot/reference", "plot/ground_truth", "plot/estimate", "plot/measurement")
+
+
+def _run(tmp_path, plots: bool, record: bool, trials=2):
+    """A whole graph in one executor (ilc_node's autostart), with a listener on /diagnostics and plot/*;
+    returns what it heard, the publishers' info per topic, and the parameters."""
+    from mems_ilc_ros.camera_node import CameraNode
+    from mems_ilc_ros.estimator_node import EstimatorNode
+    from mems_ilc_ros.ilc_node import IlcNode
+    from mems_ilc_ros.stage_node import StageNode
+    from mems_ilc_ros.trial_recorder import TrialRecorder
+    p = small_params(trials=trials, duration_s=0.5, ilc_node__autostart=True,
+                     trial_recorder__bag_path=str(tmp_path / "bag"))
+    for node in p:
+        p[node]["publish_plot_streams"] = plots
+    heard = {"diag": {}, "arrays": 0, **{t: [] for t in PLOTS}}
+    infos = {}
+    with RosHarness(tmp_path, p) as ros:
+        classes = (StageNode, CameraNode, EstimatorNode, IlcNode) + ((TrialRecorder,) if record else ())
+        nodes = [ros.add(cls(context=ros.context)) for cls in classes]
+        peer = ros.node("listener")
+
+        def on_diag(msg):
+            heard["arrays"] += 1
+            for name, st in wire.parse_diagnostics(msg).items():  # WireError on a value that is no number
+                heard["diag"].setdefault(name, []).append(st)
+        peer.create_subscription(DiagnosticArray, "/diagnostics", on_diag, wire.DIAGNOSTICS_QOS)
+        for t in PLOTS:
+            peer.create_subscription(JointState, t, heard[t].append, wire.PLOT_QOS)
+        state = {}
+        peer.create_subscription(DiagnosticStatus, "ilc/status",
+                                 lambda m: state.update(wire.status_values(m)), wire.STATUS_QOS)
+        assert ros.spin_until(lambda: state.get("state") == "done", timeout=60), state
+        ros.spin_until(lambda: False, timeout=1.5)  # one more beat of /diagnostics from every node
+        if plots:  # a burst the transport could not take at once is repaired by the reliable protocol
+            want = _expected_stamps(p)
+            recorder = nodes[-1] if record else None
+
+            def arrived():
+                return all(len(heard[t]) >= len(want[t]) and (recorder is None or
+                           recorder.counts["/" + t] >= len(want[t])) for t in PLOTS)
+            ros.spin_until(arrived, timeout=30)
+        for topic in wire.TOPICS:
+            name = peer.resolve_topic_name(topic)
+            infos[name] = peer.get_publishers_info_by_topic(name)
+    return heard, infos, p
+
+
+@pytest.fixture(scope="module")
+def with_plots(tmp_path_factory):
+    d = tmp_path_factory.mktemp("plots")
+    return d, *_run(d, plots=True, record=True)
+
+
+def test_every_node_publishes_numeric_diagnostics(with_plots):
+    _d, heard, _infos, p = with_plots
+    diag = heard["diag"]
+    assert sorted(diag) == sorted(f"mems_ilc_ros: {n}" for n in NAMES)
+    for name, seq in diag.items():
+        level, message, hw, values = seq[-1]
+        assert hw == "mems_ilc_ros" and level == 0, (name, level, message)  # OK
+        assert values and all(isinstance(v, float) for v in values.values())
+        if name != "mems_ilc_ros: camera_node":
+            assert len(seq) >= 2  # at once on a state change and on the beat
+    trials = p["ilc_node"]["trials"]
+    ilc = diag["mems_ilc_ros: ilc_node"][-1][3]
+    assert ilc["trial"] == trials and ilc["done_trials"] == trials
+    assert 0 < ilc["rms_100hz_m"] < 1e-4 and 0 < ilc["rms_10hz_m"] < 1e-4  # metres
+    assert 0.5 <= ilc["beta"] <= 2.0
+    for name in NAMES[:4]:  # the nodes that refuse messages say how many
+        assert diag[f"mems_ilc_ros: {name}"][-1][3]["refused_total"] == 0, name
+    frames = len(Rates.from_params(p["ilc_node"]).frame_steps)
+    est = diag["mems_ilc_ros: estimator_node"][-1][3]
+    assert est["trial"] == trials and est["frames"] == est["frames_expected"] == frames
+    assert abs(est["beta_mean"] - ilc["beta"]) < 1e-12
+    stage = diag["mems_ilc_ros: stage_node"][-1][3]
+    assert stage["refused_total"] == 0 and stage["v_max_v"] == p["stage_node"]["v_max_v"]
+    cam = diag["mems_ilc_ros: camera_node"][-1][3]
+    assert cam["frames"] == trials * frames and cam["rejected"] == 0
+    rec = diag["mems_ilc_ros: trial_recorder"][-1][3]
+    assert rec["ilc_metrics"] == trials
+
+
+def _expected_stamps(p):
+    """Each plot stream's sample instants over the run (sim time, ns): one message per sample."""
+    ip = p["ilc_node"]
+    rates = Rates.from_params(ip)
+    dt_ns = round(1e9 / ip["control_rate_hz"])
+    t0 = [trial_t0_ns(j, ip["duration_s"]) for j in range(1, ip["trials"] + 1)]
+    return {"plot/reference": [t + k * dt_ns for t in t0 for k in range(rates.steps + 1)],
+                "plot/estimate": [t + k * dt_ns for t in t0 for k in range(rates.steps + 1)],
+                "plot/ground_truth": [t + int(k) * dt_ns for t in t0 for k in rates.truth_steps],
+                "plot/measurement": [t + int(k) * dt_ns for t in t0 for k in rates.frame_steps]}
+
+
+def test_plot_streams_carry_one_stamped_message_per_sample(with_plots):
+    _d, heard, _infos, p = with_plots
+    ip = p["ilc_node"]
+    rates = Rates.from_params(ip)
+    for topic, stamps in _expected_stamps(p).items():
+        got = sorted(heard[topic], key=lambda m: wire.stamp_ns(m.header.stamp))  # repaired ones come late
+        assert [wire.stamp_ns(m.header.stamp) for m in got] == stamps, topic
+        assert all(list(m.name) == ["stage0"] and len(m.position) == 1 for m in got)
+        x = np.array([m.position[0] for m in got])
+        assert np.all(np.isfinite(x)) and 0 < np.max(np.abs(x)) < 1e-4, topic  # metres
+    # the reference is r(k): its samples equal the run's reference in metres
+    from mems_ilc_ros.core.learner import Learner
+    ref = Learner.from_params(ip, warn=lambda _t: None).reference
+    first = sorted(heard["plot/reference"], key=lambda m: wire.stamp_ns(m.header.stamp))[:rates.steps + 1]
+    got = np.array([m.position[0] for m in first])
+    assert np.allclose(got, ref[0] * wire.UM, rtol=0, atol=1e-15)
+
+
+def test_plot_streams_are_off_by_default(tmp_path):
+    heard, _infos, _p = _run(tmp_path, plots=False, record=False, trials=1)
+    assert all(heard[t] == [] for t in PLOTS)
+    assert heard["arrays"] > 0  # the graph ran and was heard
+
+
+def test_bag_metadata_is_what_rosbag2_on_jazzy_writes(with_plots):
+    from mcap.reader import make_reader
+    d, _heard, infos, _p = with_plots
+    bag = d / "bag"
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["ros_distro"] == "jazzy"
+    topics = {t["topic_metadata"]["name"]: t["topic_metadata"] for t in meta["topics_with_message_count"]}
+    want = _expected_stamps(_p)
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
+    for t in PLOTS:  # recorded when they are published, every message
+        assert counts["/" + t] == len(want[t]), t
+    rihs = {}
+    for name, tm in topics.items():
+        pubs = infos[name]
+        assert pubs, name
+        rihs[name] = f"RIHS01_{bytes(pubs[0].topic_type_hash.value).hex()}"
+        assert tm["type_description_hash"] == rihs[name], name
+        # the publishers' offered QoS (as discovered: history unknown, depth 0), not the recorder's own
+        offered = tm["offered_qos_profiles"]
+        assert len(offered) == len(pubs)
+        for q, info in zip(offered, pubs):
+            qp = info.qos_profile
+            for field in ("reliability", "durability", "history", "liveliness"):
+                assert q[field] == getattr(qp, field).name.lower(), (name, field)
+            assert q["depth"] == qp.depth
+            assert q["deadline"] == {"sec": 9223372036, "nsec": 854775807}  # infinite, as rosbag2 writes it
+    assert topics["/ilc/feedforward"]["offered_qos_profiles"][0]["durability"] == "transient_local"
+    assert topics["/ilc/feedforward"]["offered_qos_profiles"][0]["history"] == "unknown"  # as discovered
+    assert topics["/stage/ground_truth"]["offered_qos_profiles"][0]["reliability"] == "reliable"
+    with open(next(bag.glob("*.mcap")), "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        channels = {c.topic: c.metadata for c in summary.channels.values()}
+        record = [m for m in reader.iter_metadata() if m.name == "rosbag2"]
+    assert set(channels) == set(topics)
+    for name, md in channels.items():
+        assert md["topic_type_hash"] == rihs[name], name
+        assert yaml.safe_load(md["offered_qos_profiles"]) == topics[name]["offered_qos_profiles"]
+    assert yaml.safe_load(record[0].metadata["serialized_metadata"])["ros_distro"] == "jazzy"
