@@ -38,11 +38,15 @@
   <!-- recording.py reads bags with mcap; rosdep has no key for mcap alone, and the pip package of
        mcap-ros2-support requires it (the tests use mcap_ros2 too) -->
   <exec_depend>mcap-ros2-support</exec_depend>
+  <!-- live.py (the live view of mems-ilc run) imports foxglove from the pip package foxglove-sdk; rosdistro has
+       no key for it (only for the foxglove_bridge and foxglove_msgs ROS packages): pip install -r
+       requirements.txt installs it, pinned -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-pytest-xdist</test_depend>   <!-- make test: pytest -n 2 -->
   <test_depend>python3-colcon-common-extensions</test_depend>  <!-- test_colcon_layout builds with colcon -->
   <test_depend>python3-catkin-pkg</test_depend>     <!-- test_package_xml parses this file -->
+  <test_depend>python3-websockets</test_depend>     <!-- test_live: a Foxglove protocol client -->
 
   <export>
     <build_type>ament_python</build_type>

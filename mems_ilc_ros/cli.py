@@ -15,7 +15,8 @@ from .core.params import ParamError, load_experiment
 
 
 def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: str | None,
-             progress=None, domain_id: int | None = None, record: bool | None = None) -> dict:
+             progress=None, domain_id: int | None = None, record: bool | None = None,
+             live_port: int | None = None) -> dict:
     overrides = {"seed": seed} if seed is not None else None
     params = load_experiment(config, overrides)
     if backend == "core":
@@ -24,7 +25,7 @@ def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: 
     else:
         from .graph import run_graph
         summary = run_graph(config, params, processes=processes, progress=progress, domain_id=domain_id,
-                            run_dir=out, record=record)
+                            run_dir=out, record=record, live_port=live_port)
     if out:
         _write_run(out, config, seed, summary)
     return summary
@@ -57,7 +58,7 @@ def cmd_run(ns) -> int:
     signal.signal(signal.SIGTERM, _terminate)  # SIGTERM unwinds like Ctrl-C
     try:
         summary = _run_one(ns.config, ns.seed, ns.backend, ns.processes, ns.out, progress,
-                           record=False if ns.no_record else None)
+                           record=False if ns.no_record else None, live_port=ns.live)
     except GraphInterrupted as exc:
         done = exc.summary["trials"] if exc.summary else []
         if exc.summary:
@@ -200,6 +201,8 @@ def main(argv=None) -> int:
                    help="graph: the ROS 2 node graph (records DIR/bag); core: the ROS-free library")
     r.add_argument("--processes", action="store_true", help="graph: each node in its own OS process")
     r.add_argument("--no-record", action="store_true", help="graph: leave the trial recorder out")
+    r.add_argument("--live", type=int, nargs="?", const=8765, default=None, metavar="PORT",
+                   help="graph: serve the run to Foxglove while it plays, on ws://127.0.0.1:PORT (default 8765)")
     r.set_defaults(func=cmd_run)
     rp = sub.add_parser("report", help="figures and table of a run, from its bag alone")
     rp.add_argument("dir", help="a run directory written by `mems-ilc run` (holds bag/)")
@@ -233,6 +236,8 @@ def main(argv=None) -> int:
     ns = ap.parse_args(argv)
     if getattr(ns, "processes", False) and ns.backend != "graph":
         ap.error("--processes needs --backend graph")
+    if getattr(ns, "live", None) is not None and (ns.backend != "graph" or not 0 < ns.live < 65536):
+        ap.error("--live needs --backend graph and a port in 1..65535")
     try:
         return ns.func(ns)
     except (ParamError, ValueError, FileNotFoundError) as exc:

@@ -26,7 +26,7 @@ from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
 from . import wire
-from .core.auth import create_key_file
+from .core.auth import create_key_file, load_key
 from .core.params import GRAPH_NODES, NODES
 from .wire import summary_from_metrics
 
@@ -205,11 +205,11 @@ def _summary(ip, processes, driver, t_launch, t_start) -> dict:
 
 def run_graph(config: str, params: dict, processes: bool = False, progress=None, domain_id=None,
               run_dir: str | None = None, startup_timeout_s: float = 30.0, record: bool | None = None,
-              on_spin=None) -> dict:
+              on_spin=None, live_port: int | None = None) -> dict:
     """Run every trial through the graph; returns the same summary dict as the core runner.
 
     With recording (the trial_recorder's `record` parameter, unless `record` says otherwise) the
-    bag goes to RUN_DIR/bag.
+    bag goes to RUN_DIR/bag. With live_port the run is served to Foxglove on ws://127.0.0.1:live_port.
     """
     params = {k: dict(v) for k, v in params.items()}
     ip = params["ilc_node"]
@@ -271,6 +271,9 @@ def run_graph(config: str, params: dict, processes: bool = False, progress=None,
             driver.progress = _progress_printer(total, progress)
         for n in nodes + [driver]:
             executor.add_node(n)
+        if live_port is not None:  # live.py: a node of this process serves the run to Foxglove
+            from . import live
+            live.attach(ctx, executor, params, port=live_port, key=load_key(key_file))
 
         def check_children():
             for name, (proc, _log) in children.items():

@@ -23,8 +23,10 @@ KEYS = {
     "numpy": "python3-numpy", "scipy": "python3-scipy", "cv2": "python3-opencv", "yaml": "python3-yaml",
     "matplotlib": "python3-matplotlib", "psutil": "python3-psutil", "rosbags": "python3-rosbags-pip",
     "filterpy": "python3-filterpy-pip", "mcap": "mcap-ros2-support", "mcap_ros2": "mcap-ros2-support",
-    "pytest": "python3-pytest", "catkin_pkg": "python3-catkin-pkg",
+    "pytest": "python3-pytest", "catkin_pkg": "python3-catkin-pkg", "websockets": "python3-websockets",
 }
+# imports rosdistro has no key for (package.xml says so in a comment; requirements.txt pins them)
+NO_KEY = {"foxglove": "foxglove-sdk"}  # live.py only: `mems-ilc run --live`
 # used other than by import: what for, checked below
 LAUNCH_KEYS = {"ros2launch", "launch_xml", "launch_ros"}  # launch/*.launch.xml
 TOOL_KEYS = {"python3-pytest-xdist", "python3-colcon-common-extensions"}  # pytest -n; colcon in tests
@@ -60,6 +62,9 @@ def _declared():
 def test_every_import_has_a_declared_rosdep_key():
     _pkg, run, test = _declared()
     runtime, tests = _imports("mems_ilc_ros"), _imports("test")
+    assert all(pip in open(os.path.join(REPO, "package.xml")).read() for pip in NO_KEY.values())
+    runtime = {m: w for m, w in runtime.items() if m not in NO_KEY}
+    tests = {m: w for m, w in tests.items() if m not in NO_KEY}
     unknown = sorted((set(runtime) | set(tests)) - set(KEYS))
     assert not unknown, f"no rosdep key known for {unknown}: add it to package.xml and KEYS"
     missing_run = {KEYS[m]: sorted(w) for m, w in runtime.items() if KEYS[m] not in run}
@@ -70,8 +75,8 @@ def test_every_import_has_a_declared_rosdep_key():
 
 def test_nothing_is_declared_that_nothing_uses():
     _pkg, run, test = _declared()
-    runtime_keys = {KEYS[m] for m in _imports("mems_ilc_ros")}
-    test_keys = {KEYS[m] for m in _imports("test")}
+    runtime_keys = {KEYS[m] for m in _imports("mems_ilc_ros") if m not in NO_KEY}
+    test_keys = {KEYS[m] for m in _imports("test") if m not in NO_KEY}
     assert run - runtime_keys == LAUNCH_KEYS, f"exec_depend without a use: {sorted(run - runtime_keys - LAUNCH_KEYS)}"
     assert test - test_keys - runtime_keys == TOOL_KEYS
     assert "geometry_msgs" not in run | test
