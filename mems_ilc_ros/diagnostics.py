@@ -1,7 +1,8 @@
 """/diagnostics and the plot streams: what a stock ROS 2 tool reads from the graph.
 
 Every node publishes a diagnostic_msgs/DiagnosticArray on /diagnostics (absolute, as
-diagnostic_updater does) with one DiagnosticStatus named 'mems_ilc_ros: <node>': about once a
+diagnostic_updater does) with one DiagnosticStatus named 'mems_ilc_ros: <node>' (<ns>/<node> in a
+namespace, whose name is also in hardware_id 'mems_ilc_ros/<ns>'): about once a
 second and at once on each state change (each status the node already publishes on its own
 topic). Its key values are numbers (as text, the way DiagnosticStatus carries them): the trial,
 the figures of the last trial, beta, frames used, and the refused_* counts the node keeps.
@@ -58,7 +59,9 @@ class Diagnostics:
     def publish(self):
         if not self.node.context.ok():
             return
-        self.pub.publish(wire.diagnostics_msg(self.node.get_name(), self.level, self.message, self.snapshot(),
+        # the node's name with its namespace (one /diagnostics for every namespace): 'lab1/stage_node'
+        name = self.node.get_fully_qualified_name().lstrip("/")
+        self.pub.publish(wire.diagnostics_msg(name, self.level, self.message, self.snapshot(),
                                               self.node.get_clock().now().nanoseconds, self.hardware_id))
 
 

@@ -170,3 +170,17 @@ def test_bag_metadata_is_what_rosbag2_on_jazzy_writes(with_plots):
         assert md["topic_type_hash"] == rihs[name], name
         assert yaml.safe_load(md["offered_qos_profiles"]) == topics[name]["offered_qos_profiles"]
     assert yaml.safe_load(record[0].metadata["serialized_metadata"])["ros_distro"] == "jazzy"
+
+
+def test_a_node_in_a_namespace_says_so_on_the_one_diagnostics_topic(tmp_path):
+    from mems_ilc_ros.camera_node import CameraNode
+    with RosHarness(tmp_path, small_params()) as ros:
+        ros.add(CameraNode(context=ros.context, namespace="lab1"))
+        peer = ros.node("listener")
+        heard = {}
+        peer.create_subscription(DiagnosticArray, "/diagnostics",
+                                 lambda m: heard.update(wire.parse_diagnostics(m)), wire.DIAGNOSTICS_QOS)
+        assert ros.spin_until(lambda: heard, timeout=5)
+    assert list(heard) == ["mems_ilc_ros: lab1/camera_node"]
+    level, _message, hw, values = heard["mems_ilc_ros: lab1/camera_node"]
+    assert hw == "mems_ilc_ros/lab1" and values["frames"] == 0 and values["refused_total"] == 0
