@@ -124,12 +124,12 @@ def _terminate(signum, _frame):
     raise Interrupted(signum)  # SIGTERM unwinds like Ctrl-C
 
 
-def _runner(params, backend, processes, out, progress, domain_id=None, record=None, network=False):
+def _runner(params, backend, processes, out, progress, domain_id=None, record=None, network=False, live_port=None):
     if backend == "core":
         return _CoreRun(params, progress)
     from .graph import GraphRun
     return GraphRun(params, processes=processes, progress=progress, domain_id=domain_id, run_dir=out,
-                    record=record, network=network)
+                    record=record, network=network, live_port=live_port)
 
 
 def _execute(runner, rec: RunRecord) -> tuple[dict, int, str]:
@@ -169,12 +169,13 @@ def _execute(runner, rec: RunRecord) -> tuple[dict, int, str]:
 
 
 def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: str, progress=None,
-             domain_id: int | None = None, record: bool | None = None, network: bool = False):
+             domain_id: int | None = None, record: bool | None = None, network: bool = False,
+             live_port: int | None = None):
     """One run into the new directory `out`: (summary, exit code, the line to show when it failed)."""
     params = load_experiment(config, {"seed": seed} if seed is not None else None)
     rec = RunRecord(out, config, seed)
     rec.create(params)
-    return _execute(_runner(params, backend, processes, out, progress, domain_id, record, network), rec)
+    return _execute(_runner(params, backend, processes, out, progress, domain_id, record, network, live_port), rec)
 
 
 def _job(args):
@@ -196,7 +197,8 @@ def cmd_run(ns) -> int:
     old = signal.signal(signal.SIGTERM, _terminate)
     try:
         summary, code, line = _run_one(ns.config, ns.seed, ns.backend, ns.processes, ns.out, progress,
-                                       record=False if ns.no_record else None, network=ns.network)
+                                       record=False if ns.no_record else None, network=ns.network,
+                                       live_port=ns.live)
     except FileExistsError:
         raise ValueError(f"{ns.out} exists: choose a new --out directory (a run directory is never reused)") from None
     except OSError as exc:
@@ -348,6 +350,8 @@ def main(argv=None) -> int:
     r.add_argument("--backend", choices=("core", "graph"), default="graph",
                    help="graph: the ROS 2 node graph (records DIR/bag); core: the ROS-free library")
     r.add_argument("--processes", action="store_true", help="graph: each node in its own OS process")
+    r.add_argument("--live", type=int, nargs="?", const=8765, default=None, metavar="PORT",
+                   help="graph: serve the run to Foxglove while it plays, on ws://127.0.0.1:PORT (default 8765)")
     r.add_argument("--no-record", action="store_true", help="graph: leave the trial recorder out")
     r.add_argument("--network", action="store_true",
                    help="graph: discover nodes on the subnet (default: this machine only)")
@@ -387,6 +391,8 @@ def main(argv=None) -> int:
     ns = ap.parse_args(argv)
     if getattr(ns, "processes", False) and ns.backend != "graph":
         ap.error("--processes needs --backend graph")
+    if getattr(ns, "live", None) is not None and (ns.backend != "graph" or not 0 < ns.live < 65536):
+        ap.error("--live needs --backend graph and a port in 1..65535")
     try:
         return ns.func(ns)
     except (ParamError, ValueError, FileNotFoundError) as exc:

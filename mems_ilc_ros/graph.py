@@ -252,7 +252,7 @@ class GraphRun:
 
     def __init__(self, params: dict, processes: bool = False, progress=None, domain_id=None,
                  run_dir: str | None = None, startup_timeout_s: float | None = None, record: bool | None = None,
-                 on_spin=None, network: bool = False):
+                 on_spin=None, network: bool = False, live_port: int | None = None):
         self.params = {k: dict(v) for k, v in params.items()}
         self.ip = self.params["ilc_node"]
         self.processes = bool(processes)
@@ -269,6 +269,7 @@ class GraphRun:
         self.problems = []
         self._closed = False
         self._env_before = None
+        self.live_port = live_port  # serve the run to Foxglove on ws://127.0.0.1:live_port (live.py)
 
     # ---- start-up
     def _prepare_files(self):
@@ -321,6 +322,9 @@ class GraphRun:
             self.driver.progress = _progress_printer(self.driver, self.progress)
         for n in self.nodes + [self.driver]:
             self.executor.add_node(n)
+        if self.live_port is not None:
+            from . import live
+            live.attach(self.ctx, self.executor, self.params, port=self.live_port, key=self.key)
         self.handle = GraphHandle(self.driver, self.executor, self.kill, self.restart)
         self._wait_connected()
 
@@ -558,11 +562,12 @@ class GraphRun:
 
 def run_graph(params: dict, processes: bool = False, progress=None, domain_id=None, run_dir: str | None = None,
               startup_timeout_s: float | None = None, record: bool | None = None, on_spin=None,
-              network: bool = False) -> dict:
+              network: bool = False, live_port: int | None = None) -> dict:
     """Run every trial through the graph (GraphRun); returns the same summary dict as the core runner.
 
     With recording (the trial_recorder's `record` parameter, unless `record` says otherwise) the
-    bag goes to RUN_DIR/bag.
+    bag goes to RUN_DIR/bag. With live_port the run is served to Foxglove on ws://127.0.0.1:live_port.
     """
     return GraphRun(params, processes=processes, progress=progress, domain_id=domain_id, run_dir=run_dir,
-                    startup_timeout_s=startup_timeout_s, record=record, on_spin=on_spin, network=network).run()
+                    startup_timeout_s=startup_timeout_s, record=record, on_spin=on_spin, network=network,
+                    live_port=live_port).run()

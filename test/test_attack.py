@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from mems_ilc_ros import attack, wire
-from mems_ilc_ros.core import auth
 
 N, K, V_MAX = 1, 200, 10.0
 

@@ -74,7 +74,7 @@ def test_the_key_file_must_be_the_users_alone(tmp_path):
 
 
 def test_one_topic_table_serves_the_recorder_the_graph_and_the_readme():
-    recorded = {t for t, _c, _q in trial_recorder.TOPICS}
+    recorded = {t for t, _c, _q in trial_recorder.TOPICS + trial_recorder.PLOTS}
     assert recorded == {n for n, t in wire.TOPICS.items() if t.recorded}
     for topic, (need, who) in graph.CONNECTIONS.items():
         t = wire.TOPICS[topic]
