@@ -99,12 +99,12 @@ def _inside(out_path, run_dir):
     client = threading.Thread(target=_client, args=(result, stop))
     client.start()
     try:
-        result["live"] = run_graph(None, p, run_dir=os.path.join(run_dir, "live"), record=False, live_port=PORT)
+        result["live"] = run_graph(p, run_dir=os.path.join(run_dir, "live"), record=False, live_port=PORT)
         time.sleep(0.3)  # the last messages on the wire
     finally:
         stop.set()
         client.join()
-    result["plain"] = run_graph(None, p, run_dir=os.path.join(run_dir, "plain"), record=False)
+    result["plain"] = run_graph(p, run_dir=os.path.join(run_dir, "plain"), record=False)
     with open(out_path, "w") as fh:
         json.dump(result, fh)
 
