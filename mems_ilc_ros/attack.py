@@ -898,7 +898,7 @@ def _last_line(path: str) -> str:
 def judge_run(spec: AttackRun, run_dir: str, log_path: str, params: dict, rc, stopped: bool, wall: float,
               output: str | None = None) -> dict:
     from .core import auth
-    from .core.experiment import run_core
+    from .core.runner import run_core
     ip = params["ilc_node"]
     v_max = params["stage_node"]["v_max_v"]
     n, steps = ip["n_stages"], int(round(ip["duration_s"] * ip["control_rate_hz"]))

@@ -201,7 +201,7 @@ def test_a_node_started_in_a_namespace_gets_its_block_and_accepts_rclpys_own_par
     key_file = auth.create_key_file(str(tmp_path / "auth.key"))
     f.write_text(base + "    use_sim_time: false\n    start_type_description_service: true\n"
                  "    qos_overrides:\n      /parameter_events:\n        publisher:\n          depth: 100\n"
-                 f"    auth_key_file: {key_file}\n")
+                 f"/lab1/stage_node:\n  ros__parameters:\n    auth_key_file: {key_file}\n")
     ctx = _init(["--ros-args", "-r", "__ns:=/lab1", "--params-file", str(f)])
     try:
         stage = StageNode(context=ctx)
