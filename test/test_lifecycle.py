@@ -43,6 +43,8 @@ def wait_trials(proc, n, timeout=120):
             break
         if line.startswith("trial "):
             seen += 1
+    if seen < n and proc.poll() is not None:  # the run ended early: say why
+        assert seen == n, f"saw {seen} of {n} trials; rc {proc.returncode}: {proc.stderr.read()[-2000:]}"
     assert seen == n, f"saw {seen} of {n} trials"
 
 
