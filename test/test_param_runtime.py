@@ -80,7 +80,8 @@ def _node_classes():
 
 
 STRINGS = {"experiment": "other_experiment", "auth_key_file": "/nonexistent/key", "image_topic": "camera/other",
-           "reference_csv": "reference.csv", "state_file": "/nonexistent/state.json", "bag_path": "other_bag"}
+           "reference_csv": "reference.csv", "state_file": "/nonexistent/state.json", "bag_path": "other_bag",
+           "model_file": "/nonexistent/model.yaml"}
 
 
 def changed(p, current):
@@ -91,6 +92,8 @@ def changed(p, current):
         return next(c for c in p.choices if c != current)
     if p.kind is str:
         return STRINGS[p.name]
+    if p.kind is list:
+        return [v * 1.05 for v in current]
     if p.kind is int:
         return current + 1 if p.max is None or current + 1 <= p.max else current - 1
     new = current * 1.05 if current else 0.05

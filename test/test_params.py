@@ -137,6 +137,7 @@ def test_core_dataclasses_have_no_defaults_of_their_own_and_come_from_the_schema
     import dataclasses
 
     from mems_ilc_ros.core.estimator import EstimatorParams
+    from mems_ilc_ros.core.model import from_params as model_from_params
     from mems_ilc_ros.core.params import defaults, from_schema
     from mems_ilc_ros.core.plant import TrueStageParams
     from mems_ilc_ros.core.vision import CameraParams
@@ -149,7 +150,8 @@ def test_core_dataclasses_have_no_defaults_of_their_own_and_come_from_the_schema
         built = from_schema(cls)
         d = defaults(cls.SCHEMA_NODE)
         for f in dataclasses.fields(cls):
-            assert getattr(built, f.name) == d[cls.SCHEMA_NAMES.get(f.name, f.name)], (cls, f.name)
+            want = model_from_params(d) if f.name == "model" else d[cls.SCHEMA_NAMES.get(f.name, f.name)]
+            assert getattr(built, f.name) == want, (cls, f.name)
     tp = from_schema(TrueStageParams)
     assert (tp.gain, tp.shape_slope_per_v) == (0.978, 0.015)  # the schema's, the only ones
     p = defaults("stage_node")

@@ -9,7 +9,6 @@ import numpy as np
 
 from .estimator import EstimateResult, Estimator
 from .rates import Rates, frames_to_samples
-from .plant import POLE_RAD_S
 from .trial_cycle import screen_frames
 
 
@@ -32,7 +31,7 @@ class TrialEstimator:
             start = np.ones(self.n_stages) if trial == 1 or prior is None else np.asarray(prior, dtype=float)
             prev = (start, None, None)
         beta_prev, slope_prev, acc_prev = prev
-        y = screen_frames(frames, self.v_max, POLE_RAD_S, self.rates.n_per_frame * self.rates.grid.dt)
+        y = screen_frames(frames, self.v_max, self.estimator.model, self.rates.n_per_frame * self.rates.grid.dt)
         res = self.estimator.run(u, frames_to_samples(y, self.rates), beta_prev, slope_prev, acc_prev)
         beta = res.beta if self.correction else beta_prev
         runs[trial] = (beta, res.beta_slope, res.acc) if self.correction else (beta, None, None)

@@ -25,7 +25,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from .plant import discretize, gain, simulate_first_order, static_map
+from .model import Model
+from .plant import simulate_first_order
 
 
 class EstimatorError(ValueError):
@@ -40,7 +41,7 @@ class EstimatorParams:
     SCHEMA_NAMES: ClassVar[dict] = {}
 
     control_rate_hz: float
-    pole_rad_s: float
+    model: Model                  # eq. 1-2: the pole, g(u) and h(u) (the experiment's model keys or file)
     q_um2: float                  # model noise variance per step (eq. 11)
     r_um2: float                  # measurement noise variance (eq. 12)
     x0_um: float                  # eq. 8: the stage starts at rest
@@ -240,7 +241,8 @@ class Estimator:
     def __init__(self, params: EstimatorParams):
         self.params = params
         self.dt = 1.0 / params.control_rate_hz
-        self.a_d, self.b_unit = discretize(self.dt, params.pole_rad_s)
+        self.model = params.model
+        self.a_d, self.b_unit = self.model.discretize(self.dt)
 
     def gains_for(self, mask):
         p = self.params
@@ -248,7 +250,7 @@ class Estimator:
 
     def open_loop_unit(self, u):
         """s(k): model response to v = h(u) from rest with beta = 1, (n, K+1)."""
-        return simulate_first_order(static_map(u), self.a_d, self.b_unit, 0.0)
+        return simulate_first_order(self.model.static_map(u), self.a_d, self.b_unit, 0.0)
 
     def run(self, u, y, beta_prev, slope_prev=None, acc=None) -> EstimateResult:
         """u: (n, K) applied volts; y: (n, K+1) measured um, NaN where there is no frame.
@@ -270,7 +272,7 @@ class Estimator:
             slope = np.zeros(n) if slope_prev is None else np.array(slope_prev, dtype=float)
             acc_n = np.zeros((n, 2, 2)) if acc is None else np.array(acc[0], dtype=float)
             acc_q = np.zeros((n, 2)) if acc is None else np.array(acc[1], dtype=float)
-            s1 = simulate_first_order(static_map(u) * (u - p.beta_pivot_v), self.a_d, self.b_unit, 0.0)
+            s1 = simulate_first_order(self.model.static_map(u) * (u - p.beta_pivot_v), self.a_d, self.b_unit, 0.0)
         free = None
         xs = np.empty((n, steps + 1))
         xf = np.empty((n, steps + 1))
@@ -366,7 +368,7 @@ class Estimator:
         res, _ = _frame_recursion(G, np.vstack([y_m, np.zeros_like(y_m)]), p_m)
         ab = res.mean(axis=1)
         a, b = ab[:g_cnt], ab[g_cnt:]
-        g_avg = gain(u.mean(axis=1))
+        g_avg = self.model.gain(u.mean(axis=1))
         active = np.abs(g_avg) >= p.g_min_um_per_v
         if not active.all():
             for i in np.flatnonzero(~active):

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .plant import U_MONOTONIC, inverse_static_map, static_slope
+from .model import PAPER, Model
 
 
 class ConvergenceError(ValueError):
@@ -35,17 +35,19 @@ class ConvergenceReport:
                 f"gamma h' in [{self.lo:.3f}, {self.hi:.3f}] ({verdict})")
 
 
-def convergence_check(gamma: float, r_um: np.ndarray, v_max: float, skip_first: bool = True) -> ConvergenceReport:
+def convergence_check(gamma: float, r_um: np.ndarray, v_max: float, skip_first: bool = True,
+                      model: Model = PAPER) -> ConvergenceReport:
     """Check the monotonic-convergence bound over the voltages that track the reference's range."""
     r = np.asarray(r_um)[..., 1:] if skip_first else np.asarray(r_um)
-    u_lo, u_hi = inverse_static_map([max(float(r.min()), 0.0), float(r.max())], v_max)
-    u = np.linspace(max(u_lo, U_MONOTONIC), u_hi, 512)
-    slope = gamma * static_slope(u)
+    u_lo, u_hi = model.inverse_static_map([max(float(r.min()), 0.0), float(r.max())], v_max)
+    u = np.linspace(max(u_lo, model.branch_start_v), u_hi, 512)
+    slope = gamma * model.static_slope(u)
     lo, hi = float(slope.min()), float(slope.max())
     return ConvergenceReport(gamma, float(u_lo), float(u_hi), lo, hi, bool(lo > 0 and hi < 2))
 
 
-def first_input(r_um: np.ndarray, kind: str, v_max: float, mode: str, n_per_frame: int) -> np.ndarray:
+def first_input(r_um: np.ndarray, kind: str, v_max: float, mode: str, n_per_frame: int,
+                model: Model = PAPER) -> np.ndarray:
     """Trial-1 input (n, K): zero (the paper) or the inverse gain curve of the shifted reference."""
     r = np.atleast_2d(r_um)
     n, kp1 = r.shape
@@ -55,11 +57,11 @@ def first_input(r_um: np.ndarray, kind: str, v_max: float, mode: str, n_per_fram
     if kind != "inverse":
         raise ValueError(f"unknown first_input {kind!r}")
     if mode == "estimator":
-        return np.clip(inverse_static_map(r[:, 1:], v_max), 0.0, v_max)
+        return np.clip(model.inverse_static_map(r[:, 1:], v_max), 0.0, v_max)
     u = np.zeros((n, steps))
     for k0 in range(0, steps, n_per_frame):
         target = r[:, min(k0 + n_per_frame, steps)]
-        u[:, k0:k0 + n_per_frame] = inverse_static_map(target, v_max)[:, None]
+        u[:, k0:k0 + n_per_frame] = model.inverse_static_map(target, v_max)[:, None]
     return np.clip(u, 0.0, v_max)
 
 
@@ -142,20 +144,19 @@ def norm_optimal_step(e_shift: np.ndarray, a_d: float, b_d: float, lam: float, i
 
 
 def update_norm_optimal(u: np.ndarray, e_full: np.ndarray, a_d: float, b_d: float, lam: float,
-                        v_max: float, weighting: str = "column") -> Update:
+                        v_max: float, weighting: str = "column", model: Model = PAPER) -> Update:
     """Lifted norm-optimal ILC on the model's linear part: v = h(u) is the model input, so
     v_{j+1} = h(u_j) + argmin ||e_j - T dv||^2 + lam sum w_k dv_k^2, and u_{j+1} = h^-1(v_{j+1}).
 
     weighting: "column" (w = column_weights) or "uniform" (w = 1)."""
-    from .plant import static_map
     out = np.empty_like(u)
     clipped = 0
-    lo, hi = static_map(U_MONOTONIC), static_map(v_max)  # the increasing branch of h
+    lo, hi = model.static_map(model.branch_start_v), model.static_map(v_max)  # the increasing branch of h
     w = column_weights(u.shape[1], a_d) if weighting == "column" else None
     for i in range(u.shape[0]):
-        v = static_map(u[i]) + norm_optimal_step(e_full[i, 1:], a_d, b_d, lam, weights=w)
+        v = model.static_map(u[i]) + norm_optimal_step(e_full[i, 1:], a_d, b_d, lam, weights=w)
         clipped += int(np.count_nonzero((v < lo) | (v > hi)))
-        out[i] = inverse_static_map(np.clip(v, lo, hi), v_max)
+        out[i] = model.inverse_static_map(np.clip(v, lo, hi), v_max)
         out[i][v <= lo] = 0.0  # below the increasing branch: the actuator is off
     return Update(out, clipped)
 

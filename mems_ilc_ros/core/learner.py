@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import ilc as ilc_mod
+from . import model as model_mod
 from .metrics import trial_metrics
 from .rates import Rates
 from .references import build
@@ -55,6 +56,7 @@ class Learner:
     q_cutoff_hz: float = 50.0
     norm_lambda: float = 0.01
     norm_weights: str = "column"
+    model: model_mod.Model = model_mod.PAPER  # eq. 1-2: inverse map, convergence bound, norm-optimal's T
     # the divergence guard works per stage: a stage that diverges stops learning and replays its
     # best input, the others go on (an array's stages are separate devices)
     frozen_stages: list = field(default_factory=list)   # per stage: why its learning stopped, "" while it goes on
@@ -100,24 +102,25 @@ class Learner:
                   offset_um=p["reference_offset_um"], frequency_hz=p["reference_frequency_hz"],
                   csv_path=p["reference_csv"], n_stages=p["n_stages"],
                   phase_step_rad=p["reference_phase_step_rad"], first_index=p["first_stage_index"])
-        bound = ilc_mod.convergence_check(p["gamma"], r, p["v_max_v"])
+        model = model_mod.from_params(p)
+        bound = ilc_mod.convergence_check(p["gamma"], r, p["v_max_v"], model=model)
         if not bound.ok:
             if p["bound_policy"] == "error":
                 raise ilc_mod.ConvergenceError(bound.text() + "; lower gamma or set bound_policy: warn")
             warn("warning: " + bound.text())
         learner = cls(rates, r, p["gamma"], p["mode"], p["first_input"], p["v_max_v"], bound,
                       p["min_good_frames"], p["divergence_trials"], p["divergence_factor"], p["ilc_law"],
-                      p["q_cutoff_hz"], p["norm_lambda"], p["norm_input_weights"])
+                      p["q_cutoff_hz"], p["norm_lambda"], p["norm_input_weights"], model)
         if learner.law == "norm_optimal":
             warn(ilc_mod.norm_optimal_report(*learner._model(), learner.norm_lambda, learner.norm_weights))
         return learner
 
     def _model(self):
-        from .plant import discretize
-        return discretize(self.rates.grid.dt)
+        return self.model.discretize(self.rates.grid.dt)
 
     def first_input(self) -> np.ndarray:
-        return ilc_mod.first_input(self.reference, self.first, self.v_max, self.mode, self.rates.n_per_frame)
+        return ilc_mod.first_input(self.reference, self.first, self.v_max, self.mode, self.rates.n_per_frame,
+                                   self.model)
 
     def _law(self):
         """The update u_{j+1} = L(u_j, e_j), chosen once from mode and law."""
@@ -127,7 +130,7 @@ class Learner:
         if self.law == "norm_optimal":
             a_d, b_d = self._model()
             return lambda u, e: ilc_mod.update_norm_optimal(u, e, a_d, b_d, self.norm_lambda, self.v_max,
-                                                            self.norm_weights)
+                                                            self.norm_weights, self.model)
         if self.law == "q_filtered":
             rate = self.rates.grid.control_rate_hz
             return lambda u, e: ilc_mod.update_q_filtered(u, e, self.gamma, self.v_max, self.q_cutoff_hz, rate)

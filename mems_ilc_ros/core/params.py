@@ -12,13 +12,14 @@ other parameter is read-only while the node runs.
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
 from dataclasses import dataclass
 from typing import Any
 
 import yaml
 
-from .plant import monotonic_limit_v
+from . import model as model_mod
 
 NODES = ("stage_node", "camera_node", "estimator_node", "ilc_node", "trial_recorder")
 GRAPH_NODES = NODES[:4]  # the four nodes every run needs; the recorder is optional
@@ -48,6 +49,8 @@ class Param:
     def check(self, value) -> str | None:
         """None when value is acceptable, else the reason."""
         t = self.kind
+        if t is list:
+            return _list_reason(self.name, value)
         if t is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
         if t is int and isinstance(value, bool) or not isinstance(value, t):
@@ -69,9 +72,26 @@ class Param:
         return None
 
     def coerce(self, value):
+        if self.kind is list:  # rclpy hands a double array over as array.array
+            return [float(v) for v in value]
         if self.kind is float and isinstance(value, int) and not isinstance(value, bool):
             return float(value)
         return value
+
+
+def _list_reason(name, value) -> str | None:
+    """A list of floats (a ROS double array), or the reason it is not one."""
+    if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__"):
+        return f"{name} must be a list of numbers, got {type(value).__name__} {value!r}"
+    items = list(value)
+    if not items:
+        return f"{name} must hold at least one number"
+    for v in items:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return f"{name} must be a list of numbers, got {v!r} in it"
+        if v != v or v in (float("inf"), float("-inf")):
+            return f"{name} must hold finite numbers, got {v!r}"
+    return None
 
 
 def _p(*args, **kw):
@@ -79,7 +99,9 @@ def _p(*args, **kw):
 
 
 NAME_PATTERN = r"[A-Za-z][A-Za-z0-9_]*"  # what bag paths and ROS topic names accept
-V_MAX_LIMIT_V = monotonic_limit_v()     # about 16.54 V: h'(u) > 0 on [U_MONOTONIC, V_MAX_LIMIT_V]
+V_MAX_LIMIT_V = model_mod.PAPER.monotonic_limit_v()  # about 16.54 V: the paper's h'(u) > 0 up to it
+V_MAX_REASON = ("beyond it the model's static map h(u) = g(u) u (eq. 2) is no longer increasing (h'(u) < 0), "
+                "so its inverse and the convergence bound 0 < gamma h'(u) < 2 do not hold")
 
 SHARED = [
     _p("experiment", "", "experiment name, used in summaries, bags and topics", pattern=NAME_PATTERN,
@@ -94,9 +116,14 @@ SHARED = [
     _p("ground_truth_rate_hz", 100.0, "rate of the ground-truth samples used for scoring", positive=True),
     _p("duration_s", 2.0, "length of one trial", positive=True, max=3600.0),
     _p("v_max_v", 10.0, "upper voltage limit of the actuators (the lower limit is 0 V); fixed when a node starts, "
-       "at most the end of the monotonic range of h(u)", positive=True, max=V_MAX_LIMIT_V,
-       max_reason="beyond it the model's static map h(u) = g(u) u (eq. 2) is no longer increasing (h'(u) < 0), "
-       "so its inverse and the convergence bound 0 < gamma h'(u) < 2 do not hold"),
+       "at most the end of the monotonic range of the model's h(u) (16.54 V for the paper's)", positive=True),
+    _p("model_file", "", "the stage model (eq. 1-2) from this file: a ROS 2 parameter file of the three model_* "
+       "keys in a /** block, as `mems-ilc identify` writes it; empty: the model_* keys below"),
+    _p("model_gain_poly_um_per_v", list(model_mod.PAPER_GAIN_POLY), "the model's gain polynomial g(u) (eq. 2), "
+       "any order, highest power first, um/V; default: the paper's"),
+    _p("model_pole_rad_s", model_mod.PAPER_POLE_RAD_S, "the model's pole (eq. 1)", positive=True),
+    _p("model_v_valid_v", list(model_mod.PAPER_V_VALID_V), "[lo, hi]: the voltages over which the model was "
+       "identified and holds"),
     _p("auth_key_file", "", "the run's key (core/auth.py): every message is tagged with it and every tag checked; "
        "a file of the user's, mode 0600 (`mems-ilc key PATH` makes one). Empty: no tags"),
     _p("allow_unauthenticated", False, "stage_node: run without a key, so that any process on the ROS domain can "
@@ -144,7 +171,6 @@ CAMERA = [
 ]
 
 ESTIMATOR = [
-    _p("pole_rad_s", 85.0, "model pole (eq. 1)", positive=True),
     _p("q_um2", 1e-4, "model noise variance per control step (eq. 11)", positive=True),
     _p("r_um2", 0.0625, "measurement noise variance (eq. 12)", positive=True),
     _p("x0_um", 0.0, "initial estimate (eq. 8)"),
@@ -234,6 +260,10 @@ WHY_FIXED = {
     "v_max_v": "the voltage limits are fixed when the node starts",
     "seed": "a run's random streams are drawn from the seed it started with",
     "auth_key_file": "the run's key is loaded when the node starts",
+    "model_file": "the model is read when the node starts",
+    "model_gain_poly_um_per_v": "the model is read when the node starts",
+    "model_pole_rad_s": "the model is read when the node starts",
+    "model_v_valid_v": "the model is read when the node starts",
     "allow_unauthenticated": "the run's key is loaded when the node starts",
     "state_file": "the state file is chosen when the node starts",
     "bag_path": "the bag is created when the node starts",
@@ -262,7 +292,7 @@ def node_schema(node: str) -> list[Param]:
 
 
 def defaults(node: str) -> dict:
-    return {p.name: p.default for p in node_schema(node)}
+    return {p.name: list(p.default) if isinstance(p.default, list) else p.default for p in node_schema(node)}
 
 
 def read_only(node: str, name: str) -> bool:
@@ -307,9 +337,21 @@ def check_consistency(shared: dict):
         raise ParamError(reason)
 
 
+def model_reason(values: dict) -> str | None:
+    """The model (its file or keys) must be usable, and v_max_v inside its monotonic range."""
+    try:
+        m = model_mod.from_params(values)
+    except model_mod.ModelError as exc:
+        return str(exc)
+    limit = m.monotonic_limit_v()
+    if values["v_max_v"] > limit:
+        return f"v_max_v must be <= {limit:g}, got {values['v_max_v']}: {V_MAX_REASON}"
+    return None
+
+
 def rules_reason(node: str, values: dict) -> str | None:
     """Rules between a node's parameters (beyond each one's range); None when they hold."""
-    reason = consistency_reason(values)
+    reason = consistency_reason(values) or model_reason(values)
     if reason:
         return reason
     if node == "camera_node" and not values["travel_max_um"] > values["travel_min_um"]:
@@ -332,9 +374,11 @@ def from_schema(cls, values: dict | None = None, **fields):
     cls names its node (SCHEMA_NODE) and the parameters whose names differ from its fields
     (SCHEMA_NAMES, field -> parameter). values: the node's parameters (missing ones take the
     schema's defaults); fields: values by field name on top. Everything is checked like a file.
+    A field named `model` is the experiment's stage model (model.from_params), unless given.
     """
     node, names = cls.SCHEMA_NODE, cls.SCHEMA_NAMES
     own = [f.name for f in dataclasses.fields(cls)]
+    given_model = fields.pop("model", None) if "model" in own else None
     full = defaults(node)
     if values:
         full.update({k: v for k, v in values.items() if k in full})
@@ -344,7 +388,10 @@ def from_schema(cls, values: dict | None = None, **fields):
         full[names.get(name, name)] = value
     full = check_values(node, full)
     check_rules(node, full)
-    return cls(**{name: full[names.get(name, name)] for name in own})
+    kw = {name: full[names.get(name, name)] for name in own if name != "model"}
+    if "model" in own:
+        kw["model"] = given_model if given_model is not None else model_mod.from_params(full)
+    return cls(**kw)
 
 
 def _key_pattern(key: str):
@@ -372,7 +419,7 @@ def load_experiment(path: str, overrides: dict | None = None, namespace: str = "
 
     The blocks that apply to each node are those whose key matches the node's full name in
     namespace, as in ROS 2 (`/**`, `/**/stage_node`, `stage_node` for / only), later blocks
-    over earlier ones.
+    over earlier ones. A relative model_file is taken relative to the file's directory.
     """
     try:
         with open(path) as fh:
@@ -417,6 +464,10 @@ def load_experiment(path: str, overrides: dict | None = None, namespace: str = "
         values.update(check_values(node, merged))
         if overrides:
             values.update(check_values(node, {k: v for k, v in overrides.items() if k in values}))
+        if values["model_file"] and not os.path.isabs(values["model_file"]):
+            # a model file named in an experiment file lives next to it
+            values["model_file"] = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(path)),
+                                                                 values["model_file"]))
         check_rules(node, values)
         out[node] = values
     return out

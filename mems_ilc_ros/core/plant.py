@@ -10,62 +10,57 @@ from typing import ClassVar
 
 import numpy as np
 
+from .model import PAPER, Model
 from .rng import stream
 
-# eq. 2: g(u) = -0.000144u^6 + 0.00532u^5 - 0.0634u^4 + 0.268u^3 + 0.00588u^2 - 0.125u + 0.0237 (um/V)
-GAIN_POLY = np.array([-0.000144, 0.00532, -0.0634, 0.268, 0.00588, -0.125, 0.0237])
+# the paper's eq. 1-2 (core/model.py: PAPER, the default model of every function here)
+GAIN_POLY = np.array(PAPER.gain_poly)
 GAIN_POLY_DERIV = np.polyder(GAIN_POLY)
-POLE_RAD_S = 85.0  # eq. 1: (1/85) x' + x = beta g(u) u
+POLE_RAD_S = PAPER.pole_rad_s
 V_MAX_DEFAULT = 10.0
 # h(u) = g(u) u has a local minimum here; it is increasing on [U_MONOTONIC, 10 V].
-U_MONOTONIC = 0.45
+U_MONOTONIC = PAPER.branch_start_v
 
 
 class InputError(ValueError):
     """An input voltage profile that cannot be applied."""
 
 
-def gain(u):
-    """g(u) of eq. 2, um/V."""
-    return np.polyval(GAIN_POLY, u)
+def gain(u, model: Model = PAPER):
+    """g(u) of eq. 2 (or the model's), um/V."""
+    return model.gain(u)
 
 
-def static_map(u):
+def static_map(u, model: Model = PAPER):
     """h(u) = g(u) u, the static displacement (eq. 4 with beta = 1), um."""
-    u = np.asarray(u, dtype=float)
-    out = np.full(u.shape, GAIN_POLY[0])
-    for c in GAIN_POLY[1:]:  # Horner, in place
-        out *= u
-        out += c
-    out *= u
-    return out
+    return model.static_map(u)
 
 
-def static_slope(u):
+def static_slope(u, model: Model = PAPER):
     """h'(u) = g'(u) u + g(u), um/V."""
-    u = np.asarray(u, dtype=float)
-    return np.polyval(GAIN_POLY_DERIV, u) * u + np.polyval(GAIN_POLY, u)
+    return model.static_slope(u)
 
 
-def monotonic_limit_v() -> float:
-    """Upper end of the increasing branch of h(u): the first root of h'(u) above U_MONOTONIC, V.
+def monotonic_limit_v(model: Model = PAPER) -> float:
+    """Upper end of the increasing branch of h(u): the first root of h'(u) above the branch start, V.
 
     Past it the static map folds back (h' < 0), so its inverse and the convergence bound
     0 < gamma h'(u) < 2 are meaningless there: no voltage limit may exceed it.
     """
-    roots = np.roots(np.polyder(np.append(GAIN_POLY, 0.0)))  # h(u) = g(u) u as one polynomial
-    real = roots[np.abs(roots.imag) < 1e-9].real
-    return float(real[real > U_MONOTONIC + 1e-6].min())
+    return model.monotonic_limit_v()
 
 
-def inverse_static_map(x_um, v_max=V_MAX_DEFAULT):
-    """u with h(u) = x on the increasing branch [U_MONOTONIC, v_max]; clipped to that branch."""
-    grid = np.linspace(U_MONOTONIC, v_max, 4001)
-    return np.interp(np.asarray(x_um, dtype=float), static_map(grid), grid)
+def inverse_static_map(x_um, v_max=V_MAX_DEFAULT, model: Model = PAPER):
+    """u with h(u) = x on the increasing branch [branch start, v_max]; clipped to that branch."""
+    return model.inverse_static_map(x_um, v_max)
 
 
-def discretize(dt, pole_rad_s=POLE_RAD_S, beta=1.0):
-    """Exact zero-order-hold discretization of eq. 1 (eq. 3): A_d = e^{-p dt}, B_d = (1 - A_d) beta."""
+def discretize(dt, pole_rad_s: float | Model = PAPER, beta=1.0):
+    """Exact zero-order-hold discretization of eq. 1 (eq. 3): A_d = e^{-p dt}, B_d = (1 - A_d) beta.
+
+    pole_rad_s: a model (its pole) or a pole in rad/s."""
+    if isinstance(pole_rad_s, Model):
+        return pole_rad_s.discretize(dt, beta)
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be positive and finite, got {dt!r}")
     a_d = float(np.exp(-pole_rad_s * dt))
@@ -127,19 +122,23 @@ class NominalModel:
     """The identified model of eq. 1-4 at control step dt, with correction factor beta per stage."""
 
     dt: float
-    pole_rad_s: float = POLE_RAD_S
+    model: Model = PAPER
+
+    @property
+    def pole_rad_s(self) -> float:
+        return self.model.pole_rad_s
 
     @property
     def a_d(self):
-        return discretize(self.dt, self.pole_rad_s)[0]
+        return self.model.discretize(self.dt)[0]
 
     @property
     def b_d_unit(self):
         """B_d for beta = 1 (eq. 3)."""
-        return discretize(self.dt, self.pole_rad_s)[1]
+        return self.model.discretize(self.dt)[1]
 
     def simulate(self, u, beta=1.0, x0=0.0):
-        v = static_map(np.atleast_2d(u))  # eq. 4
+        v = self.model.static_map(np.atleast_2d(u))  # eq. 4
         return simulate_first_order(v, self.a_d, self.b_d_unit * np.asarray(beta, dtype=float), x0)
 
 
@@ -183,6 +182,7 @@ class TrueStage:
     seed: int = 0
     v_max: float = V_MAX_DEFAULT
     first_index: int = 0   # array index of stage 0: stage i is device first_index + i of the array
+    nominal: Model = PAPER  # the device's map before its hidden errors: c h(u) (1 + s (u - pivot))
 
     def __post_init__(self):
         p = self.params
@@ -219,7 +219,7 @@ class TrueStage:
         u = np.atleast_2d(u)
         c = self.trial_gain(trial)[:, None]
         shape = 1.0 + self.stage_slope[:, None] * (u - self.params.shape_pivot_v)
-        return c * static_map(u) * shape
+        return c * self.nominal.static_map(u) * shape
 
     def run(self, u, trial: int, x0=0.0) -> TrialTruth:
         u = np.atleast_2d(np.asarray(u, dtype=float))

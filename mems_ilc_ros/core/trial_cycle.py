@@ -28,7 +28,7 @@ import numpy as np
 
 from .assembly import AssemblyError, TrialBuffer
 from .learner import Learner, TrialRecord
-from .plant import POLE_RAD_S, static_map
+from .model import PAPER, Model
 
 STATE_VERSION = 4  # 2: the learner's guard state per stage; 3: a pending trial's counts; 4: the phase names
 RESUME_SETTLE_S = 1.0  # a resumed ILC waits this long after reconnecting before it sends
@@ -212,18 +212,21 @@ def record_counts(frames: int, truth: int, applied: int, estimates: int, betas: 
     return {f"record_{k}": v for k, v in zip(USED_KEYS, (frames, truth, applied, estimates, betas))}
 
 
-def reachable_range_um(v_max: float) -> tuple[float, float]:
+def reachable_range_um(v_max: float, model: Model = PAPER) -> tuple[float, float]:
     """Where the device can be: [-margin, GAIN_BOUND h(v_max) + margin] (eq. 4 with beta <= GAIN_BOUND)."""
-    return -REACH_MARGIN_UM, GAIN_BOUND * float(static_map(v_max)) + REACH_MARGIN_UM
+    return -REACH_MARGIN_UM, GAIN_BOUND * float(model.static_map(v_max)) + REACH_MARGIN_UM
 
 
-def screen_frames(frames: np.ndarray, v_max: float, pole_rad_s: float, frame_dt_s: float) -> np.ndarray:
+def screen_frames(frames: np.ndarray, v_max: float, model: Model | float, frame_dt_s: float) -> np.ndarray:
     """Frames (n, F) with implausible positions set to NaN (like an occluded frame): outside the
     reachable range, or a step from the last accepted frame faster than the device can move
-    (|x'| = p |beta h(u) - x| <= p (hi - lo), eq. 1)."""
-    lo, hi = reachable_range_um(v_max)
+    (|x'| = p |beta h(u) - x| <= p (hi - lo), eq. 1). model: the model (or, for the paper's map,
+    only its pole in rad/s)."""
+    if not isinstance(model, Model):
+        model = Model(PAPER.gain_poly, model, PAPER.v_valid, PAPER.branch_start_v)
+    lo, hi = reachable_range_um(v_max, model)
     out = np.where((frames >= lo) & (frames <= hi), frames, np.nan)
-    max_step = pole_rad_s * (hi - lo) * frame_dt_s
+    max_step = model.pole_rad_s * (hi - lo) * frame_dt_s
     for row in out:
         last = None
         for f in range(row.size):
@@ -531,7 +534,7 @@ class TrialCycle:
 
     def _screened(self, frames):
         rates = self.learner.rates
-        out = screen_frames(frames, self.p["v_max_v"], POLE_RAD_S, rates.n_per_frame * rates.grid.dt)
+        out = screen_frames(frames, self.p["v_max_v"], self.learner.model, rates.n_per_frame * rates.grid.dt)
         bad = int(np.count_nonzero(np.isfinite(frames) & ~np.isfinite(out)))
         if bad:
             self.counts["frames_implausible"] += bad
