@@ -189,6 +189,31 @@ def cmd_soak(ns) -> int:
     return 0
 
 
+def cmd_identify(ns) -> int:
+    """The paper's identification (section II) on the experiment's simulated device, 10 Hz frames only."""
+    from .core import identify as idf
+    from .core.plant import exposure_times
+    params = load_experiment(ns.config)
+    tests = idf.Tests(n_ramps=ns.ramps, order=ns.order)
+    ident = idf.identify(params, tests, progress=lambda line: print(line, file=sys.stderr))
+    idf.compare(ident, params)
+    os.makedirs(ns.out, exist_ok=True)
+    model_path = ns.model or os.path.join(ns.out, "model.yaml")
+    ident.model.write(model_path, f"identified by `mems-ilc identify {ns.config}` (order {ns.order}, "
+                                  f"{ns.ramps} ramps, {len(ident.sines)} sine tests, 10 Hz frames)")
+    sp = params["stage_node"]
+    figs = idf.figures(ident, ns.out, 1.0 / sp["control_rate_hz"],
+                       exposure_times(0.0, sp["exposure_s"], sp["exposure_samples"]))
+    table = idf.report_table(ident)
+    with open(os.path.join(ns.out, "identification.md"), "w") as fh:
+        fh.write(f"# identification of {params['stage_node']['experiment']}\n\n{table}\n")
+    with open(os.path.join(ns.out, "identification.json"), "w") as fh:
+        json.dump(idf.summary(ident), fh, indent=1)
+    print(table)
+    print(f"wrote {model_path}, {', '.join(figs)}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="mems-ilc", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -230,6 +255,14 @@ def main(argv=None) -> int:
     so.add_argument("--trials", type=int, default=500)
     so.add_argument("--seed", type=int, default=0)
     so.set_defaults(func=cmd_soak)
+    idn = sub.add_parser("identify", help="identify the model (pole, g(u)) from 10 Hz frames; write a model file")
+    idn.add_argument("config", help="experiment parameter file whose device is identified")
+    idn.add_argument("--out", required=True, help="directory for model.yaml, the table and Figs. 2-4")
+    idn.add_argument("--backend", choices=("core",), default="core", help="core: the simulated device, no ROS")
+    idn.add_argument("--ramps", type=int, default=15, help="gain-curve ramps (the paper: 15)")
+    idn.add_argument("--order", type=int, default=6, help="order of the fitted g(u) (the paper: 6)")
+    idn.add_argument("--model", default=None, help="where to write the model file (default DIR/model.yaml)")
+    idn.set_defaults(func=cmd_identify)
     ns = ap.parse_args(argv)
     if getattr(ns, "processes", False) and ns.backend != "graph":
         ap.error("--processes needs --backend graph")
