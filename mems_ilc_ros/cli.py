@@ -194,7 +194,9 @@ def cmd_identify(ns) -> int:
     from .core import identify as idf
     from .core.plant import exposure_times
     params = load_experiment(ns.config)
-    tests = idf.Tests(n_ramps=ns.ramps, order=ns.order)
+    floats = lambda text: tuple(float(v) for v in text.split(","))  # noqa: E731
+    tests = idf.Tests(n_ramps=ns.ramps, order=ns.order, offsets_v=floats(ns.offsets_v),
+                      frequencies_hz=floats(ns.frequencies_hz), ramp_s=ns.ramp_s, record_s=ns.record_s)
     ident = idf.identify(params, tests, progress=lambda line: print(line, file=sys.stderr))
     idf.compare(ident, params)
     os.makedirs(ns.out, exist_ok=True)
@@ -262,6 +264,11 @@ def main(argv=None) -> int:
     idn.add_argument("--ramps", type=int, default=15, help="gain-curve ramps (the paper: 15)")
     idn.add_argument("--order", type=int, default=6, help="order of the fitted g(u) (the paper: 6)")
     idn.add_argument("--model", default=None, help="where to write the model file (default DIR/model.yaml)")
+    from .core.identify import Tests
+    idn.add_argument("--offsets-v", default=",".join(map(str, Tests.offsets_v)), help="sine offsets A (V), a,b,..")
+    idn.add_argument("--frequencies-hz", default=",".join(map(str, Tests.frequencies_hz)), help="sine frequencies (Hz)")
+    idn.add_argument("--ramp-s", type=float, default=Tests.ramp_s, help="length of one ramp (s)")
+    idn.add_argument("--record-s", type=float, default=Tests.record_s, help="frames fitted per sine test (s)")
     idn.set_defaults(func=cmd_identify)
     ns = ap.parse_args(argv)
     if getattr(ns, "processes", False) and ns.backend != "graph":

@@ -18,8 +18,8 @@
     true_shape_slope_per_v: 0.03
     true_shape_pivot_v: 4.5
     true_pole_rad_s: 60.0
-    wear_per_trial: 0.0003
-    contact_spread: 0.003
+    wear_per_trial: 0.0002
+    contact_spread: 0.001
 /**/camera_node:
   ros__parameters:
     um_per_px: 0.35

@@ -204,11 +204,14 @@ class _Device:
         self.v_max = sp["v_max_v"]
 
     def record(self, u: np.ndarray, trial: int):
-        """Play u (K,) volts; (trigger instants (F,), frames (F,) um, NaN where none was accepted)."""
+        """Play u (K,) volts; (trigger instants (F,), frames (F,) um, NaN where none was accepted).
+
+        Only frames whose exposure ends while u still plays are taken (not the one at k = K)."""
         duration = len(u) * self.dt
         sim = StageSim.from_params(dict(self.sp, duration_s=round(duration, 9)))
         truth = sim.run(u[None, :], trial)
         steps = sim.rates.frame_steps
+        steps = steps[steps * self.dt + self.tau[-1] < duration]
         y = np.full(len(steps), np.nan)
         for f in range(len(steps)):
             _, m = self.cam.measure(sim.exposure(truth, trial, f), trial, f)
