@@ -201,7 +201,7 @@ def cmd_identify(ns) -> int:
     idf.compare(ident, params)
     os.makedirs(ns.out, exist_ok=True)
     model_path = ns.model or os.path.join(ns.out, "model.yaml")
-    ident.model.write(model_path, f"identified by `mems-ilc identify {ns.config}` (order {ns.order}, "
+    ident.model.write(model_path, f"identified by `mems-ilc identify {ns.config}`\n(order {ns.order}, "
                                   f"{ns.ramps} ramps, {len(ident.sines)} sine tests, 10 Hz frames)")
     sp = params["stage_node"]
     figs = idf.figures(ident, ns.out, 1.0 / sp["control_rate_hz"],

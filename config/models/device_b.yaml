@@ -1,4 +1,5 @@
-# identified by `mems-ilc identify config/experiments/device_b_d_sine4hz_kf_beta.yaml` (order 6, 15 ramps, 28 sine tests, 10 Hz frames)
+# identified by `mems-ilc identify config/experiments/device_b_d_sine4hz_kf_beta.yaml`
+# (order 6, 15 ramps, 28 sine tests, 10 Hz frames)
 /**:
   ros__parameters:
     model_gain_poly_um_per_v: [-0.00012214036759556162, 0.004885875019699828, -0.062418835616998875,

@@ -175,8 +175,8 @@ def fit_pole(sines: list, dt: float, tau, bounds=(1.0, 1e4)):
     costs = [gains_and_cost(g)[0] for g in grid]
     i = int(np.argmin(costs))
     from scipy.optimize import minimize_scalar
-    res = minimize_scalar(lambda g: gains_and_cost(g)[0], bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]),
-                          method="bounded", options={"xatol": 1e-10})
+    around = (grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)])
+    res = minimize_scalar(lambda g: gains_and_cost(g)[0], bounds=around, method="bounded", options={"xatol": 1e-10})
     return math.exp(res.x), gains_and_cost(res.x)[1]
 
 
@@ -330,7 +330,8 @@ def report_table(ident: IdentifiedModel) -> str:
         rows += [f"| pole (rad/s) | {t['pole_true_rad_s']:.2f} | {t['pole_identified_rad_s']:.2f} "
                  f"({t['pole_error_pct']:+.2f} %) |",
                  f"| static map error over [{ident.model.v_valid[0]:g}, {ident.model.v_valid[1]:g}] V | 0 | "
-                 f"{t['map_error_max_um']:.3f} um = {t['map_error_pct_of_range']:.3f} % of {t['map_range_um']:.1f} um |",
+                 f"{t['map_error_max_um']:.3f} um = {t['map_error_pct_of_range']:.3f} % of "
+                 f"{t['map_range_um']:.1f} um |",
                  f"| Fig. 4 bound: fit vs any one curve (um) | {t['fig4_bound_true_um']:.3f} (curves without "
                  f"camera noise) | {t['fig4_bound_measured_um']:.3f} (frames) |"]
     else:

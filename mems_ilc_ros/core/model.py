@@ -139,7 +139,8 @@ class Model:
         head = "".join(f"# {line}\n" for line in comment.splitlines())
         with open(path, "w") as fh:
             fh.write(head)
-            yaml.safe_dump({"/**": {"ros__parameters": self.as_params()}}, fh, sort_keys=False, default_flow_style=None)
+            yaml.safe_dump({"/**": {"ros__parameters": self.as_params()}}, fh, sort_keys=False,
+                           default_flow_style=None)
 
 
 PAPER = Model(PAPER_GAIN_POLY, PAPER_POLE_RAD_S, PAPER_V_VALID_V, branch_start_v=0.45)
