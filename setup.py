@@ -15,6 +15,7 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml", "LICENSE"]),
         ("share/" + package_name + "/config/experiments", glob("config/experiments/*.yaml")),
+        ("share/" + package_name + "/config/models", glob("config/models/*.yaml")),
         ("share/" + package_name + "/launch", glob("launch/*.launch.xml")),
     ],
     install_requires=["setuptools"],

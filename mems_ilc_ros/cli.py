@@ -91,7 +91,7 @@ def cmd_paper(ns) -> int:
     seeds = [int(s) for s in ns.seeds.split(",")]
     cdir = paper_mod.config_dir()
     jobs = []
-    for i, exp in enumerate(paper_mod.EXPERIMENTS + paper_mod.BEYOND + paper_mod.ARRAYS):
+    for i, exp in enumerate(paper_mod.EXPERIMENTS + paper_mod.BEYOND + paper_mod.ARRAYS + paper_mod.DEVICES):
         for s in seeds:
             out = os.path.join(ns.out, f"{os.path.splitext(exp.config)[0]}_seed{s}")
             if ns.backend == "graph" and os.path.exists(os.path.join(out, "bag")):

@@ -39,6 +39,13 @@ ARRAYS = (
     PaperExperiment("4x D+beta(u)+no", "array_d_4stages_betau_noilc.yaml", ("beta(u)", "norm-optimal")),
     PaperExperiment("16x D+beta(u)+no", "array_d_16stages_betau_noilc.yaml", ("beta(u)", "norm-optimal")),
 )
+# Another device: D's method on device B (pole 60 rad/s, static map 0.9 h(u) (1 + 0.03 (u - 4.5))), with the
+# paper's model and with the model identified from the device's own 10 Hz frames (mems-ilc identify).
+DEVICES = (
+    PaperExperiment("B-dev paper model", "device_b_d_sine4hz_kf_beta.yaml", ("paper's eq. 1-2",)),
+    PaperExperiment("B-dev identified", "device_b_d_sine4hz_kf_beta_identified.yaml",
+                    ("identified (config/models/device_b.yaml)",)),
+)
 GOALS = {"rms_100hz_um": 0.12, "rms_estimator_um": 0.08}  # for beta(u): total and estimator RMS
 
 
@@ -126,6 +133,20 @@ def table(results: dict, seeds: list) -> tuple[str, bool]:
             model, law = exp.figures
             lines.append(f"| {exp.key} | {per.shape[1]} | {model} | {law} | {per.mean():.3f} | "
                          f"{per.mean(axis=0).max():.3f} | {est.mean():.3f} | {to10:.1f} |")
+    devices = [e for e in DEVICES if e.key in results]
+    if devices:
+        lines += ["", "Another device, D's method (scalar beta, P-type): device B, true pole 60 rad/s and static map "
+                  "0.9 h(u) (1 + 0.03 (u - 4.5)), wear and contact spread as D's (D on the paper's device: "
+                  "total 0.252 um in the paper):", "",
+                  "| exp | model | total RMS (um) | estimator RMS (um) | final beta | total RMS per seed (um) |",
+                  "|---|---|---|---|---|---|"]
+        for exp in devices:
+            runs = results[exp.key]
+            tot = np.array([r["final"]["rms_100hz_um"] for r in runs])
+            est = np.array([r["final"]["rms_estimator_um"] for r in runs])
+            beta = np.array([r["final"]["beta"] for r in runs])
+            lines.append(f"| {exp.key} | {exp.figures[0]} | {tot.mean():.3f} | {est.mean():.3f} | {beta.mean():.4f} | "
+                         + " / ".join(f"{v:.3f}" for v in tot) + " |")
     lines.append("")
     lines.append(f"Seeds: {', '.join(map(str, seeds))}. Scored samples: metrics.py (k = 0 is never scored). "
                  "Final level: the mean total RMS of the last 5 trials.")

@@ -88,8 +88,8 @@ def test_trials_to_final_counts_to_the_converged_level_not_to_one_noisy_trial():
 
 def test_every_experiment_file_loads_and_has_a_row_in_the_paper_table(experiments_dir):
     from mems_ilc_ros.core.params import load_experiment
-    from mems_ilc_ros.paper import ARRAYS, BEYOND, table
-    listed = {e.config for e in EXPERIMENTS + BEYOND + ARRAYS}
+    from mems_ilc_ros.paper import ARRAYS, BEYOND, DEVICES, table
+    listed = {e.config for e in EXPERIMENTS + BEYOND + ARRAYS + DEVICES}
     files = sorted(f for f in os.listdir(experiments_dir) if f.endswith(".yaml"))
     assert set(files) == listed
     for e in ARRAYS:

@@ -128,3 +128,14 @@ def test_the_shipped_model_file_is_device_bs_and_the_cli_writes_one(tmp_path):
     for name in ("fig2_bode.png", "fig3_gain_curves.png", "fig4_fit_error.png", "identification.md"):
         assert (out / name).stat().st_size > 1000 or name.endswith(".md")
     assert main(["identify", DEVICE_B, "--out", str(out), "--frequencies-hz", "10"]) == 2
+
+
+def test_the_paper_table_has_device_bs_rows_with_beta():
+    from mems_ilc_ros.paper import DEVICES, config_dir, table
+    assert all(os.path.exists(os.path.join(config_dir(), e.config)) for e in DEVICES)
+    runs = {e.key: [{"trials": [], "final": {"rms_100hz_um": 0.3 + i, "rms_estimator_um": 0.05, "beta": 0.9 + i / 10}}
+                    for i in range(2)] for e in DEVICES}
+    text, _ok = table(runs, [0, 1])
+    rows = [line for line in text.splitlines() if line.startswith("| B-dev")]
+    assert len(rows) == 2 and "| 0.800 | 0.050 | 0.9500 | 0.300 / 1.300 |" in rows[1]
+    assert "identified (config/models/device_b.yaml)" in rows[1]
