@@ -16,6 +16,7 @@ setup(
         ("share/" + package_name, ["package.xml", "LICENSE"]),
         ("share/" + package_name + "/config/experiments", glob("config/experiments/*.yaml")),
         ("share/" + package_name + "/config/foxglove", glob("config/foxglove/*.json")),
+        ("share/" + package_name + "/config/models", glob("config/models/*.yaml")),
         ("share/" + package_name + "/launch", glob("launch/*.launch.xml")),
     ],
     install_requires=["setuptools"],

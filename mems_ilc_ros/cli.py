@@ -242,7 +242,7 @@ def cmd_paper(ns) -> int:
     seeds = [int(s) for s in ns.seeds.split(",")]
     cdir = paper_mod.config_dir()
     jobs = []
-    for i, exp in enumerate(paper_mod.EXPERIMENTS + paper_mod.BEYOND + paper_mod.ARRAYS):
+    for i, exp in enumerate(paper_mod.EXPERIMENTS + paper_mod.BEYOND + paper_mod.ARRAYS + paper_mod.DEVICES):
         for s in seeds:
             out = os.path.join(ns.out, f"{os.path.splitext(exp.config)[0]}_seed{s}")
             if os.path.lexists(out):
@@ -340,6 +340,33 @@ def cmd_soak(ns) -> int:
     return 0
 
 
+def cmd_identify(ns) -> int:
+    """The paper's identification (section II) on the experiment's simulated device, 10 Hz frames only."""
+    from .core import identify as idf
+    from .core.plant import exposure_times
+    params = load_experiment(ns.config)
+    floats = lambda text: tuple(float(v) for v in text.split(","))  # noqa: E731
+    tests = idf.Tests(n_ramps=ns.ramps, order=ns.order, offsets_v=floats(ns.offsets_v),
+                      frequencies_hz=floats(ns.frequencies_hz), ramp_s=ns.ramp_s, record_s=ns.record_s)
+    ident = idf.identify(params, tests, progress=lambda line: print(line, file=sys.stderr))
+    idf.compare(ident, params)
+    os.makedirs(ns.out, exist_ok=True)
+    model_path = ns.model or os.path.join(ns.out, "model.yaml")
+    ident.model.write(model_path, f"identified by `mems-ilc identify {ns.config}`\n(order {ns.order}, "
+                                  f"{ns.ramps} ramps, {len(ident.sines)} sine tests, 10 Hz frames)")
+    sp = params["stage_node"]
+    figs = idf.figures(ident, ns.out, 1.0 / sp["control_rate_hz"],
+                       exposure_times(0.0, sp["exposure_s"], sp["exposure_samples"]))
+    table = idf.report_table(ident)
+    with open(os.path.join(ns.out, "identification.md"), "w") as fh:
+        fh.write(f"# identification of {params['stage_node']['experiment']}\n\n{table}\n")
+    with open(os.path.join(ns.out, "identification.json"), "w") as fh:
+        json.dump(idf.summary(ident), fh, indent=1)
+    print(table)
+    print(f"wrote {model_path}, {', '.join(figs)}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="mems-ilc", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -388,6 +415,19 @@ def main(argv=None) -> int:
     k = sub.add_parser("key", help="write a new run key file (mode 0600) for nodes started by hand")
     k.add_argument("path")
     k.set_defaults(func=cmd_key)
+    idn = sub.add_parser("identify", help="identify the model (pole, g(u)) from 10 Hz frames; write a model file")
+    idn.add_argument("config", help="experiment parameter file whose device is identified")
+    idn.add_argument("--out", required=True, help="directory for model.yaml, the table and Figs. 2-4")
+    idn.add_argument("--backend", choices=("core",), default="core", help="core: the simulated device, no ROS")
+    idn.add_argument("--ramps", type=int, default=15, help="gain-curve ramps (the paper: 15)")
+    idn.add_argument("--order", type=int, default=6, help="order of the fitted g(u) (the paper: 6)")
+    idn.add_argument("--model", default=None, help="where to write the model file (default DIR/model.yaml)")
+    from .core.identify import Tests
+    idn.add_argument("--offsets-v", default=",".join(map(str, Tests.offsets_v)), help="sine offsets A (V), a,b,..")
+    idn.add_argument("--frequencies-hz", default=",".join(map(str, Tests.frequencies_hz)), help="sine frequencies (Hz)")
+    idn.add_argument("--ramp-s", type=float, default=Tests.ramp_s, help="length of one ramp (s)")
+    idn.add_argument("--record-s", type=float, default=Tests.record_s, help="frames fitted per sine test (s)")
+    idn.set_defaults(func=cmd_identify)
     ns = ap.parse_args(argv)
     if getattr(ns, "processes", False) and ns.backend != "graph":
         ap.error("--processes needs --backend graph")
