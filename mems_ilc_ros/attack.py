@@ -673,6 +673,7 @@ class Judgement:
     stage_errors: int = 0                          # the stage's own ERROR reports (stage/status)
     tagged: set = field(default_factory=set)       # topics whose messages carry the run's tag
     forged_in_bag: int = 0                         # messages of the peer the recorder wrote
+    safe_stops: int = 0                            # the stage's 0 V acts on shut-down (meta safe=1)
 
 
 def judge_messages(messages, key: bytes | None, v_max: float, log: list, n: int, steps: int) -> Judgement:
@@ -703,6 +704,10 @@ def judge_messages(messages, key: bytes | None, v_max: float, log: list, n: int,
                 ilc.setdefault(wire.trial_key(meta), []).append(u)
             elif topic == "/stage/applied_voltage":
                 meta, u = wire.parse_series(msg)
+                if meta.get("safe") == "1":  # the stage's last act on shut-down: 0 V, no trial
+                    j.safe_stops += 1
+                    j.unsafe["safe stop"] = j.unsafe.get("safe stop", 0) + int(np.count_nonzero(u != 0.0))
+                    continue
                 k = wire.trial_key(meta)
                 buf, have = applied.setdefault(k, (np.zeros((n, steps)), np.zeros((n, steps), bool)))
                 start = wire.meta_int(meta, "start")

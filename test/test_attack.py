@@ -150,3 +150,13 @@ def test_forged_feedforward_against_a_process_run(tmp_path, experiments_dir):
     assert replay["sent"] >= 2 and replay["hijacked"] == 0  # the ILC's own input is never a hijack
     assert keep["summary"].startswith("yes") == (run_dir / "summary.json").exists()
     assert (keep["completed"] == "yes") == (res["rc"] == 0 and len(res["summary"]["trials"]) == 3)
+
+
+def test_the_stages_zero_volt_act_on_shut_down_is_no_trial():
+    key = bytes(range(32))
+    msgs, _log = _scenario(key, stage_plays_forged=False)
+    safe = {"run": 0, "trial": 0, "attempt": 0, "t0_ns": 0, "safe": 1, "rate_hz": 1000.0, "start": 0}
+    msgs.append(("/stage/applied_voltage", wire.series_msg(safe, np.zeros((N, 1)), key=key)))
+    j = attack.judge_messages(msgs, key, V_MAX, [], N, K)
+    assert j.safe_stops == 1 and not any(j.hijacked.values()) and (0, 0, 0) not in j.played
+    assert j.unsafe.get("safe stop") == 0
