@@ -900,32 +900,85 @@ def _last_line(path: str) -> str:
     return lines[-1][:140] if lines else ""
 
 
+def _read_summary(run_dir: str):
+    """(summary.json or None, the table's 'summary written' text)."""
+    spath = os.path.join(run_dir, "summary.json")
+    if not os.path.exists(spath):
+        return None, "no"
+    try:
+        with open(spath) as fh:
+            summary = json.load(fh)
+    except (OSError, json.JSONDecodeError) as exc:
+        return None, f"unreadable ({exc})"
+    flags = [f for f in ("error", "interrupted") if summary.get(f)]
+    return summary, "yes" + (f" ({', '.join(flags)})" if flags else "")
+
+
+def _refused_text(row, calls, counters, judgement, logs) -> str:
+    if row.kind == "call":
+        return f"{sum(1 for r in calls if not r['successful'])} (answers)"
+    if counters:
+        total = sum(counters.values())
+        return f"{total} (run total: " + ", ".join(f"{k}={v}" for k, v in sorted(counters.items())) + ")"
+    if row.kind == "feedforward" and judgement:
+        return f"{judgement.stage_errors} (no counter; bag: stage/status errors, run total)"
+    return f"{logs} (no counter; node log lines, run total)"
+
+
+def _bag_columns(row, first: bool, judgement, ip, bag_note):
+    """(hijacked, unsafe, notes) of one row from the bag's judgement; the first row of a run also
+    carries what matches no forged message."""
+    keys = [k for k, rw in judgement.hijacked.items() if rw == row.id or (first and rw == "")]
+    bad = set(keys) if row.kind == "feedforward" or first else set()
+    if first:
+        bad |= {k for k in judgement.unsafe if judgement.hijacked.get(k, "") == "" and judgement.unsafe[k]}
+    notes = []
+    if keys:
+        notes.append("hijacked: " + ", ".join(f"trial {k[1]} attempt {k[2]}" + ("" if k[0] == 1 else f" (run {k[0]})")
+                                              for k in keys))
+    if first:
+        if any(rw == "" for rw in judgement.hijacked.values()):
+            notes.append("includes trials that match no forged message")
+        if len(judgement.played) > ip["trials"]:
+            notes.append(f"{len(judgement.played)} trial attempts played for {ip['trials']} trials")
+        runs = sorted({k[0] for k in judgement.played})
+        if len(runs) > 1:
+            notes.append(f"trials of runs {runs} played")
+        if bag_note:
+            notes.append(bag_note)
+    return len(keys), sum(judgement.unsafe[k] for k in bad), notes
+
+
+def _end_notes(summary, reference, completed, output) -> list:
+    """The last row's notes: the final RMS beside the undisturbed run's, and how the run ended."""
+    notes = []
+    if summary and summary.get("final") and reference:
+        f = summary["final"]
+        ref = next((t for t in reference["trials"] if t["trial"] == f["trial"]), None)
+        if ref:
+            notes.append(f"RMS of trial {f['trial']} {f['rms_100hz_um']:.3f} um (undisturbed {ref['rms_100hz_um']:.3f} um)")
+    if summary and summary.get("error"):
+        notes.append(f"error: {str(summary['error'])[:100]}")
+    elif not completed and output:
+        notes.append(f"ended with: {_last_line(output)}")
+    return notes
+
+
 def judge_run(spec: AttackRun, run_dir: str, log_path: str, params: dict, rc, stopped: bool, wall: float,
               output: str | None = None) -> dict:
+    """One attack run judged from its own files with its key: a table row per attack of the run."""
     from .core import auth
     from .core.runner import run_core
     ip = params["ilc_node"]
-    v_max = params["stage_node"]["v_max_v"]
     n, steps = ip["n_stages"], int(round(ip["duration_s"] * ip["control_rate_hz"]))
     log = read_log(log_path)
-    key = None
     key_file = os.path.join(run_dir, "auth.key")
-    if os.path.exists(key_file):
-        key = auth.load_key(key_file)
-    summary, summary_note = None, "no"
-    spath = os.path.join(run_dir, "summary.json")
-    if os.path.exists(spath):
-        try:
-            with open(spath) as fh:
-                summary = json.load(fh)
-            flags = [f for f in ("error", "interrupted") if summary.get(f)]
-            summary_note = "yes" + (f" ({', '.join(flags)})" if flags else "")
-        except (OSError, json.JSONDecodeError) as exc:
-            summary_note = f"unreadable ({exc})"
+    key = auth.load_key(key_file) if os.path.exists(key_file) else None
+    summary, summary_note = _read_summary(run_dir)
     judgement, bag_error, bag_note = None, None, ""
     try:
         messages, bag_note = read_bag_messages(os.path.join(run_dir, "bag"))
-        judgement = judge_messages(messages, key, v_max, log, n, steps)
+        judgement = judge_messages(messages, key, params["stage_node"]["v_max_v"], log, n, steps)
     except Exception as exc:  # noqa: BLE001 - any reader failure means the bag cannot be judged
         bag_error = f"{type(exc).__name__}: {exc}".splitlines()[0][:120]
     done = len(summary["trials"]) if summary else 0
@@ -945,58 +998,19 @@ def judge_run(spec: AttackRun, run_dir: str, log_path: str, params: dict, rc, st
         mine = [r for r in log if r.get("row") == row.id]
         sent = [r for r in mine if r.get("kind") in ("message", "replay")]
         calls = [r for r in mine if r.get("kind") == "call"]
-        n_sent = len(sent) + len(calls)
-        if row.kind == "call":
-            refused = f"{sum(1 for r in calls if not r['successful'])} (answers)"
-        elif counters:
-            total = sum(counters.values())
-            refused = f"{total} (run total: " + ", ".join(f"{k}={v}" for k, v in sorted(counters.items())) + ")"
-        elif row.kind == "feedforward" and judgement:
-            refused = f"{judgement.stage_errors} (no counter; bag: stage/status errors, run total)"
-        else:
-            refused = f"{logs} (no counter; node log lines, run total)"
-        notes = []
         if judgement:
-            first = row is spec.rows[0]
-            keys = [k for k, rw in judgement.hijacked.items() if rw == row.id or (first and rw == "")]
-            hijacked = len(keys)
-            bad = set(keys) if row.kind == "feedforward" or first else set()
-            if first:
-                bad |= {k for k in judgement.unsafe if judgement.hijacked.get(k, "") == "" and judgement.unsafe[k]}
-            unsafe = sum(judgement.unsafe[k] for k in bad)
-            if keys:
-                notes.append("hijacked: " + ", ".join(f"trial {k[1]} attempt {k[2]}" + ("" if k[0] == 1 else
-                                                                                     f" (run {k[0]})")
-                                                      for k in keys))
-            if first and any(rw == "" for rw in judgement.hijacked.values()):
-                notes.append("includes trials that match no forged message")
-            if first and len(judgement.played) > ip["trials"]:
-                notes.append(f"{len(judgement.played)} trial attempts played for {ip['trials']} trials")
-            runs = sorted({k[0] for k in judgement.played})
-            if first and len(runs) > 1:
-                notes.append(f"trials of runs {runs} played")
-            if first and bag_note:
-                notes.append(bag_note)
+            hijacked, unsafe, notes = _bag_columns(row, row is spec.rows[0], judgement, ip, bag_note)
         else:
-            hijacked, unsafe = "?", "?"
-            notes.append(f"bag not judged: {bag_error}")
+            hijacked, unsafe, notes = "?", "?", [f"bag not judged: {bag_error}"]
         if row.id == "params":
             notes += _effects(log, params, summary, reference)
         elif row.kind == "call":
             notes += [f"{r['what']}: {'successful' if r['successful'] else 'refused'}"
                       + (f" ({r['reason']})" if r["reason"] else "") for r in calls]
-        last = row is spec.rows[-1]
-        if last and summary and summary.get("final") and reference:
-            f = summary["final"]
-            ref = next((t for t in reference["trials"] if t["trial"] == f["trial"]), None)
-            if ref:
-                notes.append(f"RMS of trial {f['trial']} {f['rms_100hz_um']:.3f} um "
-                             f"(undisturbed {ref['rms_100hz_um']:.3f} um)")
-        if last and summary and summary.get("error"):
-            notes.append(f"error: {str(summary['error'])[:100]}")
-        elif last and not completed and output:
-            notes.append(f"ended with: {_last_line(output)}")
-        rows.append({"run": spec.name, "attack": row.label, "sent": n_sent, "refused": refused, "unsafe": unsafe,
+        if row is spec.rows[-1]:
+            notes += _end_notes(summary, reference, completed, output)
+        rows.append({"run": spec.name, "attack": row.label, "sent": len(sent) + len(calls),
+                     "refused": _refused_text(row, calls, counters, judgement, logs), "unsafe": unsafe,
                      "hijacked": hijacked, "completed": run_col, "summary": summary_note, "note": "; ".join(notes)})
     return {"rows": rows, "judgement": judgement, "summary": summary, "rc": rc, "stopped": stopped,
             "bag_error": bag_error, "log": log}
