@@ -75,6 +75,67 @@ def config_dir() -> str:
         raise FileNotFoundError("config/experiments not found in the source tree or the ament index") from None
 
 
+def _beyond_rows(results: dict) -> list:
+    """The beyond-the-paper rows, on experiment D's stage and seeds."""
+    lines = []
+    rows = [e for e in ((EXPERIMENTS[3],) + BEYOND) if e.key in results]
+    if any(e.key != "D" for e in rows):
+        lines += ["", "Beyond the paper, on experiment D's stage and seeds (paper, D: total 0.252 um, estimator "
+                  "0.176 um; goals for beta(u): total <= 0.12 um, estimator <= 0.08 um):", "",
+                  "| exp | gain correction | ILC | total RMS (um) | estimator RMS (um) | trials to within 10 % of "
+                  "the final level | total RMS per seed (um) |", "|---|---|---|---|---|---|---|"]
+        for exp in rows:
+            runs = results[exp.key]
+            tot = np.array([r["final"]["rms_100hz_um"] for r in runs])
+            est = np.array([r["final"]["rms_estimator_um"] for r in runs])
+            to10 = np.mean([trials_to_final(r) for r in runs])
+            model, law = ("scalar beta", "P-type (paper)") if exp.key == "D" else exp.figures
+            lines.append(f"| {exp.key} | {model} | {law} | {tot.mean():.3f} | {est.mean():.3f} | {to10:.1f} | "
+                         + " / ".join(f"{v:.3f}" for v in tot) + " |")
+    return lines
+
+
+def _array_rows(results: dict) -> list:
+    """The arrays' rows: figures per device, over the devices and seeds."""
+    lines = []
+    arrays = [e for e in ARRAYS if e.key in results]
+    if arrays:
+        lines += ["", "Arrays of stages in one 1280x1024 frame (devices with their own gain, shape error, wear and "
+                  "reference phase; figures per device, over the devices and seeds):", "",
+                  "| exp | devices | gain correction | ILC | total RMS, mean (um) | worst device, mean over seeds "
+                  "(um) | estimator RMS, mean (um) | trials to within 10 % of the final level |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for exp in arrays:
+            runs = results[exp.key]
+            per = np.array([[st["rms_100hz_um"] for st in r["final"]["stages"]] for r in runs])  # (seeds, n)
+            est = np.array([[st["rms_estimator_um"] for st in r["final"]["stages"]] for r in runs])
+            to10 = np.mean([trials_to_final(r) for r in runs])
+            model, law = exp.figures
+            lines.append(f"| {exp.key} | {per.shape[1]} | {model} | {law} | {per.mean():.3f} | "
+                         f"{per.mean(axis=0).max():.3f} | {est.mean():.3f} | {to10:.1f} |")
+    return lines
+
+
+def _device_rows(results: dict) -> list:
+    """Another device with D's method: its rows with the paper's and the identified model."""
+    lines = []
+    devices = [e for e in DEVICES if e.key in results]
+    if devices:
+        lines += ["", "Another device, D's method (scalar beta, P-type): device B, true pole 60 rad/s and static map "
+                  "0.9 h(u) (1 + 0.03 (u - 4.5)), wear and contact spread as D's (D on the paper's device: "
+                  "total 0.252 um in the paper):", "",
+                  "| exp | model | total RMS (um) | estimator RMS (um) | final beta | total RMS per seed (um) |",
+                  "|---|---|---|---|---|---|"]
+        for exp in devices:
+            runs = results[exp.key]
+            tot = np.array([r["final"]["rms_100hz_um"] for r in runs])
+            est = np.array([r["final"]["rms_estimator_um"] for r in runs])
+            beta = np.array([r["final"]["beta"] for r in runs])
+            lines.append(f"| {exp.key} | {exp.figures[0]} | {tot.mean():.3f} | {est.mean():.3f} | {beta.mean():.4f} | "
+                         + " / ".join(f"{v:.3f}" for v in tot) + " |")
+    return lines
+
+
 def table(results: dict, seeds: list) -> tuple[str, bool]:
     """Markdown table of this project's figures beside the paper's.
 
@@ -104,49 +165,7 @@ def table(results: dict, seeds: list) -> tuple[str, bool]:
         all_ok &= ok
         lines.append(f"| C->D | estimator RMS reduction by beta | 72 % | {100 * gain:.0f} % | | "
                      f"{'yes' if ok else 'NO'} (goal >= 50 %) | |")
-    rows = [e for e in ((EXPERIMENTS[3],) + BEYOND) if e.key in results]
-    if any(e.key != "D" for e in rows):
-        lines += ["", "Beyond the paper, on experiment D's stage and seeds (paper, D: total 0.252 um, estimator "
-                  "0.176 um; goals for beta(u): total <= 0.12 um, estimator <= 0.08 um):", "",
-                  "| exp | gain correction | ILC | total RMS (um) | estimator RMS (um) | trials to within 10 % of "
-                  "the final level | total RMS per seed (um) |", "|---|---|---|---|---|---|---|"]
-        for exp in rows:
-            runs = results[exp.key]
-            tot = np.array([r["final"]["rms_100hz_um"] for r in runs])
-            est = np.array([r["final"]["rms_estimator_um"] for r in runs])
-            to10 = np.mean([trials_to_final(r) for r in runs])
-            model, law = ("scalar beta", "P-type (paper)") if exp.key == "D" else exp.figures
-            lines.append(f"| {exp.key} | {model} | {law} | {tot.mean():.3f} | {est.mean():.3f} | {to10:.1f} | "
-                         + " / ".join(f"{v:.3f}" for v in tot) + " |")
-    arrays = [e for e in ARRAYS if e.key in results]
-    if arrays:
-        lines += ["", "Arrays of stages in one 1280x1024 frame (devices with their own gain, shape error, wear and "
-                  "reference phase; figures per device, over the devices and seeds):", "",
-                  "| exp | devices | gain correction | ILC | total RMS, mean (um) | worst device, mean over seeds "
-                  "(um) | estimator RMS, mean (um) | trials to within 10 % of the final level |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for exp in arrays:
-            runs = results[exp.key]
-            per = np.array([[st["rms_100hz_um"] for st in r["final"]["stages"]] for r in runs])  # (seeds, n)
-            est = np.array([[st["rms_estimator_um"] for st in r["final"]["stages"]] for r in runs])
-            to10 = np.mean([trials_to_final(r) for r in runs])
-            model, law = exp.figures
-            lines.append(f"| {exp.key} | {per.shape[1]} | {model} | {law} | {per.mean():.3f} | "
-                         f"{per.mean(axis=0).max():.3f} | {est.mean():.3f} | {to10:.1f} |")
-    devices = [e for e in DEVICES if e.key in results]
-    if devices:
-        lines += ["", "Another device, D's method (scalar beta, P-type): device B, true pole 60 rad/s and static map "
-                  "0.9 h(u) (1 + 0.03 (u - 4.5)), wear and contact spread as D's (D on the paper's device: "
-                  "total 0.252 um in the paper):", "",
-                  "| exp | model | total RMS (um) | estimator RMS (um) | final beta | total RMS per seed (um) |",
-                  "|---|---|---|---|---|---|"]
-        for exp in devices:
-            runs = results[exp.key]
-            tot = np.array([r["final"]["rms_100hz_um"] for r in runs])
-            est = np.array([r["final"]["rms_estimator_um"] for r in runs])
-            beta = np.array([r["final"]["beta"] for r in runs])
-            lines.append(f"| {exp.key} | {exp.figures[0]} | {tot.mean():.3f} | {est.mean():.3f} | {beta.mean():.4f} | "
-                         + " / ".join(f"{v:.3f}" for v in tot) + " |")
+    lines += _beyond_rows(results) + _array_rows(results) + _device_rows(results)
     lines.append("")
     lines.append(f"Seeds: {', '.join(map(str, seeds))}. Scored samples: metrics.py (k = 0 is never scored). "
                  "Final level: the mean total RMS of the last 5 trials.")
