@@ -104,8 +104,9 @@ def read_bag(path: str) -> BagRun:
 
 def _take(out: BagRun, topic: str, m, trial_of):
     """File one recorded message into its trial (metrics are read afterwards: bag order is receipt order)."""
-    if topic in ("/stage/trial_done", "/ilc/metrics", "/ilc/reference"):
-        return
+    if topic not in ("/camera/measurement", "/stage/ground_truth", "/stage/applied_voltage", "/estimator/estimate",
+                     "/estimator/beta"):
+        return  # the other topics name no trial's data (metrics are read afterwards)
     if topic == "/camera/measurement":
         meta, _t, x, score = wire.parse_measurement(m)
         td = trial_of(meta)

@@ -22,7 +22,6 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
-from std_srvs.srv import Trigger
 
 from . import launch_file, wire
 from .core.auth import create_key_file, load_key
@@ -129,7 +128,8 @@ class Driver(Node):
                                ("stage/status", self._on_other), ("estimator/status", self._on_other),
                                ("trial_recorder/status", self._on_recorder)):
             wire.subscribe(self, topic, self._tagged(handler))
-        self.start = self.create_client(Trigger, "ilc/start")
+        self.command = wire.publisher(self, "ilc/command")  # start / reset, tagged: only this driver's count
+        self.replies = {}  # seq -> (success, message) of ilc_node's answers
         self.progress = None
 
     def _tagged(self, handler):
@@ -149,8 +149,19 @@ class Driver(Node):
         if self.progress:
             self.progress(s)
 
+    def send_command(self, command: str) -> int:
+        """Publish a tagged command for ilc_node; its answer arrives in self.replies[seq]."""
+        seq = len(self.replies) + 1
+        self.replies[seq] = None
+        self.command.publish(wire.status_msg("mems_ilc_driver", wire.OK, command, {"command": command, "seq": seq},
+                                             key=self.key))
+        return seq
+
     def _on_status(self, msg):
         v = wire.status_values(msg)
+        if "reply" in v:  # ilc_node's answer to a command of this driver
+            self.replies[int(v["reply"])] = (v.get("success") == "1", msg.message)
+            return
         self.status = msg.message
         if wire.level_of(msg) >= 2:
             self.errors.append(f"ilc_node: {msg.message}")
@@ -195,6 +206,8 @@ class Driver(Node):
                 out.append(f"{topic} has {self.count_subscribers(topic)} of {need} subscribers ({who})")
         if self.count_publishers("ilc/metrics") < 1:
             out.append("nobody publishes ilc/metrics (ilc_node)")
+        if self.count_subscribers("ilc/command") < 1:
+            out.append("nobody reads ilc/command (ilc_node)")
         return out
 
 
@@ -288,6 +301,7 @@ class GraphRun:
         self.key = load_key(key_file)
         for node in self.params:
             self.params[node]["auth_key_file"] = os.path.abspath(key_file)
+        self.params["ilc_node"]["commands_need_tag"] = True  # start and reset only from this run's driver
         self.param_file = write_param_file(self.params, os.path.join(self.run_dir, "graph_params.yaml"))
 
     @property
@@ -368,10 +382,10 @@ class GraphRun:
             self.executor.spin_once(timeout_sec=0.05)
             self._check_children()
             missing = self.driver.missing_connections()
-            if not missing and self.driver.start.service_is_ready():
+            if not missing:
                 break
             if time.monotonic() > deadline:
-                what = missing + ([] if self.driver.start.service_is_ready() else ["service ilc/start (ilc_node)"])
+                what = missing
                 raise GraphError(f"graph not connected after {self.startup_timeout_s:.0f} s: " + "; ".join(what))
         settle = time.monotonic() + (0.5 if self.processes else 0.05)
         while time.monotonic() < settle:  # let the publishers see the subscribers too
@@ -395,10 +409,15 @@ class GraphRun:
         """ilc/start, then spin until ilc/status says done; GraphError names why it cannot finish."""
         self.t_start = time.monotonic()
         self.driver.started = True
-        fut = self.driver.start.call_async(Trigger.Request())
-        self.executor.spin_until_future_complete(fut, timeout_sec=10.0)
-        if not fut.done() or not fut.result().success:
-            raise GraphError(f"ilc/start failed: {fut.result().message if fut.done() else 'no answer'}")
+        reply, end = None, time.monotonic() + 10.0
+        while reply is None and time.monotonic() < end:  # sent again until answered: the first may precede
+            seq = self.driver.send_command("start")      # the ILC's match of this publisher (a second start
+            until = time.monotonic() + 1.0               # is answered "already running")
+            while self.driver.replies[seq] is None and time.monotonic() < until:
+                self.executor.spin_once(timeout_sec=0.02)
+            reply = next((r for r in self.driver.replies.values() if r is not None), None)
+        if reply is None or not reply[0]:
+            raise GraphError(f"ilc/start failed: {reply[1] if reply else 'no answer from ilc_node'}")
         stall = 3 * self.ip["wait_timeout_s"] + self.ip["duration_s"] + 30.0
         self.driver.last_progress = time.monotonic()
         while not self.driver.finished():

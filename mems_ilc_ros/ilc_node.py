@@ -42,6 +42,7 @@ class IlcNode(ExperimentNode):
             wire.subscribe(self, name, self._handler(name, decode))
         self.create_service(Trigger, "ilc/start", self._service(tc.Start))
         self.create_service(Trigger, "ilc/reset", self._service(tc.Reset))
+        wire.subscribe(self, "ilc/command", self._handler("ilc/command", self._command))
         self.create_timer(0.05, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         if self.state_file is not None and self.state_file.exists():
             self._do(self.cycle.resume(self.state_file.load(), time.monotonic()))
@@ -109,10 +110,26 @@ class IlcNode(ExperimentNode):
 
     def _service(self, event_cls):
         def call(_req, resp):
+            if self.p["commands_need_tag"]:  # a mems-ilc run: start and reset come tagged, on ilc/command
+                self._do(self.cycle.handle(tc.Forged(time.monotonic(), "service_call", "tag")))
+                resp.success, resp.message = False, ("this run takes ilc/start and ilc/reset only as tagged "
+                                                     "ilc/command messages (commands_need_tag)")
+                return resp
             for action in self._do(self.cycle.handle(event_cls(time.monotonic()))):
                 resp.success, resp.message = action.success, action.message
             return resp
         return call
+
+    def _command(self, msg, now):
+        """A tagged command of the run's driver: the cycle's answer goes out on ilc/status (reply = seq)."""
+        v = wire.status_values(msg, key=self.key)
+        event = {"start": tc.Start, "reset": tc.Reset}[v["command"]](now)
+        for reply in self._do(self.cycle.handle(event)):
+            self.pub["ilc/status"].publish(wire.status_msg("ilc_node", wire.OK if reply.success else wire.WARN,
+                                                           reply.message, {"reply": v["seq"],
+                                                                           "success": int(reply.success)},
+                                                           key=self.key))
+        return None
 
     def _tick(self):
         self._do(self.cycle.handle(tc.Tick(time.monotonic(), self._connected(),

@@ -89,6 +89,7 @@ def _topics():
         ("ilc/reference", F, L, LS, "ilc_node", (), "the run's reference r(k) (m) and its rates"),
         ("ilc/metrics", D, R, R, "ilc_node", ("driver",), "a trial's scores (m), beta, refused counts"),
         ("ilc/status", D, ST, ST, "ilc_node", ("driver",), "the cycle's state and phase, refused counts"),
+        ("ilc/command", D, S, S, "driver", ("ilc_node",), "start / reset of a mems-ilc run (tagged), and its seq"),
         ("stage/applied_voltage", F, S, S, "stage_node", ("estimator_node", "ilc_node"), "u(k) as applied (V)"),
         ("stage/ground_truth", F, S, S, "stage_node", ("ilc_node",), "the simulated device's x at f_g (m)"),
         ("stage/camera_trigger", Header, S, S, "stage_node", (),

@@ -254,7 +254,9 @@ def test_an_unwritable_bag_directory_with_processes_ends_nonzero(tmp_path, exper
 
 # ---- ilc/reset and trials lowered at run time
 @pytest.mark.parametrize("processes", [False, True], ids=["one_process", "processes"])
-def test_ilc_reset_mid_run_ends_the_run_at_once(tmp_path, experiments_dir, processes):
+def test_ilc_reset_from_another_process_is_refused_and_the_run_goes_on(tmp_path, experiments_dir, processes):
+    """A mems-ilc run takes start and reset only from its own driver (tagged ilc/command): a reset over
+    the service, from any other process, is refused with the reason and counted; the run goes on."""
     import rclpy
     from std_srvs.srv import Trigger
     out = tmp_path / "run"
@@ -262,19 +264,19 @@ def test_ilc_reset_mid_run_ends_the_run_at_once(tmp_path, experiments_dir, proce
     ctx, node, ex = ros_node("lab_user")
     try:
         wait_trials(proc, 2)
-        assert call(ex, node.create_client(Trigger, "ilc/reset"), Trigger.Request()).success
-        t_reset = time.monotonic()
-        rc, _stdout, err = finish(proc, timeout=30)
-        ended_after = time.monotonic() - t_reset
+        res = call(ex, node.create_client(Trigger, "ilc/reset"), Trigger.Request())
+        assert not res.success and "commands_need_tag" in res.message
+        wait_trials(proc, 2)  # it goes on
+        proc.send_signal(signal.SIGINT)
+        rc, _stdout, err = finish(proc, timeout=60)
     finally:
         ex.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
-    assert rc == 1 and ended_after < 15
-    one_line_error(err, "ilc/reset mid-run after")
+    assert rc == 130, err
     s = summary_of(out)
     done = assert_consecutive(s)
-    assert s["error"] == f"ilc/reset mid-run after {len(done)} trials" and 2 <= len(done) < 400
+    assert len(done) >= 4 and "error" not in s and s["refused"]["ilc_tag_service_call"] == 1
     assert bag_trials(out) == done
 
 

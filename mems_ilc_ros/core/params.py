@@ -226,6 +226,8 @@ ILC = [
        "learning)", min=1.0, max=100.0),
     _p("wait_timeout_s", 10.0, "wall time to wait for a trial's data before declaring what is missing",
        positive=True),
+    _p("commands_need_tag", False, "ilc/start and ilc/reset only as a tagged ilc/command message of the run (mems-ilc "
+       "sets it): the Trigger services refuse, so no other process can restart or reset the run"),
     _p("autostart", False, "start the experiment by itself once the graph is connected (else call ilc/start)"),
     _p("state_file", "", "where ilc_node keeps its state after every trial (atomically); on start-up an existing "
        "file resumes the experiment. Empty: no state kept"),
@@ -255,7 +257,7 @@ LIVE = {
                     "search_margin_um", "drop_rate", "occlusion_rate", "publish_images"},
     "estimator_node": {p.name for p in ESTIMATOR},
     # the learner is rebuilt (what the run has learnt is kept); the state file stays where it was
-    "ilc_node": {"experiment"} | {p.name for p in ILC} - {"state_file"},
+    "ilc_node": {"experiment"} | {p.name for p in ILC} - {"state_file", "commands_need_tag"},
     "trial_recorder": set(),
 }
 for _node in GRAPH_NODES:  # the plot streams are switched on and off between two samples
@@ -271,6 +273,7 @@ WHY_FIXED = {
     "model_v_valid_v": "the model is read when the node starts",
     "allow_unauthenticated": "the run's key is loaded when the node starts",
     "state_file": "the state file is chosen when the node starts",
+    "commands_need_tag": "who may start and reset the run is fixed when the node starts",
     "bag_path": "the bag is created when the node starts",
     "record": "the recorder is part of the graph or not from the start",
     "record_images": "the recorded topics are subscribed when the node starts",
