@@ -277,24 +277,39 @@ def test_the_state_file_is_never_written_over_a_file_that_is_not_one(tmp_path):
 def test_the_divergence_guard_catches_a_period_two_oscillation():
     p = small_params(trials=10)["ilc_node"]
     p.update(gamma=0.3, bound_policy="warn")
-    lr = Learner.from_params(p, warn=lambda _m: None)
-    r = lr.reference[:, lr.rates.frame_steps]
-    u = np.zeros((1, lr.rates.steps))
-    frozen_at = None
-    for j in range(12):
-        err = 26.0 if j % 2 == 0 else 105.0   # the swing measured with gamma 0.3
-        lr.step(u, r - err, lr.reference.copy())
-        if lr.frozen and frozen_at is None:
-            frozen_at = j + 1
-    assert frozen_at is not None and frozen_at <= 8 and "oscillation" in lr.frozen
-    # a converging run, and a noisy one at its floor, never stop
+    u = np.zeros((1, Learner.from_params(p, warn=lambda _m: None).rates.steps))
+
+    def frozen_after(errors):
+        lr = Learner.from_params(p, warn=lambda _m: None)
+        r = lr.reference[:, lr.rates.frame_steps]
+        for j, e in enumerate(errors):
+            lr.step(u, r - e, lr.reference.copy())
+            if lr.frozen:
+                return j + 1, lr.frozen
+        return None, ""
+    for low, high in ((26.0, 105.0), (25.8, 44.8)):  # the swings measured with gamma 0.3
+        at, why = frozen_after([low if j % 2 == 0 else high for j in range(12)])
+        assert at == 7 and "oscillation" in why
+    # converging runs (monotonic, fast, alternating) and a noisy one at its floor never stop
     rng = np.random.default_rng(0)
     for errs in ([20.0 / (j + 1) for j in range(30)], [32.0 * 0.5 ** j for j in range(30)],
+                 [10.0 * 0.8 ** j * (1.6 if j % 2 else 1.0) for j in range(30)],
                  list(0.3 + 0.03 * rng.standard_normal(500))):
-        lr = Learner.from_params(p, warn=lambda _m: None)
-        for e in errs:
-            lr.step(u, r - e, lr.reference.copy())
-        assert lr.frozen == ""
+        assert frozen_after(errs) == (None, "")
+
+
+def test_gamma_beyond_the_bound_with_policy_warn_stops_learning_and_replays_the_best_input():
+    from mems_ilc_ros.core.params import load_experiment
+    from mems_ilc_ros.core.runner import run_core
+    from mems_ilc_ros.paper import config_dir
+    import os
+    p = load_experiment(os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml"), {"duration_s": 1.0})
+    p["ilc_node"].update(gamma=0.3, bound_policy="warn", trials=12)
+    trials = run_core(p, progress=lambda _l: None)["trials"]
+    stopped = [t["trial"] for t in trials if "oscillation" in t["learning"]]
+    assert stopped and stopped[0] <= 8
+    after = [t["rms_10hz_um"] for t in trials if t["trial"] > stopped[0]]
+    assert max(after) < 1.2 * min(t["rms_10hz_um"] for t in trials)  # the best input, no more swings
 
 
 def test_the_cycle_and_the_core_runner_import_no_rclpy():

@@ -183,9 +183,10 @@ class Learner:
                   and rms[i] > self.divergence_factor * past[-n - 1]):
                 self.frozen_stages[i] = (f"measured RMS grew for {n} trials in a row, "
                                          f"{rms[i] / past[-n - 1]:.1f}x over them")
-            elif n and len(self.measured) >= 2 * n and self._oscillates([m[i] for m in self.measured[-2 * n:]]):
-                self.frozen_stages[i] = (f"measured RMS swung up and down by more than {self.divergence_factor:g}x "
-                                         f"in each of the last {2 * n} trials (oscillation)")
+            elif n and len(self.measured) > 2 * n and self._oscillates([m[i] for m in self.measured]):
+                self.frozen_stages[i] = (f"measured RMS swung up and down by more than "
+                                         f"{np.sqrt(self.divergence_factor):.2g}x in each of the last {2 * n} trials "
+                                         "without improving by 10 % (oscillation)")
         stopped = np.array([bool(w) for w in self.frozen_stages])
         if stopped.all():
             return ilc_mod.Update(self.best_u.copy(), 0)
@@ -194,14 +195,19 @@ class Learner:
             upd.u_next[stopped] = self.best_u[stopped]
         return upd
 
-    def _oscillates(self, window) -> bool:
-        """An oscillation (say period 2) never grows n trials in a row: the error goes up and down in
-        turn, each step by more than divergence_factor. A converging run never alternates, and noise at
-        its floor almost never doubles from one trial to the next, let alone 2n - 1 times in a row."""
-        w = np.asarray(window, dtype=float)
+    def _oscillates(self, history) -> bool:
+        """An oscillation (say period 2, gamma beyond the bound) never grows n trials in a row: over the
+        last 2n trials the error went up and down in turn, each step by more than sqrt(divergence_factor),
+        and their best improved on the best before them by less than 10 %. A converging run improves
+        (an alternating one too); noise at its floor almost never swings that far 2n - 1 times in a row."""
+        n = self.divergence_trials
+        w, before = np.asarray(history[-2 * n:], dtype=float), history[:-2 * n]
+        if not before:
+            return False
         d = np.diff(w)
         lo, hi = np.minimum(w[:-1], w[1:]), np.maximum(w[:-1], w[1:])
-        return bool(np.all(d[:-1] * d[1:] < 0) and np.all(hi > self.divergence_factor * lo))
+        return bool(np.all(d[:-1] * d[1:] < 0) and np.all(hi > np.sqrt(self.divergence_factor) * lo)
+                    and w.min() >= 0.9 * min(before))
 
     def score(self, x_true, y_frames, x_est):
         return trial_metrics(self.reference, x_true, y_frames, self.rates.n_per_frame,
