@@ -252,13 +252,15 @@ def cmd_paper(ns) -> int:
     results = {}
     print(f"running experiments A-D, seeds {ns.seeds}, backend {ns.backend}"
           f"{' (processes)' if ns.processes else ''}, {ns.jobs} at a time", flush=True)
-    with ProcessPoolExecutor(max_workers=ns.jobs) as pool:
+    from .progress import Progress
+    with ProcessPoolExecutor(max_workers=ns.jobs) as pool, Progress(len(jobs), "paper") as bar:
         for key, seed, summary, secs in pool.map(_job, jobs):
             f = summary["final"]
             est = f["rms_estimator_um"]
-            print(f"{key} seed {seed}: {len(summary['trials'])} trials, rms10 {f['rms_10hz_um']:.3f}  "
-                  f"rms100 {f['rms_100hz_um']:.3f}  max {f['max_abs_100hz_um']:.2f}"
-                  f"{'' if est is None else f'  est {est:.3f}'}  ({secs:.1f} s)", flush=True)
+            bar.echo(f"{key} seed {seed}: {len(summary['trials'])} trials, rms10 {f['rms_10hz_um']:.3f}  "
+                     f"rms100 {f['rms_100hz_um']:.3f}  max {f['max_abs_100hz_um']:.2f}"
+                     f"{'' if est is None else f'  est {est:.3f}'}  ({secs:.1f} s)")
+            bar.advance(note=f"{key} seed {seed}")
             results.setdefault(key, []).append(summary)
     text, ok = paper_mod.table(results, seeds)
     os.makedirs(ns.out, exist_ok=True)
@@ -318,7 +320,12 @@ def cmd_arrays(ns) -> int:
 
 def cmd_faults(ns) -> int:
     from .faults import run_faults
-    res = run_faults(ns.out, seed=ns.seed, kill=None if ns.kill == "none" else ns.kill, kill_each=ns.kill_each)
+    from .progress import Progress
+    runs = 2 + (5 if ns.kill_each else 0)  # fault-free, faulty, and one per node killed
+
+    with Progress(runs, "faults") as bar:
+        res = run_faults(ns.out, seed=ns.seed, kill=None if ns.kill == "none" else ns.kill, kill_each=ns.kill_each,
+                         progress=bar.echo, on_run_done=lambda name: bar.advance(note=f"{name} done"))
     print()
     print(res["table"])
     print(f"\nwrote {os.path.join(ns.out, 'faults.md')}")
@@ -327,7 +334,9 @@ def cmd_faults(ns) -> int:
 
 def cmd_soak(ns) -> int:
     from .faults import run_soak
-    res = run_soak(ns.trials, ns.seed)
+    from .progress import Progress
+    with Progress(ns.trials, "soak") as bar:
+        res = run_soak(ns.trials, ns.seed, progress=bar.echo, on_trial=lambda s: bar.update(min(s["trial"], ns.trials)))
     s = res["samples"][:-1]  # taken while the graph ran (the last one is after it shut down)
     mib = [rss / 2**20 for _, rss in s]
     first = next((m for (n, _), m in zip(s, mib) if n >= 50), mib[0])

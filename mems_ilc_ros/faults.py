@@ -88,7 +88,7 @@ def _resilient(params: dict, out: str):
 
 
 def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jitter_s=5e-4, burst_trial=3,
-               kill="ilc_node", kill_after=7, kill_each=False, progress=print) -> dict:
+               kill="ilc_node", kill_after=7, kill_each=False, progress=print, on_run_done=None) -> dict:
     """Experiment D, one process per node, with every fault at once; beside a fault-free run."""
     from .graph import run_graph
 
@@ -104,6 +104,8 @@ def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jit
     faulty["stage_node"]["trigger_jitter_s"] = jitter_s
     progress("fault-free run of experiment D ...")
     ref = run_graph(clean, run_dir=os.path.join(out, "fault_free"), record=False)
+    done = on_run_done or (lambda _name: None)
+    done("fault-free run")
     sent, events = [], []
     chaos = _kill_hook(kill, kill_after, 1.0, events, progress) if kill else None
 
@@ -120,8 +122,9 @@ def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jit
              f"trigger jitter {jitter_s * 1e3:.1f} ms, 8 malformed feedforward messages during trial "
              f"{burst_trial}, {kill or 'no node'} killed during trial {kill_after + 1} ...")
     res = run_graph(faulty, processes=True, run_dir=run_dir, record=True, on_spin=inject)
+    done("faulty run")
     rows, once, unsafe = _faulty_rows(faulty, run_dir, res, ref, sent, kill, kill_after, events)
-    kills = _kill_rows(out, seed, faulty["ilc_node"]["trials"], progress) if kill_each else []
+    kills = _kill_rows(out, seed, faulty["ilc_node"]["trials"], progress, done) if kill_each else []
     rows += [row for row, _ok in kills]
     lines = ["| fault / outcome | count | note |", "|---|---|---|"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
@@ -162,12 +165,13 @@ def _faulty_rows(faulty, run_dir, res, ref, sent, kill, kill_after, events):
     return rows, once, unsafe
 
 
-def _kill_rows(out, seed, trials, progress):
+def _kill_rows(out, seed, trials, progress, done):
     """Each node killed and restarted in a run of its own: [(row, every trial once)]."""
     rows = []
     for node in ("stage_node", "camera_node", "estimator_node", "ilc_node", "trial_recorder"):
         progress(f"kill run: {node} ...")
         kr = run_kill(os.path.join(out, f"kill_{node}"), node, seed=seed, progress=progress)
+        done(f"{node} kill run")
         ok_k = kr["bag_trials"] == [t["trial"] for t in kr["summary"]["trials"]] == list(range(1, trials + 1))
         rerun = [j for j, a in kr["attempts"].items() if a > 1]
         count = f"{len(set(kr['bag_trials']))}/{trials}" + ("" if ok_k else " LOST")
@@ -177,7 +181,7 @@ def _kill_rows(out, seed, trials, progress):
     return rows
 
 
-def run_soak(trials: int = 500, seed: int = 0, every: int = 50, progress=print) -> dict:
+def run_soak(trials: int = 500, seed: int = 0, every: int = 50, progress=print, on_trial=None) -> dict:
     """Experiment D for `trials` trials through the graph in one process; RSS sampled along the way."""
     import psutil
 
@@ -192,6 +196,8 @@ def run_soak(trials: int = 500, seed: int = 0, every: int = 50, progress=print) 
     def sample(handle):
         driver = handle.driver
         done = len(driver.records)
+        if on_trial and done:
+            on_trial(driver.records[max(driver.records)])
         if done and done % every == 0 and samples[-1][0] != done:
             samples.append((done, proc.memory_info().rss))
             progress(f"trial {done:4d}/{trials}: RSS {samples[-1][1] / 2**20:.1f} MiB, "
