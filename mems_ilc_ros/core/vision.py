@@ -72,28 +72,86 @@ class TipPattern:
         return x0, x1, y0, y1
 
 
+def _psi_exact(z):
+    """Antiderivative of the normal CDF."""
+    return z * 0.5 * (1.0 + erf(z / SQRT2)) + np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
+
+
+# erf(z / sqrt 2) is exactly +-1 in double precision for |z| >= this (checked on a dense grid in the tests)
+_ERF_SATURATED_Z = 8.5
+
+
+def _psi(z):
+    """_psi_exact(z), bit for bit, with erf evaluated only where it is not saturated at +-1."""
+    z = np.asarray(z, dtype=float)
+    e = np.sign(z, out=np.empty_like(z))
+    near = np.abs(z) < _ERF_SATURATED_Z
+    e[near] = erf(z[near] / SQRT2)
+    e += 1.0
+    out = z * 0.5
+    out *= e
+    out += np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
+    return out
+
+
 def _box_profile(centres_px, a_px, b_px, sigma_px):
     """Box [a, b] blurred by a Gaussian and integrated over each unit pixel: values in [0, 1]."""
-    def psi(z):  # antiderivative of the normal CDF
-        return z * 0.5 * (1.0 + erf(z / SQRT2)) + np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
-
     lo = centres_px - 0.5
     hi = centres_px + 0.5
     s = sigma_px
-    return s * (psi((hi - a_px) / s) - psi((lo - a_px) / s) - psi((hi - b_px) / s) + psi((lo - b_px) / s))
+    return s * (_psi(
+        (hi - a_px) / s) - _psi((lo - a_px) / s) - _psi((hi - b_px) / s) + _psi((lo - b_px) / s))
+
+
+def _box_profiles_grid(first_col, rest, boxes_px, sigma_px, width):
+    """_box_profile of the columns first_col + k - rest (k = 0..width-1), for many devices, samples and boxes.
+
+    first_col, rest: (m,) integer pixel columns; boxes_px: [(a, b)], each edge (m, M) relative to rest (px).
+    Returns (m, len(boxes_px), M, width). Neighbouring pixels share an edge, and the antiderivative is
+    evaluated in full only within 9 sigma of an edge: elsewhere it is z (right of the edge) or, left of it,
+    0 in place of a term below 1e-18 that no 8-bit frame can show.
+    """
+    s = sigma_px
+    e = np.stack([edge for box in boxes_px for edge in box], axis=1)        # (m, 2 boxes, M)
+    m, n_edges, n_samples = e.shape
+    edges = ((first_col[:, None] + np.arange(width + 1)) - rest[:, None]) - 0.5           # (m, width + 1)
+    z = edges[:, None, None, :] - e[:, :, :, None]
+    z /= s
+    span = int(np.ceil(2 * _ERF_SATURATED_Z * s)) + 3
+    if width + 1 <= span:
+        psi = _psi(z)
+    else:
+        psi = np.maximum(z, 0.0, out=z)
+        k0 = np.floor(e - _ERF_SATURATED_Z * s - edges[:, :1, None]).astype(np.int64) - 1
+        k0 = np.clip(k0, 0, width + 1 - span)[..., None] + np.arange(span)   # (m, edges, M, span)
+        near = ((first_col[:, None, None, None] + k0) - rest[:, None, None, None]) - 0.5
+        near -= e[..., None]
+        near /= s
+        k0 += (np.arange(m * n_edges * n_samples) * (width + 1)).reshape(m, n_edges, n_samples, 1)
+        psi.reshape(-1)[k0.reshape(-1)] = _psi_exact(near).reshape(-1)
+    pa, pb = psi[:, 0::2], psi[:, 1::2]
+    out = pa[..., 1:] - pa[..., :-1]
+    out -= pb[..., 1:]
+    out += pb[..., :-1]
+    out *= s
+    return out
 
 
 _NORMAL_TABLE = None
 
 
-def _normal_noise(rng, shape):
-    """Standard normal noise, fast: 16-bit uniform indices into a table of normal quantiles."""
+def _normal_table():
     global _NORMAL_TABLE
     if _NORMAL_TABLE is None:
         from scipy.special import ndtri
         _NORMAL_TABLE = ndtri((np.arange(65536) + 0.5) / 65536).astype(np.float32)
+    return _NORMAL_TABLE
+
+
+def _normal_noise(rng, shape):
+    """Standard normal noise, fast: 16-bit uniform indices into a table of normal quantiles."""
     count = int(np.prod(shape))
-    return _NORMAL_TABLE[_random_bits(rng, count, np.uint16).reshape(shape)]
+    return _normal_table()[_random_bits(rng, count, np.uint16).reshape(shape)]
 
 
 def _random_bits(rng, count: int, dtype) -> np.ndarray:
@@ -155,6 +213,8 @@ class Renderer:
     def __post_init__(self):
         self.params.validate()
         self.rest_px = np.atleast_2d(np.asarray(self.rest_px, dtype=float))
+        self._integer_rest = bool(np.all(self.rest_px == np.floor(self.rest_px)))
+        self._work = {}
 
     def _profiles(self, x_um_samples, y_um, cols, rows):
         """Clean device image (len(rows), len(cols)), 0..1, averaged over the exposure positions.
@@ -182,56 +242,166 @@ class Renderer:
         exposure_um = np.atleast_2d(np.asarray(exposure_um, dtype=float))
         if exposure_um.shape[0] != len(self.rest_px):
             raise VisionError(f"{exposure_um.shape[0]} positions for {len(self.rest_px)} devices")
-        upp = p.um_per_px
+        if not np.isfinite(exposure_um).all():
+            raise VisionError("exposure positions must be finite")
         if noise and rng is None:
             raise VisionError("a noisy frame needs a random generator")
         jitter = rng.standard_normal(2) * p.jitter_um if (noise and p.jitter_um > 0) else np.zeros(2)
+        boxes = self._boxes(exposure_um, jitter)
+        if noise:
+            # background: one byte per pixel through the quantile table of its (integer) grey level
+            frame = _random_bits(rng, p.height_px * p.width_px, np.uint8).reshape(p.height_px, p.width_px)
+            sigma = np.sqrt(p.read_noise_dn ** 2 + p.shot_noise_gain * p.background_dn)
+            cv2.LUT(frame, _background_lut(p.background_dn, sigma), dst=frame)
+        else:
+            frame = np.full((p.height_px, p.width_px), np.uint8(np.clip(np.rint(p.background_dn), 0, 255)))
+        if len(boxes) == 0:
+            return frame, jitter
+        if _overlapping(boxes):
+            self._render_one_by_one(frame, exposure_um, jitter, boxes, rng if noise else None)
+        else:
+            self._render_batched(frame, exposure_um, jitter, boxes, rng if noise else None)
+        return frame, jitter
+
+    def _boxes(self, exposure_um, jitter):
+        """(m, 5) int rows (device, r0, r1, c0, c1): the pixels each visible device touches, in the frame."""
+        p = self.params
+        upp = p.um_per_px
         x0, x1, y0, y1 = self.pattern.extent_um()
         pad = int(np.ceil(4 * p.blur_sigma_px)) + 2
-        boxes = []  # (device, rows r0:r1, cols c0:c1) clipped to the frame
-        for i, (rx, ry) in enumerate(self.rest_px):
-            xs = exposure_um[i] + jitter[0]
-            c0 = max(int(np.floor(rx + (xs.min() + x0) / upp)) - pad, 0)
-            c1 = min(int(np.ceil(rx + (xs.max() + x1) / upp)) + pad + 1, p.width_px)
-            r0 = max(int(np.floor(ry + (jitter[1] + y0) / upp)) - pad, 0)
-            r1 = min(int(np.ceil(ry + (jitter[1] + y1) / upp)) + pad + 1, p.height_px)
-            if c1 > c0 and r1 > r0:  # else out of view
-                boxes.append((i, r0, r1, c0, c1))
+        xs = exposure_um + jitter[0]
+        rx, ry = self.rest_px[:, 0], self.rest_px[:, 1]
+        c0 = np.maximum(np.floor(rx + (xs.min(axis=1) + x0) / upp).astype(np.int64) - pad, 0)
+        c1 = np.minimum(np.ceil(rx + (xs.max(axis=1) + x1) / upp).astype(np.int64) + pad + 1, p.width_px)
+        r0 = np.maximum(np.floor(ry + (jitter[1] + y0) / upp).astype(np.int64) - pad, 0)
+        r1 = np.minimum(np.ceil(ry + (jitter[1] + y1) / upp).astype(np.int64) + pad + 1, p.height_px)
+        boxes = np.stack([np.arange(len(rx)), r0, r1, c0, c1], axis=1)
+        return boxes[(c1 > c0) & (r1 > r0)]  # the others are out of view
+
+    def _render_one_by_one(self, frame, exposure_um, jitter, boxes, rng):
+        """Each box holds every device whose box overlaps it; the boxes are drawn, noise and all, in order."""
+        p = self.params
         patches = []
-        for _, r0, r1, c0, c1 in boxes:
+        for _, r0, r1, c0, c1 in boxes.tolist():
             clean = np.full((r1 - r0, c1 - c0), p.background_dn, dtype=np.float32)
-            for j, q0, q1, d0, d1 in boxes:  # every device whose box overlaps this one
+            for j, q0, q1, d0, d1 in boxes.tolist():  # every device whose box overlaps this one
                 if q0 < r1 and r0 < q1 and d0 < c1 and c0 < d1:
                     rx, ry = self.rest_px[j]
                     prof = self._profiles(exposure_um[j] + jitter[0], jitter[1],
                                           np.arange(c0, c1) - rx, np.arange(r0, r1) - ry)
                     clean += (p.pattern_dn * prof).astype(np.float32)
             patches.append(((r0, r1, c0, c1), clean))
-        if not noise:
-            frame = np.full((p.height_px, p.width_px), np.uint8(np.clip(np.rint(p.background_dn), 0, 255)))
-            for (r0, r1, c0, c1), clean in patches:
-                frame[r0:r1, c0:c1] = cv2.convertScaleAbs(np.maximum(clean, 0.0))
-            return frame, jitter
-        # background: one byte per pixel through the quantile table of its (integer) grey level
-        idx = _random_bits(rng, p.height_px * p.width_px, np.uint8).reshape(p.height_px, p.width_px)
-        frame = cv2.LUT(idx, _background_lut(p.background_dn, np.sqrt(p.read_noise_dn ** 2 + p.shot_noise_gain * p.background_dn)))
-        # devices: signal-dependent shot noise plus read noise, 16-bit normal quantiles
         read2, gain = np.float32(p.read_noise_dn ** 2), np.float32(p.shot_noise_gain)
         for (r0, r1, c0, c1), c in patches:
-            noisy = c + np.sqrt(read2 + gain * np.maximum(c, 0)) * _normal_noise(rng, c.shape)
-            frame[r0:r1, c0:c1] = cv2.convertScaleAbs(np.maximum(noisy, 0.0))
-        return frame, jitter
+            if rng is not None:  # signal-dependent shot noise plus read noise, 16-bit normal quantiles
+                c = c + np.sqrt(read2 + gain * np.maximum(c, 0)) * _normal_noise(rng, c.shape)
+            frame[r0:r1, c0:c1] = cv2.convertScaleAbs(np.maximum(c, 0.0))
+
+    def _render_batched(self, frame, exposure_um, jitter, boxes, rng, group=16):
+        """The same pixels, bit for bit, as _render_one_by_one for boxes that do not overlap: the profiles
+        of every device in one evaluation, the patches in groups of devices padded to the largest box."""
+        p = self.params
+        upp, s = p.um_per_px, p.blur_sigma_px
+        paddle, hole = self.pattern.paddle, self.pattern.hole
+        dev, r0, r1, c0, c1 = boxes.T
+        rx, ry = self.rest_px[dev, 0], self.rest_px[dev, 1]
+        h, w = int((r1 - r0).max()), int((c1 - c0).max())
+        y_um = jitter[1]
+        # rows relative to the rest position: the same for every device unless a box is cut by the frame
+        if self._integer_rest:
+            offsets, which = np.unique(r0 - ry, return_inverse=True)
+            rows = offsets[:, None] + np.arange(h)
+        else:
+            rows, which = (r0[:, None] + np.arange(h)) - ry[:, None], np.arange(len(dev))
+        fy_paddle = _box_profile(rows, (y_um + paddle[2]) / upp, (y_um + paddle[3]) / upp, s)[which]
+        fy_hole = _box_profile(rows, (y_um + hole[2]) / upp, (y_um + hole[3]) / upp, s)[which]
+        xs = exposure_um[dev] + jitter[0]          # (m, M)
+        box_edges = [((xs + paddle[0]) / upp, (xs + paddle[1]) / upp), ((xs + hole[0]) / upp, (xs + hole[1]) / upp)]
+        if self._integer_rest:
+            fx = _box_profiles_grid(c0, rx.astype(np.int64), box_edges, s, w)
+        else:
+            cols = ((c0[:, None] + np.arange(w)) - rx[:, None])[:, None, :]
+            fx = np.stack([_box_profile(cols, a[:, :, None], b[:, :, None], s) for a, b in box_edges], axis=1)
+        fx = _mean_over_samples(fx, axis=2)
+        fx_paddle, fx_hole = fx[:, 0], fx[:, 1]
+        box_list = boxes.tolist()
+        if rng is not None:  # each patch's noise: a whole number of 64-bit words, in device order
+            counts = [(b[2] - b[1]) * (b[4] - b[3]) for b in box_list]
+            words = [-(-n * 2 // 8) for n in counts]
+            raw = rng.bit_generator.random_raw(sum(words))
+            starts = np.concatenate([[0], np.cumsum(words)]).tolist()
+            read2, gain = np.float32(p.read_noise_dn ** 2), np.float32(p.shot_noise_gain)
+            table = _normal_table()
+        for g0 in range(0, len(box_list), group):
+            g1 = min(g0 + group, len(box_list))
+            shape = (g1 - g0, h, w)
+            prof = np.multiply(fy_paddle[g0:g1, :, None], fx_paddle[g0:g1, None, :], out=self._buf("prof", shape))
+            prof -= np.multiply(fy_hole[g0:g1, :, None], fx_hole[g0:g1, None, :], out=self._buf("hole", shape))
+            clean = np.multiply(prof, p.pattern_dn, out=self._buf("clean", shape, np.float32), casting="unsafe")
+            clean += np.float32(p.background_dn)
+            if rng is not None:
+                idx = self._buf("idx", shape, np.uint16)
+                for j in range(g0, g1):
+                    _, a0, a1, b0, b1 = box_list[j]
+                    idx[j - g0, :a1 - a0, :b1 - b0] = raw[starts[j]:starts[j + 1]].view(np.uint16)[:counts[j]].reshape(
+                        a1 - a0, b1 - b0)
+                sd = np.maximum(clean, 0, out=self._buf("sd", shape, np.float32))
+                sd *= gain
+                sd += read2
+                np.sqrt(sd, out=sd)
+                sd *= np.take(table, idx, out=self._buf("z", shape, np.float32), mode="clip")
+                sd += clean
+                clean = sd
+            np.maximum(clean, 0.0, out=clean)
+            out = cv2.convertScaleAbs(clean.reshape(-1, w), dst=self._buf("out", ((g1 - g0) * h, w), np.uint8))
+            out = out.reshape(shape)
+            for j in range(g0, g1):
+                _, a0, a1, b0, b1 = box_list[j]
+                frame[a0:a1, b0:b1] = out[j - g0, :a1 - a0, :b1 - b0]
+
+    def _buf(self, name, shape, dtype=np.float64):
+        """A work array kept from frame to frame (frames of one camera mostly have the same boxes)."""
+        b = self._work.get(name)
+        if b is None or b.shape != shape or b.dtype != dtype:
+            b = self._work[name] = np.empty(shape, dtype)
+        return b
+
+
+def _mean_over_samples(a, axis):
+    """a.mean(axis) with the samples added in order, as the mean over axis 0 of one device's (M, cols)."""
+    a = np.moveaxis(a, axis, 0)
+    acc = a[0].copy()
+    for i in range(1, a.shape[0]):
+        acc += a[i]
+    acc /= a.shape[0]
+    return acc
+
+
+def _overlapping(boxes) -> bool:
+    """Whether any two boxes (device, r0, r1, c0, c1) share a pixel."""
+    _, r0, r1, c0, c1 = boxes.T
+    ov = ((r0[:, None] < r1[None, :]) & (r0[None, :] < r1[:, None])
+          & (c0[:, None] < c1[None, :]) & (c0[None, :] < c1[:, None]))
+    return int(ov.sum()) > len(boxes)
 
 
 @dataclass
 class MatchResult:
-    """Per device: x (um from rest), y (um, lateral), NCC score, accepted flag and a reason if not."""
+    """Per device: x (um from rest), y (um, lateral), NCC score, accepted flag and a reason if not.
+
+    near: the position was found in the small window around the prediction (else in the full window).
+    """
 
     x_um: np.ndarray
     y_um: np.ndarray
     score: np.ndarray
     accepted: np.ndarray
     reasons: list
+    near: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.near is None:
+            self.near = np.zeros(len(self.x_um), bool)
 
 
 def _parabolic(lm, c, rp):
@@ -241,16 +411,89 @@ def _parabolic(lm, c, rp):
     return float(np.clip(0.5 * (lm - rp) / den, -0.5, 0.5))
 
 
+def _parabolic_many(lm, c, rp):
+    """_parabolic for arrays."""
+    den = lm - 2.0 * c + rp
+    ok = (den < 0) & np.isfinite(den)
+    return np.where(ok, np.clip(0.5 * (lm - rp) / np.where(ok, den, -1.0), -0.5, 0.5), 0.0)
+
+
+class _NearSearch:
+    """Normalized cross-correlation (TM_CCOEFF_NORMED) of the template over small windows of many devices
+    at once. The zero-mean template has rank 3 (paddle, hole and mean), so the correlation is three
+    separable passes, each a matrix product over all windows; the window sums come from one integral image.
+    """
+
+    def __init__(self, template: np.ndarray, nx: int, ny: int):
+        t = template.astype(np.float64)
+        tz = t - t.mean()
+        u, s, vt = np.linalg.svd(tz)
+        rank = int(np.sum(s > s[0] * 1e-6))
+        th, tw = t.shape
+        self.nx, self.ny, self.th, self.tw = nx, ny, th, tw
+        self.h, self.w = ny + th - 1, nx + tw - 1
+        cols = np.zeros((rank, ny, self.h), np.float32)
+        rows = np.zeros((rank, self.w, nx), np.float32)
+        for k in range(rank):
+            for y in range(ny):
+                cols[k, y, y:y + th] = u[:, k] * s[k]
+            for x in range(nx):
+                rows[k, x:x + tw, x] = vt[k]
+        self.cols = cols.reshape(rank * ny, self.h)
+        self.rows = rows
+        self.rank = rank
+        self.norm = float(np.sqrt(np.sum(tz * tz)))
+        self.count = th * tw
+
+    def ncc(self, windows: np.ndarray) -> np.ndarray:
+        """windows (m, h, w) uint8 -> NCC (m, ny, nx), with OpenCV's rule for a near-zero denominator."""
+        m = len(windows)
+        y = np.matmul(self.cols, windows.astype(np.float32)).reshape(m, self.rank, self.ny, self.w)
+        num = y[:, 0] @ self.rows[0]
+        for k in range(1, self.rank):
+            num += y[:, k] @ self.rows[k]
+        # exact integer sums (the 64-bit float sum is much slower in OpenCV than the 32-bit integer one)
+        sdepth = cv2.CV_32S if m * self.h * self.w * 255 < 2 ** 31 else cv2.CV_64F
+        s1, s2 = cv2.integral2(windows.reshape(m * self.h, self.w), sdepth=sdepth, sqdepth=cv2.CV_64F)
+        s1 = s1.astype(np.float64)
+        rows = (np.arange(m) * self.h)[:, None] + np.arange(self.ny)   # top row of every position
+        th, tw, nx = self.th, self.tw, self.nx
+
+        def box(ii):
+            top, bottom = ii[rows], ii[rows + th]
+            return bottom[..., tw:tw + nx] - bottom[..., :nx] - top[..., tw:tw + nx] + top[..., :nx]
+
+        w1, w2 = box(s1), box(s2)
+        t = np.sqrt(np.maximum(w2 - w1 * w1 / self.count, 0.0)) * self.norm
+        num = num.astype(np.float64)
+        out = np.zeros_like(num)
+        inside = np.abs(num) < t
+        out[inside] = num[inside] / t[inside]
+        near_one = ~inside & (np.abs(num) < t * 1.125)
+        out[near_one] = np.sign(num[near_one])
+        return out
+
+
 @dataclass
 class Matcher:
-    """cv2.matchTemplate (TM_CCOEFF_NORMED) with a parabolic sub-pixel peak fit, per device."""
+    """cv2.matchTemplate (TM_CCOEFF_NORMED) with a parabolic sub-pixel peak fit, per device.
+
+    With a prediction, each device is first looked for within near_radius_um (x) and near_radius_y_um (y)
+    of its predicted position; a device whose score there is low, or whose peak lies on the edge of that
+    window, is looked for in the full window.
+    """
 
     params: CameraParams
     rest_px: np.ndarray
     pattern: TipPattern = field(default_factory=TipPattern)
+    near_radius_um: float = 5.0      # bound on the move from the predicted position, x
+    near_radius_y_um: float = 1.5    # and y (scene jitter)
+    near_min_score: float = 0.7      # a peak found near the prediction counts only from this score on
 
     def __post_init__(self):
         self.params.validate()
+        if not (self.near_radius_um > 0 and self.near_radius_y_um > 0 and 0 < self.near_min_score < 1):
+            raise VisionError("near_radius_um, near_radius_y_um must be > 0 and near_min_score in (0, 1)")
         self.rest_px = np.atleast_2d(np.asarray(self.rest_px, dtype=float))
         p = self.params
         upp = p.um_per_px
@@ -265,53 +508,114 @@ class Matcher:
         rows = np.arange(h) + self._ty
         r = Renderer(p, np.zeros((1, 2)), self.pattern)
         self.template = (p.background_dn + p.pattern_dn * r._profiles([0.0], 0.0, cols, rows)).astype(np.float32)
+        self._half = (int(np.ceil(self.near_radius_um / upp)) + 2, int(np.ceil(self.near_radius_y_um / upp)) + 2)
+        self._near = _NearSearch(self.template, 2 * self._half[0] + 1, 2 * self._half[1] + 1)
+        self._windows = {}
 
-    def match(self, frame: np.ndarray, expected_um=None, search_radius_um=None) -> MatchResult:
-        """Find every device in frame. expected_um (n,) and search_radius_um narrow the x window."""
-        p = self.params
+    def full_windows(self, shape) -> np.ndarray:
+        """(n, 4) int: lx0, lx1, ly0, ly1, the range of template top-left positions searched per device."""
+        win = self._windows.get(shape)
+        if win is None:
+            p = self.params
+            upp = p.um_per_px
+            th, tw = self.template.shape
+            m_px = p.search_margin_um / upp
+            rx, ry = self.rest_px[:, 0], self.rest_px[:, 1]
+            lx0 = np.floor(rx + p.travel_min_um / upp - m_px).astype(np.int64) + self._tx
+            lx1 = np.ceil(rx + p.travel_max_um / upp + m_px).astype(np.int64) + self._tx
+            ly0 = np.floor(ry - m_px).astype(np.int64) + self._ty
+            ly1 = np.ceil(ry + m_px).astype(np.int64) + self._ty
+            win = np.stack([np.maximum(lx0, 0), np.minimum(lx1, shape[1] - tw),
+                            np.maximum(ly0, 0), np.minimum(ly1, shape[0] - th)], axis=1)
+            self._windows[shape] = win
+        return win
+
+    def match(self, frame: np.ndarray, predicted_um=None) -> MatchResult:
+        """Find every device in frame. predicted_um: optional (n,) x or (n, 2) x, y positions (um from rest,
+        NaN for none) to search near first."""
         if frame.ndim != 2:
             raise VisionError(f"expected a mono frame, got shape {frame.shape}")
         n = len(self.rest_px)
+        out = MatchResult(np.full(n, np.nan), np.full(n, np.nan), np.zeros(n), np.zeros(n, bool), [""] * n)
+        windows = self.full_windows(frame.shape)
+        todo = range(n)
+        if predicted_um is not None and frame.dtype == np.uint8:
+            pred = np.asarray(predicted_um, dtype=float)
+            if pred.ndim == 1:
+                pred = np.stack([pred, np.zeros(n)], axis=1)
+            if pred.shape != (n, 2):
+                raise VisionError(f"prediction of shape {pred.shape} for {n} devices")
+            self._match_near(frame, pred, windows, out)
+            todo = np.flatnonzero(~out.near)
+        for i in todo:
+            self._match_full(frame, i, windows[i], out)
+        return out
+
+    def _match_near(self, frame, pred, windows, out):
+        p = self.params
+        upp = p.um_per_px
+        ns = self._near
+        (hx, hy), rx, ry = self._half, self.rest_px[:, 0], self.rest_px[:, 1]
+        ok = np.isfinite(pred).all(axis=1)
+        ok &= (windows[:, 1] - windows[:, 0] + 1 >= ns.nx) & (windows[:, 3] - windows[:, 2] + 1 >= ns.ny)
+        idx = np.flatnonzero(ok)
+        if len(idx) == 0:
+            return
+        cx = np.rint(rx[idx] + pred[idx, 0] / upp).astype(np.int64) + self._tx - hx
+        cy = np.rint(ry[idx] + pred[idx, 1] / upp).astype(np.int64) + self._ty - hy
+        cx = np.clip(cx, windows[idx, 0], windows[idx, 1] - ns.nx + 1)
+        cy = np.clip(cy, windows[idx, 2], windows[idx, 3] - ns.ny + 1)
+        stack = np.empty((len(idx), ns.h, ns.w), np.uint8)
+        for j, (x, y) in enumerate(zip(cx.tolist(), cy.tolist())):
+            stack[j] = frame[y:y + ns.h, x:x + ns.w]
+        res = ns.ncc(stack)
+        flat = res.reshape(len(idx), -1)
+        best = np.argmax(flat, axis=1)
+        by, bx = np.divmod(best, ns.nx)
+        score = flat[np.arange(len(idx)), best]
+        good = (score >= max(p.score_threshold, self.near_min_score))
+        good &= (bx > 0) & (bx < ns.nx - 1) & (by > 0) & (by < ns.ny - 1)
+        j = np.flatnonzero(good)
+        if len(j) == 0:
+            return
+        r, bx, by = res[j], bx[j], by[j]
+        dx = _parabolic_many(r[np.arange(len(j)), by, bx - 1], score[j], r[np.arange(len(j)), by, bx + 1])
+        dy = _parabolic_many(r[np.arange(len(j)), by - 1, bx], score[j], r[np.arange(len(j)), by + 1, bx])
+        i = idx[j]
+        out.x_um[i] = (cx[j] + bx + dx - self._tx - rx[i]) * upp
+        out.y_um[i] = (cy[j] + by + dy - self._ty - ry[i]) * upp
+        out.score[i] = score[j]
+        out.accepted[i] = True
+        out.near[i] = True
+
+    def _match_full(self, frame, i, window, out):
+        p = self.params
         upp = p.um_per_px
         th, tw = self.template.shape
-        out = MatchResult(np.full(n, np.nan), np.full(n, np.nan), np.zeros(n), np.zeros(n, bool), [""] * n)
-        m_px = p.search_margin_um / upp
-        for i, (rx, ry) in enumerate(self.rest_px):
-            lo_um, hi_um = p.travel_min_um, p.travel_max_um
-            if expected_um is not None and search_radius_um is not None:
-                lo_um = max(lo_um, expected_um[i] - search_radius_um)
-                hi_um = min(hi_um, expected_um[i] + search_radius_um)
-            # range of template top-left positions to search
-            lx0 = int(np.floor(rx + lo_um / upp - m_px)) + self._tx
-            lx1 = int(np.ceil(rx + hi_um / upp + m_px)) + self._tx
-            ly0 = int(np.floor(ry - m_px)) + self._ty
-            ly1 = int(np.ceil(ry + m_px)) + self._ty
-            lx0, ly0 = max(lx0, 0), max(ly0, 0)
-            lx1 = min(lx1, frame.shape[1] - tw)
-            ly1 = min(ly1, frame.shape[0] - th)
-            if lx1 - lx0 < 2 or ly1 - ly0 < 2:
-                out.reasons[i] = "search window outside the frame"
-                continue
-            window = frame[ly0:ly1 + th, lx0:lx1 + tw].astype(np.float32)
-            if float(window.std()) < 1e-3:
-                out.reasons[i] = "blank search window"
-                continue
-            res = cv2.matchTemplate(window, self.template, cv2.TM_CCOEFF_NORMED)
-            res = np.nan_to_num(res, nan=-1.0, posinf=-1.0, neginf=-1.0)
-            _, score, _, (bx, by) = cv2.minMaxLoc(res)
-            out.score[i] = score
-            if score < p.score_threshold:
-                out.reasons[i] = f"score {score:.3f} below threshold {p.score_threshold}"
-                continue
-            if bx in (0, res.shape[1] - 1) or by in (0, res.shape[0] - 1):
-                out.reasons[i] = "peak on the edge of the search window"
-                continue
-            dx = _parabolic(res[by, bx - 1], res[by, bx], res[by, bx + 1])
-            dy = _parabolic(res[by - 1, bx], res[by, bx], res[by + 1, bx])
-            out.x_um[i] = (lx0 + bx + dx - self._tx - rx) * upp
-            out.y_um[i] = (ly0 + by + dy - self._ty - ry) * upp
-            out.accepted[i] = True
-        return out
+        rx, ry = self.rest_px[i]
+        lx0, lx1, ly0, ly1 = window.tolist()
+        if lx1 - lx0 < 2 or ly1 - ly0 < 2:
+            out.reasons[i] = "search window outside the frame"
+            return
+        window = frame[ly0:ly1 + th, lx0:lx1 + tw].astype(np.float32)
+        if float(window.std()) < 1e-3:
+            out.reasons[i] = "blank search window"
+            return
+        res = cv2.matchTemplate(window, self.template, cv2.TM_CCOEFF_NORMED)
+        res = np.nan_to_num(res, nan=-1.0, posinf=-1.0, neginf=-1.0)
+        _, score, _, (bx, by) = cv2.minMaxLoc(res)
+        out.score[i] = score
+        if score < p.score_threshold:
+            out.reasons[i] = f"score {score:.3f} below threshold {p.score_threshold}"
+            return
+        if bx in (0, res.shape[1] - 1) or by in (0, res.shape[0] - 1):
+            out.reasons[i] = "peak on the edge of the search window"
+            return
+        dx = _parabolic(res[by, bx - 1], res[by, bx], res[by, bx + 1])
+        dy = _parabolic(res[by - 1, bx], res[by, bx], res[by + 1, bx])
+        out.x_um[i] = (lx0 + bx + dx - self._tx - rx) * upp
+        out.y_um[i] = (ly0 + by + dy - self._ty - ry) * upp
+        out.accepted[i] = True
 
 
 @dataclass
@@ -323,11 +627,14 @@ class Camera:
     seed: int = 0
     render_noise: bool = True
 
+    predict: bool = True   # search near the positions of the previous trial's (or this trial's previous) frame
+
     def __post_init__(self):
         self.params.validate()
         self.rest_px = array_layout(self.n_stages, self.params)
         self.renderer = Renderer(self.params, self.rest_px)
         self.matcher = Matcher(self.params, self.rest_px)
+        self.memory = PositionMemory(self.n_stages)
 
     @staticmethod
     def _key(trial, frame_index, attempt):
@@ -362,9 +669,51 @@ class Camera:
             patch = p.background_dn + 4.0 * rng.standard_normal((r1 - r0, c1 - c0))
             img[r0:r1, c0:c1] = np.clip(np.rint(patch), 0, 255).astype(np.uint8)
 
-    def measure(self, exposure_um, trial: int, frame_index: int, attempt: int = 1):
-        """Render and match one frame. Returns (frame, MatchResult), or (None, None) for a lost frame."""
+    def measure(self, exposure_um, trial: int, frame_index: int, attempt: int = 1, predicted_um=None):
+        """Render and match one frame. Returns (frame, MatchResult), or (None, None) for a lost frame.
+
+        predicted_um: (n,) or (n, 2) positions to search near first; by default (predict) the camera's
+        memory of the run before this (trial, attempt) at the same frame, else of this run's last frame.
+        """
+        self.memory.begin(trial, attempt)
         if self.dropped(trial, frame_index, attempt):
             return None, None
         img = self.frame(exposure_um, trial, frame_index, attempt)
-        return img, self.matcher.match(img)
+        if predicted_um is None and self.predict:
+            predicted_um = self.memory.prediction(frame_index)
+        match = self.matcher.match(img, predicted_um)
+        self.memory.store(frame_index, match)
+        return img, match
+
+
+class PositionMemory:
+    """Accepted positions (x, y) of the frames of the current run, a (trial, attempt), and of the run before.
+
+    The prediction for frame f: the run before at frame f where it has an accepted position, else the
+    latest accepted position of the current run, else none (NaN).
+    """
+
+    def __init__(self, n_stages: int):
+        self.n = n_stages
+        self.run = None
+        self.current, self.previous = {}, {}
+        self._last = np.full((n_stages, 2), np.nan)
+
+    def begin(self, trial: int, attempt: int):
+        run = (int(trial), int(attempt))
+        if run != self.run:
+            if self.current:
+                self.previous = self.current
+            self.run, self.current = run, {}
+            self._last = np.full((self.n, 2), np.nan)
+
+    def store(self, frame_index: int, match: MatchResult):
+        pos = np.where(match.accepted[:, None], np.stack([match.x_um, match.y_um], axis=1), np.nan)
+        self.current[int(frame_index)] = pos
+        self._last = np.where(match.accepted[:, None], pos, self._last)
+
+    def prediction(self, frame_index: int) -> np.ndarray:
+        before = self.previous.get(int(frame_index))
+        if before is None:
+            return self._last.copy()
+        return np.where(np.isfinite(before).all(axis=1)[:, None], before, self._last)
