@@ -1,7 +1,8 @@
 """camera_node: synthetic frames of the device tips and 10 Hz pattern matching.
 
 render: true  - on each trigger (sim/exposure from stage_node) render the frame from the tips'
-                exposure positions, publish it on camera/image_raw (sensor-data QoS), match it.
+                exposure positions, publish it on camera/image_raw (sensor-data QoS) when something
+                subscribes to it, match it.
 render: false - match every frame arriving on image_topic (a real camera driver), paired with
                 the trigger whose stamp it carries.
 Either way camera/measurement carries the positions stamped with the trigger instant; a rejected
@@ -83,7 +84,7 @@ class CameraNode(ExperimentNode):
         if img is None:
             self.get_logger().warn(f"trial {trial} frame {frame}: frame lost (drop_rate {self.p['drop_rate']})")
             return
-        if self.p["publish_images"]:
+        if self.p["publish_images"] and self.pub_image.get_subscription_count() > 0:  # 1.3 MB a frame: only if read
             self.pub_image.publish(image_msg(img, t_ns))
         self._publish({"run": meta["run"], "trial": trial, "attempt": attempt, "frame": frame}, t_ns, match)
 

@@ -223,7 +223,7 @@ class TrueStage:
         k_len = truth.u_applied.shape[1]
         k = np.clip(np.floor(t / self.dt + 1e-9).astype(int), 0, k_len - 1)
         tau = t - k * self.dt
-        x_ss = self.static_map(truth.u_applied, trial)[:, k]
+        x_ss = self.static_map(truth.u_applied[:, k], trial)  # only the steps asked for: cost flat in K
         decay = np.exp(-self.params.pole_rad_s * tau)
         return x_ss + (truth.x[:, k] - x_ss) * decay
 
