@@ -95,3 +95,20 @@ def test_array_devices_have_their_own_errors_and_each_is_itself_alone():
         alone = plant.TrueStage(1e-3, p, n_stages=1, seed=5, first_index=i)
         assert alone.stage_gain[0] == arr.stage_gain[i] and alone.stage_slope[0] == arr.stage_slope[i]
         assert alone.trial_gain(7)[0] == arr.trial_gain(7)[i]
+
+
+def test_position_at_maps_only_the_steps_it_is_asked_for_and_the_values_are_unchanged():
+    p = plant.TrueStageParams(stage_gain_spread=0.01, stage_shape_spread_per_v=0.005, wear_per_trial=1e-3)
+    st = plant.TrueStage(1e-3, p, n_stages=3, seed=2)
+    u = 4.4 + np.sin(np.arange(3)[:, None] + np.linspace(0, 40, 20_000)[None, :])
+    tr = st.run(u, 4)
+    t = np.sort(np.random.default_rng(1).uniform(0, 20.0, 300))
+    k = np.clip(np.floor(t / st.dt + 1e-9).astype(int), 0, u.shape[1] - 1)
+    x_ss = st.static_map(tr.u_applied, 4)[:, k]   # the whole trial's map, then the steps: as it was done
+    expect = x_ss + (tr.x[:, k] - x_ss) * np.exp(-p.pole_rad_s * (t - k * st.dt))
+    assert np.array_equal(st.position_at(tr, t, 4), expect)
+    calls = []
+    real = st.static_map
+    st.static_map = lambda v, trial: (calls.append(np.size(v)), real(v, trial))[1]
+    st.position_at(tr, t[:5], 4)
+    assert calls == [3 * 5]  # 5 instants of 3 devices, not the 20 000 steps of the trial

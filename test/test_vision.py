@@ -95,3 +95,137 @@ def test_bad_settings_are_clear_errors():
         r.render(np.zeros((3, 1)), noise=False)
     with pytest.raises(VisionError, match="mono"):
         Matcher(CameraParams(), np.zeros((1, 2)) + 200).match(np.zeros((10, 10, 3), np.uint8))
+
+
+# ---------------------------------------------------------------- rendering, batched
+def test_fast_antiderivative_is_bit_identical_and_erf_saturates_where_it_is_skipped():
+    from scipy.special import erf
+
+    from mems_ilc_ros.core.vision import _ERF_SATURATED_Z, SQRT2, _psi, _psi_exact
+    z = np.concatenate([np.linspace(-120, 120, 400_001), stream(0, "t").standard_normal(10_000) * 9])
+    assert np.array_equal(_psi(z), _psi_exact(z))
+    far = np.linspace(_ERF_SATURATED_Z, 300, 2_000_001)
+    assert np.all(erf(far / SQRT2) == 1.0) and np.all(erf(-far / SQRT2) == -1.0)
+
+
+@pytest.mark.parametrize("n, samples, integer_rest", [(1, 5, True), (8, 1, True), (64, 5, True), (6, 9, False)])
+def test_batched_rendering_equals_drawing_device_by_device(n, samples, integer_rest):
+    p = CameraParams()
+    rng = stream(3, "t", n)
+    if integer_rest:
+        rest = array_layout(n, p)
+    else:  # anywhere, boxes cut by the frame's border included (overlapping layouts take the other path)
+        rest = np.array([[1250.3, 30.7], [20.2, 990.1], [300.5, 300.25], [700.9, 500.5], [1000.1, 800.8],
+                         [300.5, 700.2]])
+    r = Renderer(p, rest)
+    for trial in range(3):
+        expo = rng.uniform(-8, 78, (n, 1)) + np.linspace(0.0, rng.uniform(0, 3), samples)[None, :]
+        for noise in (True, False):
+            jitter = rng.standard_normal(2) * p.jitter_um
+            boxes = r._boxes(expo, jitter)
+            from mems_ilc_ros.core.vision import _overlapping
+            assert len(boxes) and not _overlapping(boxes)
+            frames = []
+            for draw in (r._render_batched, r._render_one_by_one):
+                frame = np.zeros((p.height_px, p.width_px), np.uint8)
+                draw(frame, expo, jitter, boxes, stream(5, "noise", trial) if noise else None)
+                frames.append(frame)
+            assert np.array_equal(*frames)
+            assert frames[0].max() > 150  # the devices are there
+
+
+def test_overlapping_devices_are_drawn_together():
+    r = Renderer(CameraParams(jitter_um=0.0), np.array([[400.0, 500.0], [430.0, 505.0]]))
+    frame, _ = r.render(np.zeros((2, 1)), noise=False)
+    alone, _ = Renderer(CameraParams(jitter_um=0.0), np.array([[400.0, 500.0]])).render(np.zeros((1, 1)), noise=False)
+    assert not np.array_equal(frame, alone) and frame[495:515, 380:440].max() > 150
+
+
+def test_non_finite_exposure_is_a_clear_error():
+    r = Renderer(CameraParams(), array_layout(1, CameraParams()))
+    with pytest.raises(VisionError, match="finite"):
+        r.render(np.array([[np.nan, 1.0]]), noise=False)
+
+
+# ---------------------------------------------------------------- matching near a prediction
+def _frames(cam, n_frames, rng):
+    for f in range(n_frames):
+        x = rng.uniform(-3.0, 73.0, cam.n_stages)
+        yield x, cam.frame(x[:, None] + np.linspace(0.0, 0.4, 5)[None, :], 1, f)
+
+
+@pytest.mark.parametrize("n", [1, 16, 64])
+def test_search_near_the_prediction_equals_the_full_window_within_a_thousandth_of_the_jitter(n):
+    cam = _camera(n=n)
+    rng = stream(11, "t", n)
+    radius = cam.matcher.near_radius_um
+    for _, frame in _frames(cam, 6 if n < 64 else 3, rng):
+        full = cam.matcher.match(frame)
+        assert full.accepted.all() and not full.near.any()
+        pred = np.stack([full.x_um + rng.uniform(-0.9, 0.9, n) * radius, full.y_um + rng.uniform(-0.5, 0.5, n)], 1)
+        near = cam.matcher.match(frame, pred)
+        assert near.near.all() and near.accepted.all()
+        assert np.max(np.abs(near.x_um - full.x_um)) <= 1e-3 * cam.params.jitter_um
+        assert np.max(np.abs(near.y_um - full.y_um)) <= 1e-3 * cam.params.jitter_um
+        np.testing.assert_allclose(near.score, full.score, atol=1e-5)
+
+
+def test_a_device_that_jumps_is_found_in_the_full_window():
+    cam = _camera(n=4)
+    x = np.array([10.0, 30.0, 50.0, 70.0])
+    frame = cam.frame(np.repeat(x[:, None], 3, axis=1), 1, 0)
+    full = cam.matcher.match(frame)
+    pred = np.stack([x + [0.5, 30.0, -25.0, -3 * cam.matcher.near_radius_um], np.zeros(4)], 1)  # 3 far off
+    got = cam.matcher.match(frame, pred)
+    assert got.accepted.all() and list(got.near) == [True, False, False, False]
+    np.testing.assert_array_equal(got.x_um[1:], full.x_um[1:])  # the full-window search, as without a prediction
+    np.testing.assert_allclose(got.x_um, x, atol=0.8)
+    # a prediction just off the window's edge: the peak lies on the edge of the small window, not inside
+    off = (cam.matcher.near_radius_um + 1.5) * np.array([1, 1, 1, -1])  # (+ at 70 um: the window moves inside)
+    edge = cam.matcher.match(frame, np.stack([x + off, np.zeros(4)], 1))
+    assert edge.accepted.all() and not edge.near.any()
+    np.testing.assert_array_equal(edge.x_um, full.x_um)
+
+
+def test_no_prediction_for_a_device_means_the_full_window_and_bad_shapes_are_refused():
+    cam = _camera(n=2)
+    frame = cam.frame(np.array([[20.0], [40.0]]), 1, 0)
+    got = cam.matcher.match(frame, np.array([[np.nan, np.nan], [40.0, 0.0]]))
+    assert list(got.near) == [False, True] and got.accepted.all()
+    assert cam.matcher.match(frame, np.array([20.0, 40.0])).near.all()  # x alone
+    with pytest.raises(VisionError, match="prediction of shape"):
+        cam.matcher.match(frame, np.zeros((3, 2)))
+    out = cam.matcher.match(np.full(frame.shape, 40, np.uint8), np.array([20.0, 40.0]))
+    assert not out.accepted.any() and all("blank" in r for r in out.reasons)
+
+
+def test_the_camera_predicts_from_the_run_before_and_from_the_last_frame():
+    cam, plain = _camera(), _camera()
+    plain.predict = False
+    x = 25.0 + 9.5 * np.sin(2 * np.pi * 0.4 * np.arange(12))  # 4 Hz seen at 10 Hz: far moves between frames
+    near_flags = {}
+    for trial, attempt, offset in ((1, 1, 0.0), (1, 2, 0.3), (2, 1, 1.0)):
+        for f, xf in enumerate(x):
+            expo = np.full((1, 5), xf + offset)
+            _, m = cam.measure(expo, trial, f, attempt)
+            _, ref = plain.measure(expo, trial, f, attempt)
+            assert abs(m.x_um[0] - ref.x_um[0]) <= 1e-3 * cam.params.jitter_um
+            assert not ref.near[0]  # predict off: the full window, as before
+            near_flags[(trial, attempt, f)] = bool(m.near[0])
+    assert not near_flags[(1, 1, 0)]
+    # first run: only frames close to the last one were searched near it; later runs: every frame
+    assert sum(near_flags[(1, 1, f)] for f in range(12)) < 12
+    assert all(near_flags[(1, 2, f)] and near_flags[(2, 1, f)] for f in range(12))
+
+
+def test_a_lost_or_rejected_frame_leaves_no_prediction_behind():
+    cam = _camera(occlusion_rate=0.0)
+    for f in range(3):
+        cam.measure(np.full((1, 3), 30.0), 1, f)
+    cam.measure(np.full((1, 3), 150.0), 1, 3)  # out of view: rejected
+    assert np.isfinite(cam.memory.prediction(3)).all()  # the run before has none: the last accepted frame
+    _, m = cam.measure(np.full((1, 3), 30.5), 2, 3)  # next run, frame 3: the run before rejected it
+    assert not m.near[0] and m.accepted[0]   # and this run has no frame yet: the full window
+    _, m2 = cam.measure(np.full((1, 3), 30.5), 2, 4)  # the run before has no frame 4: this run's frame 3
+    assert m2.near[0] and m2.accepted[0]
+    assert cam.memory.previous[3][0, 0] != cam.memory.previous[3][0, 0]  # NaN kept as "no position"
