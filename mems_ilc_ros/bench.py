@@ -1,21 +1,29 @@
-"""`make bench`: speed figures measured side by side in one run (goals in brackets).
+"""`make bench`: speed figures measured side by side in one run, each with its goal and its ratio.
 
-* estimator: our KF + RTS smoother + beta search over one 2-s trial at 1 kHz against filterpy's
-  KalmanFilter forward pass alone on the same data (goal: >= 50x faster while doing more)
-* matcher: time per 1280x1024 frame with one device (goal: <= 5 ms), and rendering
-* experiment D: wall time with the core backend, through the graph in one process and with
-  one process per node; real-time factor = simulated seconds / wall seconds (goal: >= 20x in
-  one process)
-* arrays of 1, 4, 16, 64 stages in one frame: matching per frame (goal <= 50 ms at 64), estimator
-  + ILC per trial, graph real-time factor (goal: 64 stages within real time)
+* arrays of 1, 4, 16, 64 devices in one 1280x1024 frame: rendering (every device in one evaluation
+  against device by device), matching (near the prediction against the full window), how both scale
+  with the number of devices, how far the two matchings' positions are apart, and a 64-device run
+  of D in the core with and without the prediction
+* linear cost: the core's cost per simulated second for trials of 2 s to 600 s
+* estimator: KF + RTS smoother + beta search over one 2-s trial at 1 kHz against the floor of the
+  same recursion with cached gains (open-loop filter, forward pass, smoother), and filterpy's forward pass
+* experiment D: the core, the graph in one process (with and without recording the bag) and one
+  process per node; real-time factor (RTF) = simulated seconds / wall seconds
+* the graph with arrays of devices
+
+Times are the best of several repeats (wall clock). The machine may be shared: ratios taken in the
+same run are the figures to compare.
 """
 from __future__ import annotations
 
 import argparse
 import os
 import time
+from contextlib import contextmanager
 
 import numpy as np
+
+SIZES = (1, 4, 16, 64)
 
 
 def _best(fn, repeat=5, number=1):
@@ -28,11 +36,135 @@ def _best(fn, repeat=5, number=1):
     return min(times)
 
 
+def _goal(ok: bool, text: str) -> str:
+    return f"[goal {text}: {'met' if ok else 'NOT met'}]"
+
+
+def _d_path():
+    from .paper import config_dir
+    return os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")
+
+
+# ---------------------------------------------------------------- arrays: rendering and matching
+def bench_arrays(sizes=SIZES):
+    from .core.rng import stream
+    from .core.vision import Camera, CameraParams, Renderer
+
+    rows, render, render_old, match_near, match_full = [], {}, {}, {}, {}
+    worst = 0.0
+    for n in sizes:
+        cam = Camera(CameraParams(), n, seed=0)
+        r = cam.renderer
+        rng = np.random.default_rng(n)
+        expo = rng.uniform(0.0, 70.0, (n, 1)) + np.linspace(0.0, 0.3, 5)[None, :]
+        render[n] = _best(lambda: r.render(expo, stream(0, "bench")), repeat=9, number=3)
+
+        one_by_one = Renderer(cam.params, cam.rest_px, batched=False)
+        render_old[n] = _best(lambda: one_by_one.render(expo, stream(0, "bench")), repeat=5, number=2)
+        frames = [cam.frame(expo + rng.uniform(-2, 2, (n, 1)), 1, f) for f in range(3)]
+        full = [cam.matcher.match(f) for f in frames]
+        preds = [np.stack([m.x_um + rng.uniform(-4, 4, n), m.y_um + rng.uniform(-1, 1, n)], 1) for m in full]
+        near = [cam.matcher.match(f, p) for f, p in zip(frames, preds)]
+        for a, b in zip(full, near):
+            ok = a.accepted & b.accepted
+            worst = max(worst, float(np.max(np.abs(a.x_um[ok] - b.x_um[ok]), initial=0.0)))
+        match_full[n] = _best(lambda: cam.matcher.match(frames[0]), repeat=5, number=2)
+        match_near[n] = _best(lambda: cam.matcher.match(frames[0], preds[0]), repeat=9, number=3)
+        rows.append((f"{n:3d} devices: rendering a noisy frame, all devices at once", render[n] * 1e3, "ms",
+                     f"device by device {render_old[n] * 1e3:.2f} ms: {render_old[n] / render[n]:.1f}x faster "
+                     + (_goal(render[n] <= 5e-3, "<= 5 ms at 64") if n == 64 else "")))
+        rows.append((f"{n:3d} devices: matching near the prediction", match_near[n] * 1e3, "ms",
+                     f"full window {match_full[n] * 1e3:.2f} ms: {match_full[n] / match_near[n]:.1f}x faster "
+                     + (_goal(match_near[n] <= 8e-3, "<= 8 ms at 64") if n == 64 else "")))
+    if len(sizes) >= 3:
+        a, b, c = sizes[-3:]
+        for name, t in (("rendering", render), ("matching near the prediction", match_near)):
+            lo, hi = (t[b] - t[a]) / (b - a), (t[c] - t[b]) / (c - b)
+            rows.append((f"{name}: cost per added device, {b}..{c} against {a}..{b}", hi / lo, "x",
+                         f"{hi * 1e6:.0f} us against {lo * 1e6:.0f} us a device "
+                         + _goal(1 / 1.5 <= hi / lo <= 1.5, "linear: within 1.5x")))
+    jitter = CameraParams().jitter_um
+    rows.append(("matching near the prediction: max |x - full-window x|", worst, "um",
+                 f"{worst / jitter:.1e} of the jitter " + _goal(worst <= 1e-3 * jitter, "<= 1e-3 of the jitter")))
+    return rows
+
+
+@contextmanager
+def _timed_matching(log):
+    """Time every Matcher.match and count the devices found near the prediction."""
+    from .core import vision
+
+    real = vision.Matcher.match
+
+    def timed(self, frame, predicted_um=None):
+        t0 = time.perf_counter()
+        out = real(self, frame, predicted_um)
+        log["s"] += time.perf_counter() - t0
+        log["frames"] += 1
+        log["near"] += int(out.near.sum())
+        log["devices"] += len(out.near)
+        return out
+    vision.Matcher.match = timed
+    try:
+        yield log
+    finally:
+        vision.Matcher.match = real
+
+
+def bench_array_run(n=64, trials=3):
+    """A run of D with n devices in the core: matching per frame over the whole run, prediction on and off."""
+    from .core import experiment
+    from .core.params import load_experiment
+
+    params = load_experiment(_d_path(), {"seed": 0, "n_stages": n, "trials": trials})
+    real_camera = experiment.Camera
+    out = {}
+    for predict in (True, False):
+        experiment.Camera = lambda *a, **k: real_camera(*a, predict=predict, **k)
+        try:
+            with _timed_matching({"s": 0.0, "frames": 0, "near": 0, "devices": 0}) as log:
+                t0 = time.perf_counter()
+                summary = experiment.run_core(params)
+                log["wall"] = time.perf_counter() - t0
+        finally:
+            experiment.Camera = real_camera
+        out[predict] = (log, summary)
+    on, off = out[True][0], out[False][0]
+    per_on, per_off = on["s"] / on["frames"], off["s"] / off["frames"]
+    diff = max(abs(a[k] - b[k]) for a, b in zip(out[True][1]["trials"], out[False][1]["trials"])
+               for k in ("rms_100hz_um", "rms_estimator_um"))
+    return [(f"{n} devices, {trials} trials of D (core): matching per frame, whole run", per_on * 1e3, "ms",
+             f"{on['near'] / on['devices']:.0%} of the devices found near the prediction; without it "
+             f"{per_off * 1e3:.2f} ms: {per_off / per_on:.1f}x; run {off['wall']:.1f} s -> {on['wall']:.1f} s; "
+             f"figures differ by {diff:.1e} um"
+             )]
+
+
+# ---------------------------------------------------------------- linear cost in the trial's length
+def bench_trial_length(durations=(2.0, 30.0, 600.0)):
+    from .core.experiment import run_core
+    from .core.params import load_experiment
+
+    run_core(load_experiment(_d_path(), {"seed": 0, "trials": 2}))  # warm-up
+    rows, per_s = [], {}
+    for d in durations:
+        params = load_experiment(_d_path(), {"seed": 0, "trials": 2, "duration_s": d})
+        t = _best(lambda: run_core(params), repeat=3 if d <= 30 else 1)
+        per_s[d] = t / (2 * d)
+        rows.append((f"core, 2 trials of {d:g} s: cost per simulated second", per_s[d] * 1e3, "ms", ""))
+    ratio = max(per_s.values()) / min(per_s.values())
+    rows.append((f"cost per simulated second, {min(durations):g} s to {max(durations):g} s trials: max / min",
+                 ratio, "x", _goal(ratio <= 1.5, "flat within 1.5x")))
+    return rows
+
+
+# ---------------------------------------------------------------- estimator
 def bench_estimator():
     from filterpy.kalman import KalmanFilter
+    from scipy.signal import lfilter
 
     from .core import estimator as est_mod
-    from .core.estimator import Estimator, EstimatorParams
+    from .core.estimator import Estimator, EstimatorParams, forward, smooth
     from .core.plant import TrueStage, TrueStageParams, static_map
 
     st = TrueStage(1e-3, TrueStageParams(), seed=0)
@@ -43,12 +175,22 @@ def bench_estimator():
     y[0, ::100] = x[0, ::100] + 0.22 * np.random.default_rng(0).standard_normal(21)
     p = EstimatorParams(beta_correction=True)
     est = Estimator(p)
-    ours_warm = _best(lambda: est.run(u, y, 1.0), repeat=7, number=20)
+    ours_warm = _best(lambda: est.run(u, y, 1.0), repeat=9, number=20)
 
     def cold():
         est_mod._gains_cached.cache_clear()
         est.run(u, y, 1.0)
     ours_cold = _best(cold, repeat=7, number=5)
+    mask = np.isfinite(y[0])
+    mask[0] = False
+    G = est.gains_for(mask)
+    y0 = np.where(np.isfinite(y), y, 0.0)
+
+    def floor():  # the KF + RTS recursion with cached gains, at a known beta: open loop, forward, smoother
+        prior = np.zeros((1, 2001))
+        prior[:, 1:] = lfilter([est.b_unit], [1.0, -est.a_d], static_map(u), axis=1)
+        return smooth(G, forward(G, prior, y0))
+    t_floor = _best(floor, repeat=9, number=20)
     v = static_map(u)[0]
 
     def filterpy_forward():
@@ -63,49 +205,39 @@ def bench_estimator():
     fp = _best(filterpy_forward, repeat=3)
     passes = int(est.run(u, y, 1.0).passes[0])
     return [("estimator: filterpy KalmanFilter, forward pass only", fp * 1e3, "ms", ""),
+            ("estimator: floor, the KF + RTS recursion with cached gains at a known beta", t_floor * 1e3, "ms", ""),
             (f"estimator: ours, KF + RTS + beta search ({passes} passes), gains cached", ours_warm * 1e3, "ms",
-             f"{fp / ours_warm:.0f}x faster [goal >= 50x]"),
-            ("estimator: ours, same, gains computed afresh", ours_cold * 1e3, "ms", f"{fp / ours_cold:.0f}x faster")]
+             f"{ours_warm / t_floor:.1f}x the floor {_goal(ours_warm <= 1.5 * t_floor, '<= 1.5x the floor')}; "
+             f"{fp / ours_warm:.0f}x faster than filterpy's forward pass"),
+            ("estimator: ours, same, gains computed afresh", ours_cold * 1e3, "ms", f"{ours_cold / t_floor:.1f}x the floor")]
 
 
-def bench_vision():
-    from .core.rng import stream
-    from .core.vision import Camera, CameraParams
-
-    cam = Camera(CameraParams(), 1, seed=0)
-    expo = np.full((1, 5), 25.0)
-    frame = cam.frame(expo, 1, 0)
-    match = _best(lambda: cam.matcher.match(frame), repeat=7, number=20)
-    render = _best(lambda: cam.renderer.render(expo, stream(0, "bench")), repeat=7, number=10)
-    return [("matcher: one device in a 1280x1024 frame", match * 1e3, "ms", "[goal <= 5 ms]"),
-            ("renderer: one 1280x1024 frame with noise", render * 1e3, "ms", "")]
-
-
+# ---------------------------------------------------------------- experiment D through the graph
 def bench_experiment_d(processes: bool):
     from .core.experiment import run_core
     from .core.params import load_experiment
     from .graph import run_graph
-    from .paper import config_dir
 
-    path = os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")
+    path = _d_path()
     params = load_experiment(path, {"seed": 0})
     sim_s = params["ilc_node"]["trials"] * params["ilc_node"]["duration_s"]
     run_core(params)  # warm-up: imports, caches
-    t0 = time.perf_counter()
-    core = run_core(params)
-    t_core = time.perf_counter() - t0
+    t_core = _best(lambda: run_core(params), repeat=3)
     run_graph(path, params, record=False)  # warm-up of the graph in this process
     graph = run_graph(path, params, record=False)
     t_graph = graph["wall_s"]["trials"]
-    t_rec = run_graph(path, params, record=True)["wall_s"]["trials"]
+    rec = run_graph(path, params, record=True)["wall_s"]
+    t_rec = rec["trials"]
+    core = run_core(params)
     same = max(abs(a[k] - b[k]) for a, b in zip(core["trials"], graph["trials"])
                for k in ("rms_100hz_um", "rms_estimator_um"))
     rows = [("experiment D, core backend", t_core, "s", f"RTF {sim_s / t_core:.1f}x"),
-            ("experiment D, graph in one process", t_graph, "s",
-             f"RTF {sim_s / t_graph:.1f}x [goal >= 20x]; graph/core {t_graph / t_core:.2f}; max |diff| {same:.1e} um; "
-             f"plus {graph['wall_s']['startup']:.2f} s start-up"),
             ("experiment D, graph in one process, recording the bag", t_rec, "s",
-             f"RTF {sim_s / t_rec:.1f}x; with / without recording {t_rec / t_graph:.2f}")]
+             f"RTF {sim_s / t_rec:.1f}x {_goal(sim_s / t_rec >= 40, '>= 40x')}; graph/core {t_rec / t_core:.2f} "
+             f"{_goal(t_rec / t_core <= 1.5, '<= 1.5')}; plus {rec['startup']:.2f} s start-up"),
+            ("experiment D, graph in one process, no recording", t_graph, "s",
+             f"RTF {sim_s / t_graph:.1f}x; with / without recording {t_rec / t_graph:.2f}; "
+             f"max |graph - core| {same:.1e} um {_goal(same <= 1e-9, '<= 1e-9')}")]
     if processes:
         wall = run_graph(path, params, processes=True, record=False)["wall_s"]
         t_proc = wall["trials"]
@@ -115,41 +247,19 @@ def bench_experiment_d(processes: bool):
     return rows
 
 
-def bench_scaling(sizes=(1, 4, 16, 64)):
-    """Arrays of stages in one frame: matching per frame, estimator + ILC per trial, graph RTF."""
-    from .core.estimator import Estimator, EstimatorParams
-    from .core.experiment import Learner
+def bench_graph_arrays(sizes=SIZES):
+    """The graph in one process with arrays of devices: 3 trials of D."""
     from .core.params import load_experiment
-    from .core.rng import stream
-    from .core.vision import Camera, CameraParams
     from .graph import run_graph
-    from .paper import config_dir
 
-    path = os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")
+    path = _d_path()
     rows = []
     for n in sizes:
-        cam = Camera(CameraParams(), n, seed=0)
-        frame = cam.renderer.render(np.full((n, 5), 25.0), stream(0, "bench"))[0]
-        match = _best(lambda: cam.matcher.match(frame), repeat=3, number=3)
-        params = load_experiment(path, {"seed": 0})
-        for node in params.values():
-            node["n_stages"] = n
-        params["ilc_node"]["trials"] = 3
-        est = Estimator(EstimatorParams(beta_correction=True))
-        learner = Learner.from_params(params["ilc_node"], warn=lambda _m: None)
-        u = np.full((n, 2000), 4.4)
-        y = np.full((n, 2001), np.nan)
-        y[:, 100::100] = 25.0 + 0.1 * np.random.default_rng(0).standard_normal((n, 20))
-        def trial():
-            er = est.run(u, y, np.ones(n))
-            learner.learn(u, y[:, ::100], er.x_smooth)
-        per_trial = _best(trial, repeat=3, number=3)
+        params = load_experiment(path, {"seed": 0, "n_stages": n, "trials": 3})
+        sim_s = 3 * params["ilc_node"]["duration_s"]
         wall = run_graph(path, params, record=False)["wall_s"]["trials"]
-        rows.append((f"{n:3d} stages: matching one 1280x1024 frame", match * 1e3, "ms",
-                     "[goal <= 50 ms at 64]" if n == 64 else ""))
-        rows.append((f"{n:3d} stages: estimator + ILC per 2-s trial", per_trial * 1e3, "ms", ""))
-        rows.append((f"{n:3d} stages: graph, 3 trials of D", wall, "s",
-                     f"RTF {6.0 / wall:.1f}x" + (" [goal >= 1x at 64]" if n == 64 else "")))
+        rows.append((f"{n:3d} devices: graph in one process, 3 trials of D", wall, "s",
+                     f"RTF {sim_s / wall:.1f}x" + (" " + _goal(sim_s / wall >= 5, ">= 5x at 64") if n == 64 else "")))
     return rows
 
 
@@ -157,15 +267,18 @@ def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m mems_ilc_ros.bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--no-processes", action="store_true", help="skip the one-process-per-node run")
-    ap.add_argument("--no-scaling", action="store_true", help="skip the arrays-of-stages table")
+    ap.add_argument("--no-graph", action="store_true", help="skip every graph run")
+    ap.add_argument("--quick", action="store_true", help="trials of 2 s to 120 s for the linear cost (not 600 s)")
     ns = ap.parse_args(argv)
-    rows = bench_estimator() + bench_vision() + bench_experiment_d(not ns.no_processes)
-    if not ns.no_scaling:
-        rows += bench_scaling()
+    rows = bench_arrays() + bench_array_run()
+    rows += bench_trial_length((2.0, 30.0, 120.0) if ns.quick else (2.0, 30.0, 600.0))
+    rows += bench_estimator()
+    if not ns.no_graph:
+        rows += bench_experiment_d(not ns.no_processes) + bench_graph_arrays()
     width = max(len(r[0]) for r in rows)
-    print(f"{'what':<{width}}  {'time':>10}  ratio / note")
+    print(f"{'what':<{width}}  {'value':>10}     ratio, goal")
     for name, value, unit, note in rows:
-        print(f"{name:<{width}}  {value:8.3f} {unit:<2} {note}")
+        print(f"{name:<{width}}  {value:10.3f} {unit:<3} {note}")
     return 0
 
 

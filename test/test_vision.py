@@ -178,13 +178,17 @@ def test_a_device_that_jumps_is_found_in_the_full_window():
     pred = np.stack([x + [0.5, 30.0, -25.0, -3 * cam.matcher.near_radius_um], np.zeros(4)], 1)  # 3 far off
     got = cam.matcher.match(frame, pred)
     assert got.accepted.all() and list(got.near) == [True, False, False, False]
-    np.testing.assert_array_equal(got.x_um[1:], full.x_um[1:])  # the full-window search, as without a prediction
+    assert np.max(np.abs(got.x_um - full.x_um)) <= 1e-3 * cam.params.jitter_um  # found over the whole travel
     np.testing.assert_allclose(got.x_um, x, atol=0.8)
+    gone = cam.frame(np.full((4, 3), 150.0), 1, 1)  # far out of range (a neighbour's window sees it)
+    a, b = cam.matcher.match(gone, pred), cam.matcher.match(gone)
+    assert not a.accepted[0] and np.array_equal(a.accepted, b.accepted) and a.reasons[0] == b.reasons[0]
+    assert np.nanmax(np.abs(a.x_um - b.x_um)) <= 1e-3 * cam.params.jitter_um
     # a prediction just off the window's edge: the peak lies on the edge of the small window, not inside
     off = (cam.matcher.near_radius_um + 1.5) * np.array([1, 1, 1, -1])  # (+ at 70 um: the window moves inside)
     edge = cam.matcher.match(frame, np.stack([x + off, np.zeros(4)], 1))
     assert edge.accepted.all() and not edge.near.any()
-    np.testing.assert_array_equal(edge.x_um, full.x_um)
+    assert np.max(np.abs(edge.x_um - full.x_um)) <= 1e-3 * cam.params.jitter_um
 
 
 def test_no_prediction_for_a_device_means_the_full_window_and_bad_shapes_are_refused():

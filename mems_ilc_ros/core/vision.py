@@ -209,6 +209,7 @@ class Renderer:
     params: CameraParams
     rest_px: np.ndarray            # (n, 2) rest positions of the tips in px
     pattern: TipPattern = field(default_factory=TipPattern)
+    batched: bool = True           # every device in one evaluation (False: device by device, the same pixels)
 
     def __post_init__(self):
         self.params.validate()
@@ -257,7 +258,7 @@ class Renderer:
             frame = np.full((p.height_px, p.width_px), np.uint8(np.clip(np.rint(p.background_dn), 0, 255)))
         if len(boxes) == 0:
             return frame, jitter
-        if _overlapping(boxes):
+        if not self.batched or _overlapping(boxes):
             self._render_one_by_one(frame, exposure_um, jitter, boxes, rng if noise else None)
         else:
             self._render_batched(frame, exposure_um, jitter, boxes, rng if noise else None)
@@ -480,7 +481,7 @@ class Matcher:
 
     With a prediction, each device is first looked for within near_radius_um (x) and near_radius_y_um (y)
     of its predicted position; a device whose score there is low, or whose peak lies on the edge of that
-    window, is looked for in the full window.
+    window, is looked for over the whole x travel at the predicted y, and then in the full window.
     """
 
     params: CameraParams
@@ -510,6 +511,7 @@ class Matcher:
         self.template = (p.background_dn + p.pattern_dn * r._profiles([0.0], 0.0, cols, rows)).astype(np.float32)
         self._half = (int(np.ceil(self.near_radius_um / upp)) + 2, int(np.ceil(self.near_radius_y_um / upp)) + 2)
         self._near = _NearSearch(self.template, 2 * self._half[0] + 1, 2 * self._half[1] + 1)
+        self._wide = None
         self._windows = {}
 
     def full_windows(self, shape) -> np.ndarray:
@@ -546,25 +548,45 @@ class Matcher:
             if pred.shape != (n, 2):
                 raise VisionError(f"prediction of shape {pred.shape} for {n} devices")
             self._match_near(frame, pred, windows, out)
-            todo = np.flatnonzero(~out.near)
+            todo = np.flatnonzero(~out.accepted)
         for i in todo:
             self._match_full(frame, i, windows[i], out)
         return out
 
     def _match_near(self, frame, pred, windows, out):
-        p = self.params
-        upp = p.um_per_px
-        ns = self._near
+        """Small windows around the predictions; then, for the devices not found there, the whole travel
+        in x at the predicted y (one batch each). Marks what it finds; the rest is left to _match_full."""
+        upp = self.params.um_per_px
         (hx, hy), rx, ry = self._half, self.rest_px[:, 0], self.rest_px[:, 1]
         ok = np.isfinite(pred).all(axis=1)
-        ok &= (windows[:, 1] - windows[:, 0] + 1 >= ns.nx) & (windows[:, 3] - windows[:, 2] + 1 >= ns.ny)
-        idx = np.flatnonzero(ok)
+        cx = np.rint(rx + np.where(ok, pred[:, 0], 0.0) / upp).astype(np.int64) + self._tx - hx
+        cy = np.rint(ry + np.where(ok, pred[:, 1], 0.0) / upp).astype(np.int64) + self._ty - hy
+        cy = np.clip(cy, windows[:, 2], windows[:, 3] - self._near.ny + 1)
+        fits_y = windows[:, 3] - windows[:, 2] + 1 >= self._near.ny
+        ns = self._near
+        idx = np.flatnonzero(ok & fits_y & (windows[:, 1] - windows[:, 0] + 1 >= ns.nx))
+        found = self._match_windows(ns, frame, idx, np.clip(cx, windows[:, 0], windows[:, 1] - ns.nx + 1)[idx],
+                                    cy[idx], out)
+        out.near[idx[found]] = True
+        wide = self._wide_search(windows)
+        idx = np.flatnonzero(ok & fits_y & ~out.accepted & (windows[:, 1] - windows[:, 0] + 1 >= wide.nx))
+        self._match_windows(wide, frame, idx, windows[idx, 0], cy[idx], out)
+
+    def _wide_search(self, windows):
+        """The x travel of the narrowest full window, at the small window's height."""
+        nx = int((windows[:, 1] - windows[:, 0] + 1).min())
+        if self._wide is None or self._wide.nx != nx:
+            self._wide = _NearSearch(self.template, max(nx, 3), self._near.ny)
+        return self._wide
+
+    def _match_windows(self, ns, frame, idx, cx, cy, out) -> np.ndarray:
+        """NCC of devices idx over windows whose first template position is (cx, cy); fills out where the peak
+        scores at least near_min_score (and the threshold) and lies inside the window. Returns that mask."""
         if len(idx) == 0:
-            return
-        cx = np.rint(rx[idx] + pred[idx, 0] / upp).astype(np.int64) + self._tx - hx
-        cy = np.rint(ry[idx] + pred[idx, 1] / upp).astype(np.int64) + self._ty - hy
-        cx = np.clip(cx, windows[idx, 0], windows[idx, 1] - ns.nx + 1)
-        cy = np.clip(cy, windows[idx, 2], windows[idx, 3] - ns.ny + 1)
+            return np.zeros(0, bool)
+        p = self.params
+        upp = p.um_per_px
+        rx, ry = self.rest_px[:, 0], self.rest_px[:, 1]
         stack = np.empty((len(idx), ns.h, ns.w), np.uint8)
         for j, (x, y) in enumerate(zip(cx.tolist(), cy.tolist())):
             stack[j] = frame[y:y + ns.h, x:x + ns.w]
@@ -576,17 +598,16 @@ class Matcher:
         good = (score >= max(p.score_threshold, self.near_min_score))
         good &= (bx > 0) & (bx < ns.nx - 1) & (by > 0) & (by < ns.ny - 1)
         j = np.flatnonzero(good)
-        if len(j) == 0:
-            return
-        r, bx, by = res[j], bx[j], by[j]
-        dx = _parabolic_many(r[np.arange(len(j)), by, bx - 1], score[j], r[np.arange(len(j)), by, bx + 1])
-        dy = _parabolic_many(r[np.arange(len(j)), by - 1, bx], score[j], r[np.arange(len(j)), by + 1, bx])
-        i = idx[j]
-        out.x_um[i] = (cx[j] + bx + dx - self._tx - rx[i]) * upp
-        out.y_um[i] = (cy[j] + by + dy - self._ty - ry[i]) * upp
-        out.score[i] = score[j]
-        out.accepted[i] = True
-        out.near[i] = True
+        if len(j):
+            r, bx, by, k = res[j], bx[j], by[j], np.arange(len(j))
+            dx = _parabolic_many(r[k, by, bx - 1], score[j], r[k, by, bx + 1])
+            dy = _parabolic_many(r[k, by - 1, bx], score[j], r[k, by + 1, bx])
+            i = idx[j]
+            out.x_um[i] = (cx[j] + bx + dx - self._tx - rx[i]) * upp
+            out.y_um[i] = (cy[j] + by + dy - self._ty - ry[i]) * upp
+            out.score[i] = score[j]
+            out.accepted[i] = True
+        return good
 
     def _match_full(self, frame, i, window, out):
         p = self.params
