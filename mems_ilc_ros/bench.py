@@ -209,7 +209,8 @@ def bench_estimator():
             (f"estimator: ours, KF + RTS + beta search ({passes} passes), gains cached", ours_warm * 1e3, "ms",
              f"{ours_warm / t_floor:.1f}x the floor {_goal(ours_warm <= 1.5 * t_floor, '<= 1.5x the floor')}; "
              f"{fp / ours_warm:.0f}x faster than filterpy's forward pass"),
-            ("estimator: ours, same, gains computed afresh", ours_cold * 1e3, "ms", f"{ours_cold / t_floor:.1f}x the floor")]
+            ("estimator: ours, same, gains computed afresh", ours_cold * 1e3, "ms",
+             f"{ours_cold / t_floor:.1f}x the floor")]
 
 
 # ---------------------------------------------------------------- experiment D through the graph

@@ -419,10 +419,16 @@ def _parabolic_many(lm, c, rp):
     return np.where(ok, np.clip(0.5 * (lm - rp) / np.where(ok, den, -1.0), -0.5, 0.5), 0.0)
 
 
+# OpenBLAS runs a matrix product on several threads above m*n*k = 2^18; on shared cores, next to the
+# threads of a ROS executor, its spinning workers cost far more than they save: the products below
+# are cut into pieces under that size
+_BLAS_ONE_THREAD = 2 ** 18
+
+
 class _NearSearch:
     """Normalized cross-correlation (TM_CCOEFF_NORMED) of the template over small windows of many devices
     at once. The zero-mean template has rank 3 (paddle, hole and mean), so the correlation is three
-    separable passes, each a matrix product over all windows; the window sums come from one integral image.
+    separable passes, each matrix products over all windows; the window sums come from one integral image.
     """
 
     def __init__(self, template: np.ndarray, nx: int, ny: int):
@@ -434,14 +440,18 @@ class _NearSearch:
         self.nx, self.ny, self.th, self.tw = nx, ny, th, tw
         self.h, self.w = ny + th - 1, nx + tw - 1
         cols = np.zeros((rank, ny, self.h), np.float32)
-        rows = np.zeros((rank, self.w, nx), np.float32)
         for k in range(rank):
             for y in range(ny):
                 cols[k, y, y:y + th] = u[:, k] * s[k]
-            for x in range(nx):
-                rows[k, x:x + tw, x] = vt[k]
         self.cols = cols.reshape(rank * ny, self.h)
-        self.rows = rows
+        # the row pass in blocks of output columns: the same band of the Toeplitz matrix for every block
+        self.block = max(1, min(nx, int((np.sqrt((tw - 1) ** 2 + 4 * _BLAS_ONE_THREAD / ny) - (tw - 1)) / 2)))
+        bw = self.block
+        self.band = np.zeros((rank, bw + tw - 1, bw), np.float32)
+        for k in range(rank):
+            for x in range(bw):
+                self.band[k, x:x + tw, x] = vt[k]
+        self.col_block = max(1, _BLAS_ONE_THREAD // (rank * ny * self.h))
         self.rank = rank
         self.norm = float(np.sqrt(np.sum(tz * tz)))
         self.count = th * tw
@@ -449,10 +459,16 @@ class _NearSearch:
     def ncc(self, windows: np.ndarray) -> np.ndarray:
         """windows (m, h, w) uint8 -> NCC (m, ny, nx), with OpenCV's rule for a near-zero denominator."""
         m = len(windows)
-        y = np.matmul(self.cols, windows.astype(np.float32)).reshape(m, self.rank, self.ny, self.w)
-        num = y[:, 0] @ self.rows[0]
-        for k in range(1, self.rank):
-            num += y[:, k] @ self.rows[k]
+        win = windows.astype(np.float32)
+        y = np.empty((m, self.rank * self.ny, self.w), np.float32)
+        for c0 in range(0, self.w, self.col_block):
+            np.matmul(self.cols, win[:, :, c0:c0 + self.col_block], out=y[:, :, c0:c0 + self.col_block])
+        y = y.reshape(m, self.rank, self.ny, self.w)
+        num = np.zeros((m, self.ny, self.nx), np.float32)
+        for x0 in range(0, self.nx, self.block):
+            bw = min(self.block, self.nx - x0)
+            for k in range(self.rank):
+                num[:, :, x0:x0 + bw] += y[:, k, :, x0:x0 + bw + self.tw - 1] @ self.band[k, :bw + self.tw - 1, :bw]
         # exact integer sums (the 64-bit float sum is much slower in OpenCV than the 32-bit integer one)
         sdepth = cv2.CV_32S if m * self.h * self.w * 255 < 2 ** 31 else cv2.CV_64F
         s1, s2 = cv2.integral2(windows.reshape(m * self.h, self.w), sdepth=sdepth, sqdepth=cv2.CV_64F)
