@@ -317,14 +317,16 @@ class Renderer:
         fy_paddle = _box_profile(rows, (y_um + paddle[2]) / upp, (y_um + paddle[3]) / upp, s)[which]
         fy_hole = _box_profile(rows, (y_um + hole[2]) / upp, (y_um + hole[3]) / upp, s)[which]
         xs = exposure_um[dev] + jitter[0]          # (m, M)
-        box_edges = [((xs + paddle[0]) / upp, (xs + paddle[1]) / upp), ((xs + hole[0]) / upp, (xs + hole[1]) / upp)]
-        if self._integer_rest:
-            fx = _box_profiles_grid(c0, rx.astype(np.int64), box_edges, s, w)
-        else:
-            cols = ((c0[:, None] + np.arange(w)) - rx[:, None])[:, None, :]
-            fx = np.stack([_box_profile(cols, a[:, :, None], b[:, :, None], s) for a, b in box_edges], axis=1)
-        fx = _mean_over_samples(fx, axis=2)
-        fx_paddle, fx_hole = fx[:, 0], fx[:, 1]
+
+        def fx_of(g0, g1):  # (g1 - g0, 2 boxes, w): the x profiles, paddle and hole, exposure-averaged
+            x = xs[g0:g1]
+            edges = [((x + paddle[0]) / upp, (x + paddle[1]) / upp), ((x + hole[0]) / upp, (x + hole[1]) / upp)]
+            if self._integer_rest:
+                f = _box_profiles_grid(c0[g0:g1], rx[g0:g1].astype(np.int64), edges, s, w)
+            else:
+                cols = ((c0[g0:g1, None] + np.arange(w)) - rx[g0:g1, None])[:, None, :]
+                f = np.stack([_box_profile(cols, a[:, :, None], b[:, :, None], s) for a, b in edges], axis=1)
+            return _mean_over_samples(f, axis=2)
         box_list = boxes.tolist()
         if rng is not None:  # each patch's noise: a whole number of 64-bit words, in device order
             counts = [(b[2] - b[1]) * (b[4] - b[3]) for b in box_list]
@@ -336,8 +338,9 @@ class Renderer:
         for g0 in range(0, len(box_list), group):
             g1 = min(g0 + group, len(box_list))
             shape = (g1 - g0, h, w)
-            prof = np.multiply(fy_paddle[g0:g1, :, None], fx_paddle[g0:g1, None, :], out=self._buf("prof", shape))
-            prof -= np.multiply(fy_hole[g0:g1, :, None], fx_hole[g0:g1, None, :], out=self._buf("hole", shape))
+            fx = fx_of(g0, g1)  # by groups of devices, as the rest: the work arrays stay in the cache
+            prof = np.multiply(fy_paddle[g0:g1, :, None], fx[:, 0, None, :], out=self._buf("prof", shape))
+            prof -= np.multiply(fy_hole[g0:g1, :, None], fx[:, 1, None, :], out=self._buf("hole", shape))
             clean = np.multiply(prof, p.pattern_dn, out=self._buf("clean", shape, np.float32), casting="unsafe")
             clean += np.float32(p.background_dn)
             if rng is not None:
@@ -606,7 +609,8 @@ class Matcher:
         stack = np.empty((len(idx), ns.h, ns.w), np.uint8)
         for j, (x, y) in enumerate(zip(cx.tolist(), cy.tolist())):
             stack[j] = frame[y:y + ns.h, x:x + ns.w]
-        res = ns.ncc(stack)
+        # groups of devices small enough to stay in the cache: the cost stays linear in the number of devices
+        res = np.concatenate([ns.ncc(stack[g:g + 16]) for g in range(0, len(idx), 16)])
         flat = res.reshape(len(idx), -1)
         best = np.argmax(flat, axis=1)
         by, bx = np.divmod(best, ns.nx)
