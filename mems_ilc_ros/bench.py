@@ -57,10 +57,10 @@ def bench_arrays(sizes=SIZES):
         r = cam.renderer
         rng = np.random.default_rng(n)
         expo = rng.uniform(0.0, 70.0, (n, 1)) + np.linspace(0.0, 0.3, 5)[None, :]
-        render[n] = _best(lambda: r.render(expo, stream(0, "bench")), repeat=9, number=3)
+        render[n] = _best(lambda: r.render(expo, stream(0, "bench")), repeat=15, number=3)
 
         one_by_one = Renderer(cam.params, cam.rest_px, batched=False)
-        render_old[n] = _best(lambda: one_by_one.render(expo, stream(0, "bench")), repeat=5, number=2)
+        render_old[n] = _best(lambda: one_by_one.render(expo, stream(0, "bench")), repeat=9, number=2)
         frames = [cam.frame(expo + rng.uniform(-2, 2, (n, 1)), 1, f) for f in range(3)]
         full = [cam.matcher.match(f) for f in frames]
         preds = [np.stack([m.x_um + rng.uniform(-4, 4, n), m.y_um + rng.uniform(-1, 1, n)], 1) for m in full]
@@ -68,8 +68,8 @@ def bench_arrays(sizes=SIZES):
         for a, b in zip(full, near):
             ok = a.accepted & b.accepted
             worst = max(worst, float(np.max(np.abs(a.x_um[ok] - b.x_um[ok]), initial=0.0)))
-        match_full[n] = _best(lambda: cam.matcher.match(frames[0]), repeat=5, number=2)
-        match_near[n] = _best(lambda: cam.matcher.match(frames[0], preds[0]), repeat=9, number=3)
+        match_full[n] = _best(lambda: cam.matcher.match(frames[0]), repeat=9, number=2)
+        match_near[n] = _best(lambda: cam.matcher.match(frames[0], preds[0]), repeat=15, number=3)
         rows.append((f"{n:3d} devices: rendering a noisy frame, all devices at once", render[n] * 1e3, "ms",
                      f"device by device {render_old[n] * 1e3:.2f} ms: {render_old[n] / render[n]:.1f}x faster "
                      + (_goal(render[n] <= 5e-3, "<= 5 ms at 64") if n == 64 else "")))
