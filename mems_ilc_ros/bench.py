@@ -11,8 +11,8 @@
   process per node; real-time factor (RTF) = simulated seconds / wall seconds
 * the graph with arrays of devices
 
-Times are the best of several repeats (wall clock). The machine may be shared: ratios taken in the
-same run are the figures to compare.
+Times are the best of several repeats (wall clock; CPU time for the trial lengths). The machine may be
+shared: ratios taken in the same run are the figures to compare.
 """
 from __future__ import annotations
 
@@ -26,13 +26,13 @@ import numpy as np
 SIZES = (1, 4, 16, 64)
 
 
-def _best(fn, repeat=5, number=1):
+def _best(fn, repeat=5, number=1, clock=time.perf_counter):
     times = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(number):
             fn()
-        times.append((time.perf_counter() - t0) / number)
+        times.append((clock() - t0) / number)
     return min(times)
 
 
@@ -149,11 +149,12 @@ def bench_trial_length(durations=(2.0, 30.0, 600.0)):
     rows, per_s = [], {}
     for d in durations:
         params = load_experiment(_d_path(), {"seed": 0, "trials": 2, "duration_s": d})
-        t = _best(lambda: run_core(params), repeat=3 if d <= 30 else 1)
+        # CPU time of the process: a run of minutes on a shared machine sees the load change in wall time
+        t = _best(lambda: run_core(params), repeat=3 if d <= 30 else 1, clock=time.process_time)
         per_s[d] = t / (2 * d)
-        rows.append((f"core, 2 trials of {d:g} s: cost per simulated second", per_s[d] * 1e3, "ms", ""))
+        rows.append((f"core, 2 trials of {d:g} s: CPU per simulated second", per_s[d] * 1e3, "ms", ""))
     ratio = max(per_s.values()) / min(per_s.values())
-    rows.append((f"cost per simulated second, {min(durations):g} s to {max(durations):g} s trials: max / min",
+    rows.append((f"CPU per simulated second, {min(durations):g} s to {max(durations):g} s trials: max / min",
                  ratio, "x", _goal(ratio <= 1.5, "flat within 1.5x")))
     return rows
 
