@@ -494,6 +494,20 @@ class _NearSearch:
         return out
 
 
+_NEAR_SEARCHES = {}
+
+
+def _near_search(template: np.ndarray, nx: int, ny: int) -> _NearSearch:
+    """One _NearSearch per template and window size in a process (a camera made anew reuses it)."""
+    key = (template.shape, template.tobytes(), nx, ny)
+    ns = _NEAR_SEARCHES.get(key)
+    if ns is None:
+        if len(_NEAR_SEARCHES) >= 32:
+            _NEAR_SEARCHES.clear()
+        ns = _NEAR_SEARCHES[key] = _NearSearch(template, nx, ny)
+    return ns
+
+
 @dataclass
 class Matcher:
     """cv2.matchTemplate (TM_CCOEFF_NORMED) with a parabolic sub-pixel peak fit, per device.
@@ -529,7 +543,7 @@ class Matcher:
         r = Renderer(p, np.zeros((1, 2)), self.pattern)
         self.template = (p.background_dn + p.pattern_dn * r._profiles([0.0], 0.0, cols, rows)).astype(np.float32)
         self._half = (int(np.ceil(self.near_radius_um / upp)) + 2, int(np.ceil(self.near_radius_y_um / upp)) + 2)
-        self._near = _NearSearch(self.template, 2 * self._half[0] + 1, 2 * self._half[1] + 1)
+        self._near = _near_search(self.template, 2 * self._half[0] + 1, 2 * self._half[1] + 1)
         self._wide = None
         self._windows = {}
 
@@ -595,7 +609,7 @@ class Matcher:
         """The x travel of the narrowest full window, at the small window's height."""
         nx = int((windows[:, 1] - windows[:, 0] + 1).min())
         if self._wide is None or self._wide.nx != nx:
-            self._wide = _NearSearch(self.template, max(nx, 3), self._near.ny)
+            self._wide = _near_search(self.template, max(nx, 3), self._near.ny)
         return self._wide
 
     def _match_windows(self, ns, frame, idx, cx, cy, out) -> np.ndarray:
