@@ -357,7 +357,12 @@ def cmd_identify(ns) -> int:
     floats = lambda text: tuple(float(v) for v in text.split(","))  # noqa: E731
     tests = idf.Tests(n_ramps=ns.ramps, order=ns.order, offsets_v=floats(ns.offsets_v),
                       frequencies_hz=floats(ns.frequencies_hz), ramp_s=ns.ramp_s, record_s=ns.record_s)
-    ident = idf.identify(params, tests, progress=lambda line: print(line, file=sys.stderr))
+    from .progress import Progress
+    with Progress(tests.n_ramps + len(tests.offsets_v), "identify") as bar:  # one report per ramp and offset
+        def progress(line):
+            bar.echo(line, file=sys.stderr)
+            bar.advance()
+        ident = idf.identify(params, tests, progress=progress)
     idf.compare(ident, params)
     os.makedirs(ns.out, exist_ok=True)
     model_path = ns.model or os.path.join(ns.out, "model.yaml")
