@@ -279,6 +279,7 @@ class TrialCycle:
         self.beta_last = None
         self._resume = None
         self._out = []
+        self._recorder_present = False  # a recorder publishes on the graph (a property of the graph, not of a run)
         self._clear()
 
     # ---- bookkeeping
@@ -295,7 +296,6 @@ class TrialCycle:
         self.play_boot = None
         self.sent_boot = None
         self.started_at = None
-        self._recorder_present = False
 
     @property
     def key(self) -> TrialId:
