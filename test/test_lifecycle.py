@@ -2,6 +2,7 @@
 closed bag or an error saying it is not; signals; the run directory; the nodes end with mems-ilc."""
 import json
 import os
+import re
 import signal
 import stat
 import subprocess
@@ -360,8 +361,9 @@ def test_sigkill_of_mems_ilc_ends_every_node_it_started(tmp_path, experiments_di
         c.kill()
     proc.wait()
     assert not alive, f"still running {took:.1f} s after SIGKILL of mems-ilc: {alive}"
-    for name in ("stage_node", "ilc_node", "trial_recorder"):  # each took its clean shut-down path
-        assert "stopping: signal 15" in (out / "logs" / f"{name}.log").read_text()
+    for name in ("stage_node", "ilc_node", "trial_recorder"):  # each took its clean shut-down path: the
+        log = (out / "logs" / f"{name}.log").read_text()          # death signal, or the parent watch if first
+        assert re.search(r"stopping: (signal 15|parent process \d+ exited)", log), log
     assert (out / "bag" / "metadata.yaml").exists()  # the recorder closed its bag
 
 
