@@ -127,3 +127,20 @@ def test_a_run_killed_mid_experiment_leaves_an_open_bag(tmp_path, experiments_di
     assert [t["trial"] for t in partial["trials"]] == [t["trial"] for t in done]  # the bag holds all of them
     for a, b in zip(partial["trials"], done):
         assert abs(a["rms_100hz_um"] - b["rms_100hz_um"]) <= 1e-9
+
+
+def test_the_interlock_counts_in_the_summary_equal_the_bags(recorded):
+    """summary.json's interlock_clipped per trial is what the stage reported in the bag for that trial
+    (stage/trial_done `clipped`), attempt by attempt."""
+    d, _, summary = recorded
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+    done = {}
+    with AnyReader([d / "bag"], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        conns = [c for c in reader.connections if c.topic == "/stage/trial_done"]
+        for conn, _t, raw in reader.messages(connections=conns):
+            v = {kv.key: kv.value for kv in reader.deserialize(raw, conn.msgtype).values}
+            done[(int(v["trial"]), int(v["attempt"]))] = int(v["clipped"])
+    assert summary["trials"]
+    for t in summary["trials"]:
+        assert t["interlock_clipped"] == done[(t["trial"], t["attempts"])]
