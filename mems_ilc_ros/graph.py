@@ -445,12 +445,16 @@ class GraphRun:
         if time.monotonic() - d.last_progress > stall:
             raise GraphError(f"no trial completed for {stall:.0f} s; ilc_node says: {d.status!r}")
 
-    def _catch_up(self, timeout_s) -> bool:
-        """Spin until the recorder confirms every trial the driver has seen (or timeout_s passes)."""
+    def _catch_up(self, timeout_s, both: bool = False) -> bool:
+        """Spin until the recorder confirms every trial the driver has seen (or timeout_s passes); with
+        both, also until the driver has the metrics of every trial the recorder has (a run stopped by a
+        signal: summary.json then holds what the bag holds)."""
         end = time.monotonic() + timeout_s
-        while self.driver.recorded_metrics < len(self.driver.records) and time.monotonic() < end:
+        d = self.driver
+        while (d.recorded_metrics < len(d.records) or (both and d.recorded_metrics > len(d.records))) \
+                and time.monotonic() < end:
             self.executor.spin_once(timeout_sec=0.02)
-        return self.driver.recorded_metrics >= len(self.driver.records)
+        return d.recorded_metrics >= len(d.records)
 
     def summary(self) -> dict:
         """The completed trials so far, as summary.json holds them (the same dict as the core runner's)."""
@@ -491,7 +495,7 @@ class GraphRun:
         self._closed = True
         if self.record and self.driver is not None and self.executor is not None:
             try:
-                self._catch_up(self.CATCH_UP_S if self.processes else 2.0)
+                self._catch_up(self.CATCH_UP_S if self.processes else 2.0, both=True)
             except Exception as exc:  # noqa: BLE001 - an in-process node's callback failed; shut down anyway
                 self.problems.append(f"at shut-down: {one_line(exc)}")
         if self.executor is not None:

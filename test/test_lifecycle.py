@@ -267,7 +267,7 @@ def test_ilc_reset_from_another_process_is_refused_and_the_run_goes_on(tmp_path,
         wait_trials(proc, 2)
         res = call(ex, node.create_client(Trigger, "ilc/reset"), Trigger.Request())
         assert not res.success and "commands_need_tag" in res.message
-        wait_trials(proc, 2)  # it goes on
+        wait_trials(proc, 4)  # it goes on (a line or two may have been on their way during the call)
         proc.send_signal(signal.SIGINT)
         rc, _stdout, err = finish(proc, timeout=60)
     finally:
@@ -277,7 +277,7 @@ def test_ilc_reset_from_another_process_is_refused_and_the_run_goes_on(tmp_path,
     assert rc == 130, err
     s = summary_of(out)
     done = assert_consecutive(s)
-    assert len(done) >= 4 and "error" not in s and s["refused"]["ilc_tag_service_call"] == 1
+    assert len(done) >= 6 and "error" not in s and s["refused"]["ilc_tag_service_call"] == 1
     assert bag_trials(out) == done
 
 
