@@ -1,6 +1,7 @@
 """How a run ends: every way leaves summary.json, a non-zero exit code, one line for the user, and a
 closed bag or an error saying it is not; signals; the run directory; the nodes end with mems-ilc."""
 import json
+import itertools
 import os
 import re
 import signal
@@ -94,6 +95,17 @@ def one_line_error(err, *words):
     for w in words:
         assert w in lines[0], lines[0]
     return lines[0]
+
+
+_DOMAINS = itertools.count()
+
+
+@pytest.fixture(autouse=True)
+def own_domain(monkeypatch):
+    """Each test's runs on a ROS domain of their own (100-159 on worker 0, 160-219 on worker 1): a node
+    that one test's ending left behind for a moment cannot reach the next test's run."""
+    worker = int("".join(ch for ch in os.environ.get("PYTEST_XDIST_WORKER", "gw0") if ch.isdigit()) or 0)
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(100 + 60 * (worker % 2) + next(_DOMAINS) % 60))
 
 
 def ros_node(name):
