@@ -303,11 +303,18 @@ def test_trials_lowered_mid_run_ends_where_ilc_node_ends(tmp_path, experiments_d
     ctx, node, ex = ros_node("lab_user")
     try:
         wait_trials(proc, 2)
+        client = node.create_client(SetParameters, "/ilc_node/set_parameters")
+
+        def set_trials(n):
+            return call(ex, client, SetParameters.Request(parameters=[Parameter(name="trials", value=ParameterValue(
+                type=ParameterType.PARAMETER_INTEGER, integer_value=n))])).results[0]
         target = 6
-        req = SetParameters.Request(parameters=[Parameter(name="trials", value=ParameterValue(
-            type=ParameterType.PARAMETER_INTEGER, integer_value=target))])
-        res = call(ex, node.create_client(SetParameters, "/ilc_node/set_parameters"), req)
-        assert res.results[0].successful, res.results[0].reason
+        res = set_trials(target)
+        if not res.successful:  # a fast run may be past trial 6 already: refused with how many are done
+            done = int(re.search(r"below the (\d+) trials already done", res.reason).group(1))
+            target = done + 4
+            res = set_trials(target)
+        assert res.successful, res.reason
         rc, stdout, err = finish(proc, timeout=60)
     finally:
         ex.shutdown()
@@ -317,7 +324,7 @@ def test_trials_lowered_mid_run_ends_where_ilc_node_ends(tmp_path, experiments_d
     s = summary_of(out)
     assert assert_consecutive(s) == list(range(1, target + 1)) and "error" not in s
     assert bag_trials(out) == list(range(1, target + 1))
-    assert f"trial   {target}/{target}" in stdout  # the progress shows the new total
+    assert f"trial {target:3d}/{target}" in stdout  # the progress shows the new total
 
 
 # ---- signals
