@@ -102,10 +102,13 @@ _DOMAINS = itertools.count()
 
 @pytest.fixture(autouse=True)
 def own_domain(monkeypatch):
-    """Each test's runs on a ROS domain of their own (100-159 on worker 0, 160-219 on worker 1): a node
-    that one test's ending left behind for a moment cannot reach the next test's run."""
+    """Each test's runs on a ROS domain of their own, taken in turn from nine per worker above the suite's
+    base (MEMS_ILC_TEST_DOMAIN_BASE + 2..10 on worker 0, + 11..19 on worker 1): a node that one test's
+    ending left behind for a moment cannot reach the next test's run, and two suites with bases 20 apart
+    never share a domain."""
     worker = int("".join(ch for ch in os.environ.get("PYTEST_XDIST_WORKER", "gw0") if ch.isdigit()) or 0)
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(100 + 60 * (worker % 2) + next(_DOMAINS) % 60))
+    base = int(os.environ.get("MEMS_ILC_TEST_DOMAIN_BASE", "40"))
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(base + 2 + 9 * (worker % 2) + next(_DOMAINS) % 9))
 
 
 def ros_node(name):
