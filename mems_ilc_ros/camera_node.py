@@ -1,21 +1,24 @@
-"""camera_node: synthetic frames of the device tips and 10 Hz pattern matching.
+"""camera_node: the device tips' positions from frames, by pattern matching at the camera rate.
 
-render: true  - on each trigger (sim/exposure from stage_node) render the frame from the tips'
-                exposure positions, publish it on camera/image_raw (sensor-data QoS) when something
-                subscribes to it, match it.
-render: false - match every frame arriving on image_topic (a real camera driver), paired with
-                the trigger whose stamp it carries.
+frame_source render - on each trigger (sim/exposure from stage_node) render the frame from the tips'
+                      exposure positions, publish it on camera/image_raw (sensor-data QoS) when
+                      something subscribes to it, match it.
+frame_source topic  - match every frame a camera driver publishes on image_topic (mono8, mono16,
+                      rgb8 or bgr8), paired with a trigger of stage/camera_trigger by stamp (within
+                      pair_tolerance_s of the trigger instant plus pair_offset_s) or by sequence
+                      (core/vision.TriggerPairing); what cannot be paired, or is paired twice, is counted.
 Either way camera/measurement carries the positions stamped with the trigger instant; a rejected
-match is published with position NaN, never as a position.
+match is published with position NaN, never as a position. camera/status carries the counts.
 """
 from __future__ import annotations
 
-from collections import Counter, OrderedDict
+from collections import Counter
 
 import numpy as np
 
 from . import diagnostics, wire
 from .core.build import camera_from_params
+from .core.vision import PAIR_COUNTS, TriggerPairing
 from .node_common import ExperimentNode, run_node
 
 
@@ -27,16 +30,44 @@ class CameraNode(ExperimentNode):
         self.camera = camera_from_params(self.p)
         self.pub_meas = wire.publisher(self, "camera/measurement")
         self.pub_image = wire.publisher(self, "camera/image_raw")
-        self._triggers = OrderedDict()  # stamp_ns -> meta, for frames from a real camera
-        self.refused = Counter()        # messages without the run's tag, by topic
+        self.pub_status = wire.publisher(self, "camera/status")
+        self.refused = Counter()        # messages without the run's tag, by topic; frames in other encodings
+        self.pairing = self._pairing()
         wire.subscribe(self, "sim/exposure", self._on_exposure)
-        if not self.p["render"]:  # match a real camera's frames, paired with the triggers (read at start-up)
+        if self.p["frame_source"] == "topic":  # a camera driver's frames, paired with the triggers
             wire.subscribe(self, "stage/camera_trigger", self._on_trigger)
-            wire.subscribe(self, "camera/image_raw", self._on_image, topic=self.p["image_topic"])
+            wire.subscribe(self, "camera/frames", self._on_image, topic=self.p["image_topic"])
         self.frames = 0
         self.rejected = 0
+        self._status_sent = None
+        self._odd_sent = (0,) * (len(PAIR_COUNTS) - 1)
         self.plots = diagnostics.PlotStreams(self, "plot/measurement")
-        diagnostics.of(self, lambda: {"frames": self.frames, "rejected": self.rejected})
+        diagnostics.of(self, self.counts)
+        self.create_timer(0.5, self._publish_status)
+
+    def _pairing(self) -> TriggerPairing:
+        p = self.p
+        return TriggerPairing(p["pairing"], int(round(1e9 / p["camera_rate_hz"])),
+                              int(round(p["duration_s"] * p["camera_rate_hz"])),
+                              tolerance_ns=int(round(p["pair_tolerance_s"] * 1e9)),
+                              offset_ns=int(round(p["pair_offset_s"] * 1e9)))
+
+    def counts(self) -> dict:
+        """What the node did and refused, as values: camera/status, /diagnostics."""
+        out = {"frames": self.frames, "rejected": self.rejected}
+        out.update({f"pair_{k}": v for k, v in self.pairing.counts.items()})
+        out.update({f"refused_{k}": v for k, v in sorted(self.refused.items())})
+        return out
+
+    def _publish_status(self):
+        values = self.counts()
+        if values == self._status_sent:
+            return
+        self._status_sent = values
+        bad = any(v for k, v in values.items() if k.startswith("refused_") or k in (
+            "pair_frames_unpaired", "pair_frames_doubled", "pair_triggers_without_frame"))
+        self.pub_status.publish(wire.status_msg("camera_node", wire.WARN if bad else wire.OK,
+                                                self.p["frame_source"], values, key=self.key))
 
     def params_changed(self):
         self.camera = camera_from_params(self.p)
@@ -51,7 +82,7 @@ class CameraNode(ExperimentNode):
         self.plots.publish("plot/measurement", [t_ns], np.where(match.accepted, match.x_um, np.nan)[:, None])
 
     def _on_exposure(self, msg):
-        if not self.p["render"]:
+        if self.p["frame_source"] != "render":
             return
         try:
             meta, x_um = wire.parse_series(msg, wire.UM, key=self.key)
@@ -78,22 +109,26 @@ class CameraNode(ExperimentNode):
         except wire.WireError:
             self.refused["tag_stage/camera_trigger"] += 1
             return
-        self._triggers[t_ns] = meta
-        while len(self._triggers) > 1000:
-            self._triggers.popitem(last=False)
+        self._match_pairs(self.pairing.trigger(meta, t_ns))
 
     def _on_image(self, msg):
-        t_ns = wire.stamp_ns(msg.header.stamp)
-        meta = self._triggers.get(t_ns)
-        if meta is None:
-            self.get_logger().warn(f"frame stamped {t_ns} ns matches no camera trigger: dropped")
-            return
         try:
             img = wire.image_array(msg)
         except wire.WireError as exc:
-            self.get_logger().error(f"bad image: {exc}")
+            self.refused["encoding"] += 1
+            self.get_logger().error(f"frame refused: {exc}")
+            self._publish_status()
             return
-        self._publish(meta, t_ns, self.camera.matcher.match(img))
+        self._match_pairs(self.pairing.frame(wire.stamp_ns(msg.header.stamp), img))
+
+    def _match_pairs(self, pairs):
+        for pair in pairs:
+            meta = {k: pair.meta[k] for k in ("run", "trial", "attempt", "frame") if k in pair.meta}
+            self._publish(meta, pair.t_ns, self.camera.matcher.match(pair.frame))
+        odd = tuple(self.pairing.counts[k] for k in PAIR_COUNTS if k != "paired")
+        if odd != self._odd_sent:  # at once when something could not be paired; the rest on the timer
+            self._odd_sent = odd
+            self._publish_status()
 
 
 def main(args=None):

@@ -381,6 +381,12 @@ def cmd_identify(ns) -> int:
     return 0
 
 
+def _camera_commands(sub):
+    """mems-ilc template and calibrate (camera_tools.py): a real camera's template and image scale."""
+    from . import camera_tools
+    camera_tools.add_commands(sub)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="mems-ilc", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -442,6 +448,7 @@ def main(argv=None) -> int:
     idn.add_argument("--ramp-s", type=float, default=Tests.ramp_s, help="length of one ramp (s)")
     idn.add_argument("--record-s", type=float, default=Tests.record_s, help="frames fitted per sine test (s)")
     idn.set_defaults(func=cmd_identify)
+    _camera_commands(sub)
     ns = ap.parse_args(argv)
     if getattr(ns, "processes", False) and ns.backend != "graph":
         ap.error("--processes needs --backend graph")

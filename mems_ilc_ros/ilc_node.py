@@ -38,7 +38,8 @@ class IlcNode(ExperimentNode):
         for name, decode in (("stage/ground_truth", self._truth), ("stage/applied_voltage", self._applied),
                              ("camera/measurement", self._frame), ("estimator/estimate", self._estimate),
                              ("estimator/beta", self._beta), ("stage/trial_done", self._done),
-                             ("stage/status", self._stage_status), ("trial_recorder/status", self._recorder)):
+                             ("stage/status", self._stage_status), ("trial_recorder/status", self._recorder),
+                             ("camera/status", self._camera_status)):
             wire.subscribe(self, name, self._handler(name, decode))
         self.create_service(Trigger, "ilc/start", self._service(tc.Start))
         self.create_service(Trigger, "ilc/reset", self._service(tc.Reset))
@@ -100,6 +101,16 @@ class IlcNode(ExperimentNode):
         key = wire.trial_key(v) if "run" in v and "trial" in v else None
         limits = (float(v["v_min_v"]), float(v["v_max_v"])) if "v_max_v" in v else None
         return tc.StageStatus(now, v.get("boot"), v.get("state", ""), key, limits, v.get("refused", ""))
+
+    CAMERA_COUNTS = ("pair_frames_unpaired", "pair_frames_doubled", "pair_triggers_without_frame", "refused_encoding")
+
+    def _camera_status(self, msg, now):
+        """The camera's frames it could not pair or decode, cumulative: refused_camera_* of the metrics."""
+        v = wire.status_values(msg, key=self.key)
+        for name in self.CAMERA_COUNTS:
+            if int(v.get(name, 0)):
+                self.cycle.counts["camera_" + name.split("_", 1)[1]] = int(v[name])
+        return None
 
     def _recorder(self, msg, now):
         v = wire.status_values(msg, key=self.key)

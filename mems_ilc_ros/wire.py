@@ -93,13 +93,17 @@ def _topics():
         ("stage/applied_voltage", F, S, S, "stage_node", ("estimator_node", "ilc_node"), "u(k) as applied (V)"),
         ("stage/ground_truth", F, S, S, "stage_node", ("ilc_node",), "the simulated device's x at f_g (m)"),
         ("stage/camera_trigger", Header, S, S, "stage_node", (),
-         "trigger instants (stamp), frame ids; read by camera_node with render: false"),
+         "trigger instants (stamp), frame ids; read by camera_node with frame_source: topic"),
         ("sim/exposure", F, S, S, "stage_node", ("camera_node",), "tip positions over each exposure (m)"),
         ("stage/trial_done", D, S, S, "stage_node", ("estimator_node", "ilc_node"), "a trial played, interlock counts"),
         ("stage/status", D, ST, ST, "stage_node", ("ilc_node", "driver"), "state, limits, refused counts, boot"),
         ("camera/measurement", JointState, S, S, "camera_node", ("estimator_node", "ilc_node"),
          "matched positions (m, NaN: rejected) and scores at the trigger stamps"),
         ("camera/image_raw", Image, SENSOR_QOS, SENSOR_QOS, "camera_node", (), "rendered frames (mono8)"),
+        ("camera/frames", Image, SENSOR_QOS, SENSOR_QOS, "camera driver", ("camera_node",),
+         "a camera's frames (mono8, mono16, rgb8, bgr8; its own clock's stamps); read with frame_source: topic"),
+        ("camera/status", D, ST, ST, "camera_node", ("ilc_node",),
+         "frames matched, rejected; pairing counts (frames unpaired, doubled, triggers without frame)"),
         ("estimator/estimate", F, S, S, "estimator_node", ("ilc_node",), "x(k|K_f) at f_i (m), eq. 18-19"),
         ("estimator/beta", F, S, S, "estimator_node", ("ilc_node",), "beta per stage (eq. 21) and its flags"),
         ("estimator/mean_residual", F, S, S, "estimator_node", (), "mean residual of eq. 20 (m)"),
@@ -115,8 +119,8 @@ def _topics():
         ("plot/measurement", J, P, P, "camera_node", (), "matched x at f_c (NaN: rejected), one per frame"),
     ]
     # the recorder records every topic but the frames (record_images), its own status and /diagnostics
-    return {r[0]: Topic(*r, recorded=r[0] not in ("camera/image_raw", "trial_recorder/status", "/diagnostics"))
-            for r in rows}
+    unrecorded = ("camera/image_raw", "camera/frames", "trial_recorder/status", "/diagnostics")
+    return {r[0]: Topic(*r, recorded=r[0] not in unrecorded) for r in rows}
 
 
 TOPICS = _topics()
@@ -465,26 +469,33 @@ def metrics_key(values: dict) -> TrialId:
 
 
 # ---- images (camera/image_raw)
-def image_msg(frame: np.ndarray, t_ns: int, frame_id: str = "camera"):
+def image_msg(frame: np.ndarray, t_ns: int, frame_id: str = "camera", encoding: str = "mono8"):
+    """A frame as sensor_msgs/Image: (H, W) uint8 mono8 or uint16 mono16 (little-endian), (H, W, 3)
+    uint8 rgb8 or bgr8."""
     from sensor_msgs.msg import Image
+    from .core.vision import ENCODINGS
+    channels, dtype = ENCODINGS[encoding]
+    frame = np.ascontiguousarray(frame, dtype=np.dtype(dtype).newbyteorder("<"))
+    if frame.shape[2:] != ((channels,) if channels > 1 else ()) or frame.ndim != (3 if channels > 1 else 2):
+        raise WireError(f"a {encoding} frame needs shape (H, W{', 3' if channels > 1 else ''}), got {frame.shape}")
     msg = Image()
     set_stamp(msg.header.stamp, t_ns)
     msg.header.frame_id = frame_id
-    msg.height, msg.width = frame.shape
-    msg.encoding = "mono8"
+    msg.height, msg.width = frame.shape[:2]
+    msg.encoding = encoding
     msg.is_bigendian = 0
-    msg.step = frame.shape[1]
+    msg.step = frame.shape[1] * channels * frame.itemsize
     msg.data = frame.tobytes()
     return msg
 
 
 def image_array(msg) -> np.ndarray:
-    if msg.encoding not in ("mono8", "8UC1"):
-        raise WireError(f"image encoding {msg.encoding!r} is not mono8")
-    data = np.frombuffer(msg.data, dtype=np.uint8)
-    if msg.step < msg.width or data.size < msg.step * msg.height:
-        raise WireError("image data shorter than height x step")
-    return data[:msg.step * msg.height].reshape(msg.height, msg.step)[:, :msg.width]
+    """The matcher's gray (uint8 (H, W)) of an Image in mono8, mono16, rgb8 or bgr8; WireError otherwise."""
+    from .core.vision import VisionError, gray_frame
+    try:
+        return gray_frame(msg.data, msg.height, msg.width, msg.step, msg.encoding, bool(msg.is_bigendian))
+    except VisionError as exc:
+        raise WireError(str(exc)) from None
 
 
 def _qos_text(q) -> str:

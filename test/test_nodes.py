@@ -167,7 +167,7 @@ def test_camera_renders_matches_and_stamps_with_the_trigger(ros):
 def test_camera_matches_frames_from_another_driver(tmp_path):
     from mems_ilc_ros.camera_node import CameraNode
     from mems_ilc_ros.wire import image_msg
-    p = small_params(camera_node__render=False, camera_node__image_topic="driver/image")
+    p = small_params(camera_node__frame_source="topic", camera_node__image_topic="driver/image")
     with RosHarness(tmp_path, p) as h:
         h.add(CameraNode(context=h.context))
         peer = h.node("peer")

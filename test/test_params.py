@@ -172,7 +172,7 @@ def test_every_declared_parameter_is_live_or_read_only_and_the_table_names_only_
         for name in ("v_max_v", "seed", "n_stages", "control_rate_hz", "duration_s", "auth_key_file"):
             assert read_only(node, name)
             assert read_only_reason(node, name).startswith(f"{name} is read-only while the node runs (")
-    for node, name in (("camera_node", "width_px"), ("camera_node", "render"), ("camera_node", "image_topic"),
+    for node, name in (("camera_node", "width_px"), ("camera_node", "frame_source"), ("camera_node", "image_topic"),
                        ("trial_recorder", "bag_path"), ("ilc_node", "state_file")):
         assert read_only(node, name)
     for node, name in (("stage_node", "real_time_factor"), ("stage_node", "wear_per_trial"),

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from .estimator import Estimator, EstimatorParams
 from .params import from_schema
-from .vision import Camera, CameraParams
+from .vision import Camera, CameraParams, CutTemplate
 
 
 def camera_from_params(p: dict) -> Camera:
     cp = from_schema(CameraParams, p)
-    return Camera(cp, p["n_stages"], p["seed"])
+    template = CutTemplate.load(p["template_file"]) if p.get("template_file") else None
+    return Camera(cp, p["n_stages"], p["seed"], template=template)
 
 
 def estimator_from_params(p: dict) -> Estimator:

@@ -168,9 +168,20 @@ CAMERA = [
     _p("search_margin_um", 4.0, "extra search margin along x and lateral window", positive=True),
     _p("drop_rate", 0.0, "fault injection: fraction of frames lost", min=0.0, max=1.0),
     _p("occlusion_rate", 0.0, "fault injection: fraction of frames with the tips hidden", min=0.0, max=1.0),
-    _p("render", True, "render synthetic frames from the stage's exposure positions"),
+    _p("frame_source", "render", "render: synthetic frames from the stage's exposure positions (sim/exposure); "
+       "topic: a camera driver's sensor_msgs/Image frames on image_topic, paired with stage/camera_trigger",
+       choices=("render", "topic")),
     _p("publish_images", True, "publish rendered frames on camera/image_raw"),
-    _p("image_topic", "camera/image_raw", "frames to match when render is false"),
+    _p("image_topic", "camera/frames", "frame_source topic: the camera driver's image topic"),
+    _p("pairing", "stamp", "frame_source topic: stamp pairs a frame with the trigger within pair_tolerance_s of "
+       "its stamp (minus pair_offset_s); sequence pairs the n-th frame of a train with the n-th trigger",
+       choices=("stamp", "sequence")),
+    _p("pair_tolerance_s", 0.02, "stamp pairing: largest |frame stamp - pair_offset_s - trigger instant|; "
+       "below half the frame period", positive=True, max=1.0),
+    _p("pair_offset_s", 0.0, "stamp pairing: the camera's stamp minus the trigger instant, as known (latency, "
+       "clock offset)", min=-10.0, max=10.0),
+    _p("template_file", "", "the matcher's template cut from a camera frame (mems-ilc template); empty: the "
+       "synthetic tip's"),
 ]
 
 ESTIMATOR = [
@@ -278,7 +289,11 @@ WHY_FIXED = {
     "record": "the recorder is part of the graph or not from the start",
     "record_images": "the recorded topics are subscribed when the node starts",
     "publish_plot_streams": "the recorded topics are subscribed when the node starts",
-    "render": "the frame source is subscribed when the node starts",
+    "frame_source": "the frame source is subscribed when the node starts",
+    "pairing": "the pairing of frames and triggers is set up when the node starts",
+    "pair_tolerance_s": "the pairing of frames and triggers is set up when the node starts",
+    "pair_offset_s": "the pairing of frames and triggers is set up when the node starts",
+    "template_file": "the template is loaded when the node starts",
     "image_topic": "the frame source is subscribed when the node starts",
     "width_px": "the frame size and the array layout are fixed when the node starts",
     "height_px": "the frame size and the array layout are fixed when the node starts",
@@ -366,6 +381,9 @@ def rules_reason(node: str, values: dict) -> str | None:
     if node == "camera_node" and not values["travel_max_um"] > values["travel_min_um"]:
         return (f"travel_max_um ({values['travel_max_um']}) must exceed travel_min_um "
                 f"({values['travel_min_um']})")
+    if node == "camera_node" and not values["pair_tolerance_s"] < 0.5 / values["camera_rate_hz"]:
+        return (f"pair_tolerance_s ({values['pair_tolerance_s']}) must be below half the frame period "
+                f"({0.5 / values['camera_rate_hz']:g} s), or a frame could pair with two triggers")
     if node == "estimator_node" and not values["beta_min"] < 1.0 < values["beta_max"]:
         return f"need beta_min < 1 < beta_max, got beta_min {values['beta_min']}, beta_max {values['beta_max']}"
     return None

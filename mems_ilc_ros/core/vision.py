@@ -511,11 +511,29 @@ class Matcher:
     near_radius_um: float = 5.0      # bound on the move from the predicted position, x
     near_radius_y_um: float = 1.5    # and y (scene jitter)
     near_min_score: float = 0.7      # a peak found near the prediction counts only from this score on
+    cut: "CutTemplate | None" = None  # a template cut from a camera's frame (else the synthetic tip's)
 
     def __post_init__(self):
         if not (self.near_radius_um > 0 and self.near_radius_y_um > 0 and 0 < self.near_min_score < 1):
             raise VisionError("near_radius_um, near_radius_y_um must be > 0 and near_min_score in (0, 1)")
         self.rest_px = np.atleast_2d(np.asarray(self.rest_px, dtype=float))
+        p = self.params
+        upp = p.um_per_px
+        if self.cut is not None:
+            self._use_cut()
+        else:
+            self._synthetic_template()
+        self._half = (int(np.ceil(self.near_radius_um / upp)) + 2, int(np.ceil(self.near_radius_y_um / upp)) + 2)
+        self._near = _near_search(self.template, 2 * self._half[0] + 1, 2 * self._half[1] + 1)
+        self._wide = None
+        self._windows = {}
+
+    def _use_cut(self):
+        """The cut template; its top-left pixel is the origin, and rest_px says where it sits at rest."""
+        self.template = self.cut.template
+        self._tx = self._ty = 0
+
+    def _synthetic_template(self):
         p = self.params
         upp = p.um_per_px
         x0, x1, y0, y1 = self.pattern.extent_um()
@@ -529,10 +547,6 @@ class Matcher:
         rows = np.arange(h) + self._ty
         r = Renderer(p, np.zeros((1, 2)), self.pattern)
         self.template = (p.background_dn + p.pattern_dn * r._profiles([0.0], 0.0, cols, rows)).astype(np.float32)
-        self._half = (int(np.ceil(self.near_radius_um / upp)) + 2, int(np.ceil(self.near_radius_y_um / upp)) + 2)
-        self._near = _near_search(self.template, 2 * self._half[0] + 1, 2 * self._half[1] + 1)
-        self._wide = None
-        self._windows = {}
 
     def full_windows(self, shape) -> np.ndarray:
         """(n, 4) int: lx0, lx1, ly0, ly1, the range of template top-left positions searched per device."""
@@ -670,11 +684,16 @@ class Camera:
     render_noise: bool = True
 
     predict: bool = True   # search near the positions of the previous trial's (or this trial's previous) frame
+    template: "CutTemplate | None" = None  # match with a template cut from a camera's frame
 
     def __post_init__(self):
         self.rest_px = array_layout(self.n_stages, self.params)
         self.renderer = Renderer(self.params, self.rest_px)
-        self.matcher = Matcher(self.params, self.rest_px)
+        if self.template is None:
+            self.matcher = Matcher(self.params, self.rest_px)
+        else:  # the first device where the cut says; the others at the layout's pitch from it
+            rest = self.rest_px - self.rest_px[0] + self.template.rest_px(self.params.um_per_px)
+            self.matcher = Matcher(self.params, rest, cut=self.template)
         self.memory = PositionMemory(self.n_stages)
 
     @staticmethod
@@ -758,3 +777,239 @@ class PositionMemory:
         if before is None:
             return self._last.copy()
         return np.where(np.isfinite(before).all(axis=1)[:, None], before, self._last)
+
+
+# ---- a real camera's frames: encodings, a template cut from a frame, the image scale
+
+ENCODINGS = {"mono8": (1, np.uint8), "mono16": (1, np.uint16), "rgb8": (3, np.uint8), "bgr8": (3, np.uint8)}
+# ITU-R BT.601 luma weights (per mille), as OpenCV's RGB2GRAY uses them
+_LUMA_PER_MILLE = {"rgb8": (299, 587, 114), "bgr8": (114, 587, 299)}
+
+
+def gray_frame(data, height: int, width: int, step: int, encoding: str, bigendian: bool = False) -> np.ndarray:
+    """A camera frame (sensor_msgs/Image fields) as the matcher's gray: uint8 (height, width).
+
+    mono8 as it is; mono16 scaled to 0..255 (v * 255 / 65535, rounded); rgb8 and bgr8 by the BT.601
+    luma weights (0.299 R + 0.587 G + 0.114 B, rounded). Anything else is a VisionError.
+    """
+    if encoding not in ENCODINGS:
+        raise VisionError(f"image encoding {encoding!r} is not one of {', '.join(ENCODINGS)}")
+    channels, dtype = ENCODINGS[encoding]
+    row_bytes = width * channels * np.dtype(dtype).itemsize
+    raw = np.frombuffer(data, dtype=np.uint8)
+    if height < 1 or width < 1 or step < row_bytes or raw.size < step * height:
+        raise VisionError(f"{encoding} image data ({raw.size} bytes, step {step}) shorter than "
+                          f"{height} rows of {row_bytes} bytes")
+    rows = raw[:step * height].reshape(height, step)[:, :row_bytes]
+    if encoding == "mono8":
+        return rows
+    if encoding == "mono16":
+        v = np.ascontiguousarray(rows).view(">u2" if bigendian else "<u2").astype(np.uint32)
+        return ((v * 255 + 32767) // 65535).astype(np.uint8)
+    w = np.asarray(_LUMA_PER_MILLE[encoding], dtype=np.uint32)
+    rgb = rows.reshape(height, width, 3).astype(np.uint32)
+    return ((rgb @ w + 500) // 1000).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class CutTemplate:
+    """The matcher's template cut from a camera's frame: gray levels (h, w), where its top-left pixel
+    sat in that frame (origin_px: column, row) and where the tip was then (x_um from its rest position)."""
+
+    template: np.ndarray
+    origin_px: tuple
+    x_um: float = 0.0
+    source: str = ""
+
+    def rest_px(self, um_per_px: float) -> np.ndarray:
+        """The template's top-left pixel (column, row) with the tip at rest."""
+        return np.array([self.origin_px[0] - self.x_um / um_per_px, self.origin_px[1]], dtype=float)
+
+    def save(self, path: str):
+        with open(path, "wb") as f:  # a file object: np.savez keeps the name as given
+            np.savez(f, template=self.template.astype(np.float32), origin_px=np.asarray(self.origin_px, float),
+                     x_um=float(self.x_um), source=str(self.source))
+
+    @classmethod
+    def load(cls, path: str) -> "CutTemplate":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                t, origin = z["template"].astype(np.float32), tuple(float(v) for v in z["origin_px"])
+                x_um, source = float(z["x_um"]), str(z["source"])
+        except (OSError, KeyError, ValueError) as exc:
+            raise VisionError(f"template file {path}: not a template written by mems-ilc template ({exc})") from None
+        _check_template(t, path)
+        return cls(t, origin, x_um, source)
+
+
+def _check_template(t: np.ndarray, what: str):
+    if t.ndim != 2 or min(t.shape) < 5:
+        raise VisionError(f"{what}: a template needs at least 5 x 5 pixels, got shape {t.shape}")
+    if not np.isfinite(t).all() or float(t.std()) < 1e-3:
+        raise VisionError(f"{what}: the template is flat (nothing to match)")
+
+
+def cut_template(gray: np.ndarray, roi, x_um: float = 0.0, source: str = "") -> CutTemplate:
+    """The region roi = (x, y, w, h) px of a gray frame in which the tip is at x_um."""
+    x, y, w, h = (int(v) for v in roi)
+    if x < 0 or y < 0 or w < 1 or h < 1 or x + w > gray.shape[1] or y + h > gray.shape[0]:
+        raise VisionError(f"ROI {x},{y},{w},{h} (x,y,w,h) does not lie inside the {gray.shape[1]}x{gray.shape[0]} frame")
+    t = gray[y:y + h, x:x + w].astype(np.float32)
+    _check_template(t, f"ROI {x},{y},{w},{h}")
+    return CutTemplate(t, (float(x), float(y)), float(x_um), source)
+
+
+def locate_px(gray: np.ndarray, template: np.ndarray) -> tuple:
+    """(column, row) of the template's top-left pixel at its best match over the whole frame (sub-pixel),
+    and the score."""
+    res = cv2.matchTemplate(gray.astype(np.float32), template.astype(np.float32), cv2.TM_CCOEFF_NORMED)
+    res = np.nan_to_num(res, nan=-1.0, posinf=-1.0, neginf=-1.0)
+    _, score, _, (bx, by) = cv2.minMaxLoc(res)
+    if not (0 < bx < res.shape[1] - 1 and 0 < by < res.shape[0] - 1):
+        raise VisionError("the template's best match lies on the frame's edge")
+    dx = _parabolic(res[by, bx - 1], res[by, bx], res[by, bx + 1])
+    dy = _parabolic(res[by - 1, bx], res[by, bx], res[by + 1, bx])
+    return (bx + dx, by + dy), float(score)
+
+
+def calibrate_um_per_px(frame_a: np.ndarray, frame_b: np.ndarray, template: np.ndarray, distance_um: float,
+                        min_score: float = 0.5) -> dict:
+    """The image scale from two frames of the target a known distance apart along x (a stage moved
+    by a micrometer screw or an interferometer-read step): distance_um / |column shift|."""
+    (xa, ya), sa = locate_px(frame_a, template)
+    (xb, yb), sb = locate_px(frame_b, template)
+    if min(sa, sb) < min_score:
+        raise VisionError(f"the template matches the frames with scores {sa:.3f} and {sb:.3f} (below {min_score})")
+    shift = xb - xa
+    if abs(shift) < 2.0:
+        raise VisionError(f"the target moved {shift:.2f} px between the frames: too little to scale from")
+    return {"um_per_px": abs(float(distance_um)) / abs(shift), "shift_px": float(shift),
+            "lateral_px": float(yb - ya), "scores": (sa, sb)}
+
+
+# ---- pairing a camera's frames (stamped by its own clock) with the trigger instants
+
+PAIRINGS = ("stamp", "sequence")
+# what TriggerPairing counts: pairs made, frames paired with no trigger, frames that would pair with a
+# trigger already paired (or with two), triggers that no frame came for
+PAIR_COUNTS = ("paired", "frames_unpaired", "frames_doubled", "triggers_without_frame")
+
+
+@dataclass
+class Pair:
+    meta: dict      # the trigger's (run, trial, attempt, frame)
+    t_ns: int       # the trigger instant (the measurement's stamp)
+    frame: object   # what came with the frame (its image)
+
+
+class TriggerPairing:
+    """Frames paired with camera triggers, by stamp or by sequence.
+
+    stamp:    a frame stamped t (the camera's clock) pairs with the trigger at s when
+              |t - (s + offset_ns)| <= tolerance_ns. A frame may come before its trigger: it waits
+              until a later trigger shows that its own will not come.
+    sequence: the n-th frame of a train pairs with the n-th trigger of the train. Trains of triggers
+              are the (run, trial, attempt) of their meta; a camera's frames are numbered by their
+              stamps, n = round((t - t_first) / period_ns), and a frame whose n would be past
+              frames_per_train starts the next train. The i-th frame train pairs with the i-th trigger train.
+    counts: PAIR_COUNTS, cumulative.
+    """
+
+    def __init__(self, mode: str, period_ns: int, frames_per_train: int, tolerance_ns: int = 0,
+                 offset_ns: int = 0, keep: int = 1000):
+        if mode not in PAIRINGS:
+            raise VisionError(f"pairing must be one of {', '.join(PAIRINGS)}, got {mode!r}")
+        self.mode, self.period_ns, self.per_train = mode, int(period_ns), int(frames_per_train)
+        self.tol, self.offset, self.keep = int(tolerance_ns), int(offset_ns), int(keep)
+        self.counts = {k: 0 for k in PAIR_COUNTS}
+        self._triggers = []          # stamp: [expected camera stamp, meta, t_ns, used], in arrival order
+        self._pending = []           # frames waiting: stamp (t, frame); sequence (train, n, frame)
+        self._last_frame_t = None    # stamp: the newest frame's stamp
+        self._ftrain, self._ft0 = -1, None
+        self._ttrains, self._tkeys = {}, {}   # sequence: train index -> [[meta, t_ns, used]], key -> index
+
+    def trigger(self, meta: dict, t_ns: int) -> list:
+        if self.mode == "stamp":
+            self._triggers.append([int(t_ns) + self.offset, meta, int(t_ns), False])
+            return self._stamp_pending()
+        key = (meta.get("run"), meta.get("trial"), meta.get("attempt", "1"))
+        if key not in self._tkeys:
+            self._tkeys[key] = len(self._tkeys)
+            self._ttrains[self._tkeys[key]] = []
+            self._close_trains()
+            while len(self._ttrains) > 64:  # a camera that sends nothing: the oldest trains go, counted
+                self.counts["triggers_without_frame"] += sum(not tr[-1] for tr in self._ttrains.pop(min(self._ttrains)))
+        self._ttrains[self._tkeys[key]].append([meta, int(t_ns), False])
+        return self._sequence_pending()
+
+    def frame(self, t_ns: int, frame) -> list:
+        if self.mode == "stamp":
+            self._pending.append((int(t_ns), frame))
+            self._last_frame_t = int(t_ns) if self._last_frame_t is None else max(self._last_frame_t, int(t_ns))
+            return self._stamp_pending()
+        n = None if self._ft0 is None else int(round((int(t_ns) - self._ft0) / self.period_ns))
+        if n is None or not 0 <= n < self.per_train:
+            self._ftrain, self._ft0, n = self._ftrain + 1, int(t_ns), 0
+            self._close_trains()
+        self._pending.append((self._ftrain, n, frame))
+        return self._sequence_pending()
+
+    def _use(self, trig, meta, t_ns, frame, out):
+        """Pair frame with trig (a list whose last item is its used flag) unless it is paired already."""
+        if trig[-1]:
+            self.counts["frames_doubled"] += 1
+            return
+        trig[-1] = True
+        self.counts["paired"] += 1
+        out.append(Pair(meta, t_ns, frame))
+
+    def _stamp_pending(self) -> list:
+        out, waiting = [], []
+        latest = self._triggers[-1][0] if self._triggers else None
+        for t, frame in self._pending:
+            near = [tr for tr in self._triggers if abs(t - tr[0]) <= self.tol]
+            if len(near) > 1:
+                self.counts["frames_doubled"] += 1
+            elif near:
+                self._use(near[0], near[0][1], near[0][2], frame, out)
+            elif latest is not None and latest > t + self.tol:  # triggers come in order: its own is not coming
+                self.counts["frames_unpaired"] += 1
+            else:
+                waiting.append((t, frame))
+        self._pending = waiting[-self.keep:]
+        self.counts["frames_unpaired"] += len(waiting) - len(self._pending)
+        self._expire_triggers()
+        return out
+
+    def _expire_triggers(self):
+        """Triggers that no frame can pair with any more (a newer frame is past them), and the oldest
+        beyond keep; those never paired are counted."""
+        seen = self._last_frame_t
+        keep = []
+        for tr in self._triggers:
+            if seen is not None and tr[0] < seen - self.tol:
+                self.counts["triggers_without_frame"] += not tr[-1]
+            else:
+                keep.append(tr)
+        drop, self._triggers = keep[:-self.keep], keep[-self.keep:]
+        self.counts["triggers_without_frame"] += sum(not tr[-1] for tr in drop)
+
+    def _sequence_pending(self) -> list:
+        out, waiting = [], []
+        for train, n, frame in self._pending:
+            trigs = self._ttrains.get(train)
+            if trigs is not None and n < len(trigs):
+                self._use(trigs[n], trigs[n][0], trigs[n][1], frame, out)
+            elif train + 1 in self._ttrains or (trigs is None and train < min(self._ttrains, default=train + 1)):
+                self.counts["frames_unpaired"] += 1    # its train's triggers are complete (or long gone)
+            else:
+                waiting.append((train, n, frame))
+        self._pending = waiting[-self.keep:]
+        self.counts["frames_unpaired"] += len(waiting) - len(self._pending)
+        return out
+
+    def _close_trains(self):
+        """Trigger trains that both streams have moved past: their triggers without a frame are counted."""
+        for i in sorted(self._ttrains):
+            if i < self._ftrain and i + 1 in self._ttrains and not any(p[0] <= i for p in self._pending):
+                self.counts["triggers_without_frame"] += sum(not tr[-1] for tr in self._ttrains.pop(i))

@@ -1,0 +1,167 @@
+"""A stand-in for a lab's camera driver: what a real camera would see of the simulated stage.
+
+It reads what the simulated stage publishes for the renderer (sim/exposure: the tips' positions over
+each exposure), draws its own picture of the tips (a dark disc on a beam, in colour, on a lit
+background: nothing like the renderer's bright paddle on black), and publishes it as rgb8 on
+camera/frames, stamped by its own clock: the trigger instant plus a fixed offset and a jitter.
+camera_node with frame_source topic matches these frames against a template cut from them
+(mems-ilc template) and pairs them with stage/camera_trigger, exactly as it would a real camera's.
+
+It lives in the package, not in test/, because the README's comparison (`python -m
+mems_ilc_ros.standin_camera`) runs it as well as the tests do, and because a lab can drive its
+camera_node settings (pairing, template, scale) against it before the camera is connected.
+Its settings are a dataclass, not ROS parameters: it is an instrument, not a node of an experiment.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from rclpy.node import Node
+from scipy.special import erf
+
+from . import wire
+from .core.rng import stream
+
+
+@dataclass(frozen=True)
+class StandinSettings:
+    width_px: int = 384
+    height_px: int = 128
+    um_per_px: float = 0.35
+    rest_px: tuple = (120.0, 61.0)     # (column, row) of the disc's centre with the tip at rest
+    offset_s: float = 0.004            # its stamp minus the trigger instant
+    stamp_jitter_s: float = 0.0007     # std of the stamp's jitter (clipped to 3 std)
+    scene_jitter_um: float = 0.22      # std of a common offset of the scene per frame (vibration), x and y
+    noise_dn: float = 2.0              # pixel noise per channel
+    blur_px: float = 1.2               # edge softness
+    seed: int = 0
+
+    def tip_roi(self, margin_px: int = 8) -> tuple:
+        """(x, y, w, h) of the tip at rest: the disc, its bright dot and a piece of the beam."""
+        r = int(np.ceil(5.0 / self.um_per_px)) + margin_px
+        cx, cy = int(round(self.rest_px[0])), int(round(self.rest_px[1]))
+        return cx - 2 * r, cy - r, 3 * r, 2 * r
+
+
+def _edge(d_um, soft_um):
+    """0 outside, 1 inside: d_um the signed distance into the shape, smoothed over soft_um."""
+    return 0.5 * (1.0 + erf(d_um / (np.sqrt(2.0) * soft_um)))
+
+
+def draw(s: StandinSettings, exposure_um, rng: np.random.Generator) -> np.ndarray:
+    """rgb8 frame (H, W, 3) of the tips at the exposure positions exposure_um (n, M), um from rest;
+    device i sits 40 px below device i - 1."""
+    upp = s.um_per_px
+    exposure_um = np.atleast_2d(np.asarray(exposure_um, dtype=float))
+    jitter = rng.standard_normal(2) * s.scene_jitter_um
+    ys, xs = np.mgrid[0:s.height_px, 0:s.width_px].astype(float)
+    lit = np.stack([175.0 - 40.0 * xs / s.width_px, np.full_like(xs, 150.0), 110.0 + 40.0 * ys / s.height_px], -1)
+    dark, dot = np.zeros(xs.shape), np.zeros(xs.shape)
+    soft, half = s.blur_px * upp, int(np.ceil(12.0 / upp))
+    for i, samples in enumerate(exposure_um):
+        row = int(round(s.rest_px[1])) + 40 * i
+        band = slice(max(row - half, 0), max(row + half, 0))   # the rows the device can darken
+        for x_um in samples:  # motion blur: the mean over the exposure
+            cx = (xs[band] - s.rest_px[0]) * upp - x_um - jitter[0]   # um right of the disc's centre
+            cy = (ys[band] - row) * upp - jitter[1]
+            disc = _edge(5.0 - np.hypot(cx, cy), soft)
+            beam = _edge(1.6 - np.abs(cy), soft) * _edge(-cx, soft)
+            dark[band] += np.maximum(disc, beam) / len(samples)
+            dot[band] += np.exp(-((cx - 1.8) ** 2 + cy ** 2) / (2 * 1.1 ** 2)) * disc / len(samples)
+    img = lit * (1.0 - dark[..., None] * np.array([0.78, 0.62, 0.45])) + dot[..., None] * np.array([70.0, 95.0, 30.0])
+    img += rng.standard_normal(img.shape) * s.noise_dn
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def stamp_ns(s: StandinSettings, trigger_ns: int, rng: np.random.Generator) -> int:
+    """The camera's stamp of the frame triggered at trigger_ns: its own clock's offset and jitter."""
+    jitter = float(np.clip(rng.standard_normal(), -3.0, 3.0)) * s.stamp_jitter_s
+    return int(trigger_ns + round((s.offset_s + jitter) * 1e9))
+
+
+class StandinCamera(Node):
+    """Publishes draw()'s frame on camera/frames for every sim/exposure message."""
+
+    def __init__(self, settings: StandinSettings, key: bytes | None = None, **kwargs):
+        super().__init__("standin_camera", **kwargs)
+        self.s, self.key, self.frames, self.refused = settings, key, 0, 0
+        self.pub = wire.publisher(self, "camera/frames")
+        self.sub = wire.subscribe(self, "sim/exposure", self._on_exposure)
+
+    def connected(self) -> bool:
+        return self.pub.get_subscription_count() > 0 and self.sub.get_publisher_count() > 0
+
+    def _on_exposure(self, msg):
+        try:
+            meta, x_um = wire.parse_series(msg, wire.UM, key=self.key)
+            trial, frame = wire.meta_int(meta, "trial"), wire.meta_int(meta, "frame")
+            trigger = wire.meta_int(meta, "t0_ns") + int(round(frame * 1e9 / wire.meta_float(meta, "rate_hz")))
+        except wire.WireError:
+            self.refused += 1
+            return
+        rng = stream(self.s.seed, "standin-camera", trial, frame, int(meta.get("attempt", 1)))
+        img = draw(self.s, x_um, rng)
+        self.pub.publish(wire.image_msg(img, stamp_ns(self.s, trigger, rng), "standin_camera", "rgb8"))
+        self.frames += 1
+
+
+def write_bag(path: str, frames, topic: str = "camera/frames", encoding: str = "rgb8"):
+    """An MCAP bag of frames [(t_ns, array)] on topic, as a camera driver's recording holds them."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    Image, Header, Time = (ts.types[n] for n in ("sensor_msgs/msg/Image", "std_msgs/msg/Header",
+                                                  "builtin_interfaces/msg/Time"))
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conn = w.add_connection("/" + topic.lstrip("/"), Image.__msgtype__, typestore=ts)
+        for t_ns, img in frames:
+            m = wire.image_msg(img, t_ns, "standin_camera", encoding)
+            sec, nsec = divmod(int(t_ns), 1_000_000_000)
+            msg = Image(header=Header(stamp=Time(sec=sec, nanosec=nsec), frame_id=m.header.frame_id),
+                        height=m.height, width=m.width, encoding=m.encoding, is_bigendian=0, step=m.step,
+                        data=np.frombuffer(bytes(m.data), np.uint8))
+            w.write(conn, int(t_ns), ts.serialize_cdr(msg, Image.__msgtype__))
+
+
+def rest_frames(s: StandinSettings, count: int = 3) -> list:
+    """[(t_ns, rgb8 frame)] of the tips at rest, 0.1 s apart (what the camera sees at 0 V)."""
+    return [(1_000_000_000 + k * 100_000_000, draw(s, np.zeros((1, 5)), stream(s.seed, "standin-rest", k)))
+            for k in range(count)]
+
+
+@dataclass
+class StandinRun:
+    """Experiment params run through the graph with the stand-in camera feeding camera_node."""
+
+    params: dict
+    settings: StandinSettings
+    template_file: str
+    domain_id: int | None = None
+    camera: dict = field(default_factory=dict)   # more camera_node parameters (pairing, ...)
+
+    def run(self, run_dir: str) -> dict:
+        from .graph import GraphError, GraphRun
+        params = {k: dict(v) for k, v in self.params.items()}
+        params["camera_node"].update(frame_source="topic", image_topic="camera/frames",
+                                     template_file=os.path.abspath(self.template_file), **self.camera)
+        g = GraphRun(params, run_dir=run_dir, domain_id=self.domain_id, record=False)
+        try:
+            g.start()
+            cam = StandinCamera(self.settings, key=g.key, context=g.ctx)
+            g.nodes.insert(0, cam)      # destroyed with the graph's nodes
+            g.executor.add_node(cam)
+            end = time.monotonic() + 20.0
+            while not cam.connected() and time.monotonic() < end:
+                g.executor.spin_once(timeout_sec=0.05)
+            if not cam.connected():
+                raise GraphError("the stand-in camera did not connect to camera_node and stage_node")
+            summary = g.play()
+            summary["standin_frames"] = cam.frames
+        finally:
+            problems = g.close()
+        if problems:
+            raise GraphError("; ".join(problems))
+        return summary
