@@ -14,6 +14,8 @@ Its settings are a dataclass, not ROS parameters: it is an instrument, not a nod
 """
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -165,3 +167,92 @@ class StandinRun:
         if problems:
             raise GraphError("; ".join(problems))
         return summary
+
+
+FIGURES = ("rms_100hz_um", "rms_estimator_um", "beta")
+
+
+def standin_template(s: StandinSettings, out_dir: str, frames: int = 20) -> str:
+    """The template cut from the stand-in's frames at rest (a bag of them) by `mems-ilc template`."""
+    from .cli import main as cli_main
+    bag, path = os.path.join(out_dir, "rest_frames_bag"), os.path.join(out_dir, "standin_template.npz")
+    write_bag(bag, rest_frames(s, frames))
+    if cli_main(["template", bag, "--roi", ",".join(map(str, s.tip_roi())), "--frames", str(frames),
+                 "--out", path]) != 0:
+        raise RuntimeError("mems-ilc template failed")
+    return path
+
+
+def experiment(config: str, seed: int, s: StandinSettings, trials: int | None = None) -> dict:
+    """The experiment's params with the stand-in's frame size (the rendered path uses the same)."""
+    from .core.params import load_experiment
+    p = load_experiment(config, {"seed": seed})
+    p["camera_node"].update(width_px=s.width_px, height_px=s.height_px, um_per_px=s.um_per_px)
+    if trials:
+        p["ilc_node"]["trials"] = trials
+    return p
+
+
+def compare(config: str, seeds, out_dir: str, trials: int | None = None, domain_id: int | None = None) -> dict:
+    """The experiment rendered (core) and through the graph with the stand-in camera, seed by seed."""
+    from .core.runner import run_core
+    os.makedirs(out_dir, exist_ok=True)
+    template = standin_template(StandinSettings(), out_dir)
+    rows = []
+    for seed in seeds:
+        s = StandinSettings(seed=seed)
+        rendered = run_core(experiment(config, seed, s, trials))
+        standin = StandinRun(experiment(config, seed, s, trials), s, template, domain_id).run(
+            os.path.join(out_dir, f"standin_seed{seed}"))
+        rows.append({"seed": seed, "rendered": [t["rms_100hz_um"] for t in rendered["trials"]],
+                     "standin": [t["rms_100hz_um"] for t in standin["trials"]],
+                     **{f"rendered_{k}": rendered["final"][k] for k in FIGURES},
+                     **{f"standin_{k}": standin["final"][k] for k in FIGURES},
+                     "standin_refused": standin.get("refused", {})})
+    out = {"config": config, "seeds": list(seeds), "rows": rows}
+    for k in FIGURES:
+        for path in ("rendered", "standin"):
+            v = np.array([r[f"{path}_{k}"] for r in rows])
+            out[f"{path}_{k}_mean"], out[f"{path}_{k}_std"] = float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
+    with open(os.path.join(out_dir, "standin_comparison.json"), "w") as f:
+        json.dump(out, f, indent=1)
+    plot(out, os.path.join(out_dir, "standin_comparison.png"))
+    return out
+
+
+def plot(out: dict, path: str):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i, r in enumerate(out["rows"]):
+        j = np.arange(1, len(r["rendered"]) + 1)
+        ax.semilogy(j, r["rendered"], color="C0", alpha=0.6, label="rendered frames" if i == 0 else None)
+        ax.semilogy(j, r["standin"], color="C3", alpha=0.6, ls="--", label="stand-in camera (rgb8, own clock, "
+                    "cut template)" if i == 0 else None)
+    ax.set_xlabel("trial")
+    ax.set_ylabel("total RMS error at 100 Hz (um)")
+    ax.set_title(f"{os.path.basename(out['config'])}: {len(out['rows'])} seeds")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="an experiment with rendered frames beside the stand-in camera")
+    ap.add_argument("--config", default=os.path.join("config", "experiments", "paper_d_sine4hz_kf_beta.yaml"))
+    ap.add_argument("--seeds", default="0,1,2,3,4")
+    ap.add_argument("--trials", type=int, default=None)
+    ap.add_argument("--out", required=True)
+    ns = ap.parse_args(argv)
+    out = compare(ns.config, [int(v) for v in ns.seeds.split(",")], ns.out, ns.trials)
+    for k in FIGURES:
+        print(f"{k:18s} rendered {out[f'rendered_{k}_mean']:.4f} +- {out[f'rendered_{k}_std']:.4f}   "
+              f"stand-in {out[f'standin_{k}_mean']:.4f} +- {out[f'standin_{k}_std']:.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
