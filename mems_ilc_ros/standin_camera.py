@@ -169,7 +169,7 @@ class StandinRun:
         return summary
 
 
-FIGURES = ("rms_100hz_um", "rms_estimator_um", "beta")
+FIGURES = ("rms_100hz_um", "rms_estimator_um", "beta")  # of the final trial; last5: rms_100hz_um, last 5 trials
 
 
 def standin_template(s: StandinSettings, out_dir: str, frames: int = 20) -> str:
@@ -193,11 +193,12 @@ def experiment(config: str, seed: int, s: StandinSettings, trials: int | None = 
     return p
 
 
-def compare(config: str, seeds, out_dir: str, trials: int | None = None, domain_id: int | None = None) -> dict:
+def compare(config: str, seeds, out_dir: str, trials: int | None = None, domain_id: int | None = None,
+            rest_frames: int = 20) -> dict:
     """The experiment rendered (core) and through the graph with the stand-in camera, seed by seed."""
     from .core.runner import run_core
     os.makedirs(out_dir, exist_ok=True)
-    template = standin_template(StandinSettings(), out_dir)
+    template = standin_template(StandinSettings(), out_dir, rest_frames)
     rows = []
     for seed in seeds:
         s = StandinSettings(seed=seed)
@@ -208,12 +209,15 @@ def compare(config: str, seeds, out_dir: str, trials: int | None = None, domain_
                      "standin": [t["rms_100hz_um"] for t in standin["trials"]],
                      **{f"rendered_{k}": rendered["final"][k] for k in FIGURES},
                      **{f"standin_{k}": standin["final"][k] for k in FIGURES},
+                     "rendered_last5": float(np.mean([t["rms_100hz_um"] for t in rendered["trials"][-5:]])),
+                     "standin_last5": float(np.mean([t["rms_100hz_um"] for t in standin["trials"][-5:]])),
                      "standin_refused": standin.get("refused", {})})
-    out = {"config": config, "seeds": list(seeds), "rows": rows}
-    for k in FIGURES:
+    out = {"config": config, "seeds": list(seeds), "rest_frames": rest_frames, "rows": rows}
+    for k in FIGURES + ("last5",):
         for path in ("rendered", "standin"):
             v = np.array([r[f"{path}_{k}"] for r in rows])
-            out[f"{path}_{k}_mean"], out[f"{path}_{k}_std"] = float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
+            out[f"{path}_{k}_mean"] = float(v.mean())
+            out[f"{path}_{k}_std"] = float(v.std(ddof=1)) if len(v) > 1 else 0.0
     with open(os.path.join(out_dir, "standin_comparison.json"), "w") as f:
         json.dump(out, f, indent=1)
     plot(out, os.path.join(out_dir, "standin_comparison.png"))
@@ -245,10 +249,11 @@ def main(argv=None):
     ap.add_argument("--config", default=os.path.join("config", "experiments", "paper_d_sine4hz_kf_beta.yaml"))
     ap.add_argument("--seeds", default="0,1,2,3,4")
     ap.add_argument("--trials", type=int, default=None)
+    ap.add_argument("--rest-frames", type=int, default=20, help="frames at rest the template's place is averaged over")
     ap.add_argument("--out", required=True)
     ns = ap.parse_args(argv)
-    out = compare(ns.config, [int(v) for v in ns.seeds.split(",")], ns.out, ns.trials)
-    for k in FIGURES:
+    out = compare(ns.config, [int(v) for v in ns.seeds.split(",")], ns.out, ns.trials, rest_frames=ns.rest_frames)
+    for k in FIGURES + ("last5",):
         print(f"{k:18s} rendered {out[f'rendered_{k}_mean']:.4f} +- {out[f'rendered_{k}_std']:.4f}   "
               f"stand-in {out[f'standin_{k}_mean']:.4f} +- {out[f'standin_{k}_std']:.4f}")
     return 0

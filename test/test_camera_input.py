@@ -122,7 +122,8 @@ def test_template_cut_from_a_bag_or_a_png_and_loaded_by_camera_node(tmp_path, ca
     assert len(err) == 2 and "does not lie inside the 384x128 frame" in err[0] and "/camera/frames" in err[1]
     assert not os.path.exists(tmp_path / "c.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a template")
-    p = dict(defaults("camera_node"), width_px=s.width_px, height_px=s.height_px, template_file=str(tmp_path / "junk.npz"))
+    p = dict(defaults("camera_node"), width_px=s.width_px, height_px=s.height_px,
+             template_file=str(tmp_path / "junk.npz"))
     with pytest.raises(VisionError, match="not a template written by mems-ilc template"):
         camera_from_params(p)
 
@@ -206,11 +207,12 @@ def test_camera_node_pairs_a_jittered_driver_and_reports_what_it_could_not(tmp_p
 
 
 # ---------------------------------------------------------------- D through the graph with the stand-in
-# D's final total RMS over seeds 0-5 (README, Real camera input, 384x128 frames): rendered 0.284 +- 0.035 um,
-# stand-in 0.290 +- 0.040 um (standard deviation over the seeds); one seed's two paths differed by at most
-# 0.018 um, its betas by at most 0.006. The tolerances are twice the seed spread: a broken template, scale
-# or pairing costs far more (an unlearnt trial 3 is at 11 um).
-FINAL_RMS_TOLERANCE_UM = 0.07
+# Measured over seeds 0-9 (README, Real camera input; 384x128 frames): the total RMS at 100 Hz averaged
+# over D's last 5 trials is 0.300 +- 0.021 um rendered and 0.303 +- 0.011 um with the stand-in camera (std
+# over the seeds); one seed's two paths differ by 0.004 +- 0.024 um (at most 0.052), their final betas by
+# -0.0026 +- 0.003 (at most 0.0063). The tolerances are about three standard deviations of that difference;
+# a broken template, scale or pairing costs far more (an unlearnt trial 3 is at 11 um).
+LAST5_RMS_TOLERANCE_UM = 0.075
 BETA_TOLERANCE = 0.012
 
 
@@ -222,9 +224,9 @@ def test_experiment_d_with_the_standin_camera_agrees_with_the_rendered_frames(tm
     standin = sc.StandinRun(sc.experiment(D, 3, s), s, template).run(str(tmp_path / "run"))
     assert len(standin["trials"]) == 15 and standin["standin_frames"] >= 15 * 20
     assert not standin.get("refused")                   # every frame paired, none refused
-    fr, fs = rendered["final"], standin["final"]
-    assert abs(fs["rms_100hz_um"] - fr["rms_100hz_um"]) < FINAL_RMS_TOLERANCE_UM
-    assert abs(fs["beta"] - fr["beta"]) < BETA_TOLERANCE
+    last5 = [np.mean([t["rms_100hz_um"] for t in run["trials"][-5:]]) for run in (rendered, standin)]
+    assert abs(last5[1] - last5[0]) < LAST5_RMS_TOLERANCE_UM
+    assert abs(standin["final"]["beta"] - rendered["final"]["beta"]) < BETA_TOLERANCE
 
 
 def test_unpaired_frames_reach_the_metrics_and_summary(tmp_path):

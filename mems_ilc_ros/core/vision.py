@@ -853,7 +853,8 @@ def cut_template(gray: np.ndarray, roi, x_um: float = 0.0, source: str = "") -> 
     """The region roi = (x, y, w, h) px of a gray frame in which the tip is at x_um."""
     x, y, w, h = (int(v) for v in roi)
     if x < 0 or y < 0 or w < 1 or h < 1 or x + w > gray.shape[1] or y + h > gray.shape[0]:
-        raise VisionError(f"ROI {x},{y},{w},{h} (x,y,w,h) does not lie inside the {gray.shape[1]}x{gray.shape[0]} frame")
+        raise VisionError(f"ROI {x},{y},{w},{h} (x,y,w,h) does not lie inside the "
+                          f"{gray.shape[1]}x{gray.shape[0]} frame")
     t = gray[y:y + h, x:x + w].astype(np.float32)
     _check_template(t, f"ROI {x},{y},{w},{h}")
     return CutTemplate(t, (float(x), float(y)), float(x_um), source)
