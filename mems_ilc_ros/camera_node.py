@@ -18,6 +18,7 @@ import numpy as np
 
 from . import diagnostics, wire
 from .core.build import camera_from_params
+from .core.rates import Rates
 from .core.vision import PAIR_COUNTS, TriggerPairing
 from .node_common import ExperimentNode, run_node
 
@@ -48,7 +49,7 @@ class CameraNode(ExperimentNode):
     def _pairing(self) -> TriggerPairing:
         p = self.p
         return TriggerPairing(p["pairing"], int(round(1e9 / p["camera_rate_hz"])),
-                              int(round(p["duration_s"] * p["camera_rate_hz"])),
+                              len(Rates.from_params(p).frame_steps),   # a trial's frames, k = 0 to K
                               tolerance_ns=int(round(p["pair_tolerance_s"] * 1e9)),
                               offset_ns=int(round(p["pair_offset_s"] * 1e9)))
 

@@ -239,3 +239,18 @@ def test_unpaired_frames_reach_the_metrics_and_summary(tmp_path):
     assert 0 < unpaired < summary["standin_frames"] / 2
     assert summary["trials"][-1]["refused_camera_frames_unpaired"] == unpaired
     assert summary["trials"][-1]["refused_camera_triggers_without_frame"] == unpaired
+
+
+def test_sequence_pairing_needs_no_common_clock_and_pairs_as_the_stamps_do(tmp_path):
+    """A camera clock 37 s off the trigger's: by sequence, every frame pairs with the trigger it
+    belongs to, so the run equals the stamp-paired run of a camera 4 ms off, figure for figure."""
+    template = sc.standin_template(sc.StandinSettings(), str(tmp_path))
+    runs = []
+    for offset_s, camera in ((0.004, {"pairing": "stamp"}), (37.0, {"pairing": "sequence"})):
+        s = sc.StandinSettings(seed=2, offset_s=offset_s)
+        run = sc.StandinRun(sc.experiment(D, 2, s, trials=3), s, template, camera=camera)
+        runs.append(run.run(str(tmp_path / camera["pairing"])))
+    stamp, sequence = runs
+    assert not stamp.get("refused") and not sequence.get("refused")
+    assert [t["rms_100hz_um"] for t in sequence["trials"]] == [t["rms_100hz_um"] for t in stamp["trials"]]
+    assert sequence["final"]["beta"] == stamp["final"]["beta"]

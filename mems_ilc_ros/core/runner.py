@@ -14,6 +14,7 @@ from . import trial_cycle as tc
 from .build import camera_from_params, estimator_from_params
 from .estimation import TrialEstimator
 from .stage_sim import StageSim
+from .params import ParamError
 
 CORE_BOOT = "core"
 
@@ -31,6 +32,9 @@ class _CoreGraph:
 
     def __init__(self, params: dict, progress, on_trial=None):
         sp, cp, ep, ip = (params[n] for n in ("stage_node", "camera_node", "estimator_node", "ilc_node"))
+        if cp["frame_source"] != "render":
+            raise ParamError(f"camera_node frame_source {cp['frame_source']} reads a camera's frames: it needs the "
+                             f"graph backend (a core run renders its frames)")
         self.ip, self.progress, self.on_trial = ip, progress, on_trial
         self.sim = StageSim.from_params(sp)
         self.cam = camera_from_params(cp)
