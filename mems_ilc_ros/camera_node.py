@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections import Counter
 
 import numpy as np
+from rclpy.clock import Clock, ClockType
 
 from . import diagnostics, wire
 from .core.build import camera_from_params
@@ -44,7 +45,7 @@ class CameraNode(ExperimentNode):
         self._odd_sent = (0,) * (len(PAIR_COUNTS) - 1)
         self.plots = diagnostics.PlotStreams(self, "plot/measurement")
         diagnostics.of(self, self.counts)
-        self.create_timer(0.5, self._publish_status)
+        self.create_timer(0.5, self._publish_status, clock=Clock(clock_type=ClockType.STEADY_TIME))  # wall time
 
     def _pairing(self) -> TriggerPairing:
         p = self.p

@@ -183,11 +183,16 @@ def standin_template(s: StandinSettings, out_dir: str, frames: int = 20) -> str:
     return path
 
 
+PATIENT_S = 60.0  # wall-time waits of a stand-in run: its frames cost more than rendered ones on a loaded machine
+
+
 def experiment(config: str, seed: int, s: StandinSettings, trials: int | None = None) -> dict:
-    """The experiment's params with the stand-in's frame size (the rendered path uses the same)."""
+    """The experiment's params with the stand-in's frame size (the rendered path uses the same), and waits
+    for missing data (wall time; nothing changes while nothing is missing) of PATIENT_S."""
     from .core.params import load_experiment
     p = load_experiment(config, {"seed": seed})
     p["camera_node"].update(width_px=s.width_px, height_px=s.height_px, um_per_px=s.um_per_px)
+    p["ilc_node"]["wait_timeout_s"] = p["estimator_node"]["trial_timeout_s"] = PATIENT_S
     if trials:
         p["ilc_node"]["trials"] = trials
     return p

@@ -232,8 +232,10 @@ def test_experiment_d_with_the_standin_camera_agrees_with_the_rendered_frames(tm
 def test_unpaired_frames_reach_the_metrics_and_summary(tmp_path):
     template = sc.standin_template(sc.StandinSettings(), str(tmp_path))
     s = sc.StandinSettings(seed=1)
-    run = sc.StandinRun(sc.experiment(D, 1, s, trials=2), s, template,
-                        camera={"pair_offset_s": 0.004, "pair_tolerance_s": 0.0007})  # 1 std of the stamp jitter
+    p = sc.experiment(D, 1, s, trials=1)
+    p["ilc_node"]["wait_timeout_s"], p["estimator_node"]["trial_timeout_s"] = 20.0, 5.0  # frames will be missing
+    # a tolerance of one standard deviation of the stand-in's stamp jitter: about a third of the frames unpaired
+    run = sc.StandinRun(p, s, template, camera={"pair_offset_s": 0.004, "pair_tolerance_s": 0.0007})
     summary = run.run(str(tmp_path / "run"))
     unpaired = summary["refused"]["ilc_camera_frames_unpaired"]
     assert 0 < unpaired < summary["standin_frames"] / 2
