@@ -54,17 +54,19 @@ def _edge(d_um, soft_um):
 
 
 def draw(s: StandinSettings, exposure_um, rng: np.random.Generator) -> np.ndarray:
-    """rgb8 frame (H, W, 3) of the tips at the exposure positions exposure_um (n, M), um from rest;
-    device i sits 40 px below device i - 1."""
+    """rgb8 frame (H, W, 3) of the tip at the exposure positions exposure_um (1, M), um from rest
+    (one device: an array's layout is camera_node's, which the stand-in does not know)."""
     upp = s.um_per_px
     exposure_um = np.atleast_2d(np.asarray(exposure_um, dtype=float))
+    if exposure_um.shape[0] != 1:
+        raise ValueError(f"the stand-in camera draws one device, got positions of {exposure_um.shape[0]}")
     jitter = rng.standard_normal(2) * s.scene_jitter_um
     ys, xs = np.mgrid[0:s.height_px, 0:s.width_px].astype(float)
     lit = np.stack([175.0 - 40.0 * xs / s.width_px, np.full_like(xs, 150.0), 110.0 + 40.0 * ys / s.height_px], -1)
     dark, dot = np.zeros(xs.shape), np.zeros(xs.shape)
     soft, half = s.blur_px * upp, int(np.ceil(12.0 / upp))
-    for i, samples in enumerate(exposure_um):
-        row = int(round(s.rest_px[1])) + 40 * i
+    for samples in exposure_um:
+        row = int(round(s.rest_px[1]))
         band = slice(max(row - half, 0), max(row + half, 0))   # the rows the device can darken
         for x_um in samples:  # motion blur: the mean over the exposure
             cx = (xs[band] - s.rest_px[0]) * upp - x_um - jitter[0]   # um right of the disc's centre
@@ -146,6 +148,8 @@ class StandinRun:
 
     def run(self, run_dir: str) -> dict:
         from .graph import GraphError, GraphRun
+        if self.params["camera_node"]["n_stages"] != 1:
+            raise ValueError("the stand-in camera draws one device: run it with n_stages 1")
         params = {k: dict(v) for k, v in self.params.items()}
         params["camera_node"].update(frame_source="topic", image_topic="camera/frames",
                                      template_file=os.path.abspath(self.template_file), **self.camera)
