@@ -350,35 +350,94 @@ def cmd_soak(ns) -> int:
 
 
 def cmd_identify(ns) -> int:
-    """The paper's identification (section II) on the experiment's simulated device, 10 Hz frames only."""
+    """The paper's identification (section II) with 10 Hz frames only: on the experiment's simulated
+    device in-process (core), through the node graph into a bag (graph), or refitted from a bag."""
     from .core import identify as idf
-    from .core.plant import exposure_times
+    if ns.from_bag:
+        return _identify_from_bag(ns)
+    if not ns.config:
+        raise ValueError("identify needs CONFIG (or --from-bag RUN_DIR)")
     params = load_experiment(ns.config)
     floats = lambda text: tuple(float(v) for v in text.split(","))  # noqa: E731
     tests = idf.Tests(n_ramps=ns.ramps, order=ns.order, offsets_v=floats(ns.offsets_v),
-                      frequencies_hz=floats(ns.frequencies_hz), ramp_s=ns.ramp_s, record_s=ns.record_s)
+                      frequencies_hz=floats(ns.frequencies_hz), ramp_s=ns.ramp_s, record_s=ns.record_s,
+                      settle_s=ns.settle_s)
     from .progress import Progress
-    with Progress(tests.n_ramps + len(tests.offsets_v), "identify") as bar:  # one report per ramp and offset
+    n_tests = tests.n_ramps + len(tests.offsets_v) * len(tests.frequencies_hz)
+    with Progress(n_tests, "identify") as bar:  # one report per test
         def progress(line):
             bar.echo(line, file=sys.stderr)
             bar.advance()
-        ident = idf.identify(params, tests, progress=progress)
-    idf.compare(ident, params)
+        if ns.backend == "core":
+            ident = idf.identify(params, tests, progress=progress)
+        else:
+            ident = _identify_graph(ns, params, tests, progress)
+            if ident is None:
+                return 1
+    truth = None if ns.attach_key_file else params
+    source = f"`mems-ilc identify {ns.config} --backend {ns.backend}`"
+    _write_identification(ident, ns.out, ns.model, truth, source, params["stage_node"]["experiment"])
+    return 0
+
+
+def _identify_graph(ns, params, tests, progress):
+    """The tests through the node graph into OUT/bag; None (and OUT/identification.json with the
+    error and the tests done) when the identification could not finish."""
+    from .core import identify as idf
+    from .graph import GraphInterrupted
+    from .identify_graph import RUN_INFO, identify_graph
+    chain = idf.Chain.from_params(params["stage_node"]) if ns.attach_key_file else idf.core_chain(params, tests)
+    idf.check_design(tests, chain)  # a refused design: one line, nothing written
     os.makedirs(ns.out, exist_ok=True)
-    model_path = ns.model or os.path.join(ns.out, "model.yaml")
-    ident.model.write(model_path, f"identified by `mems-ilc identify {ns.config}`\n(order {ns.order}, "
-                                  f"{ns.ramps} ramps, {len(ident.sines)} sine tests, 10 Hz frames)")
-    sp = params["stage_node"]
-    figs = idf.figures(ident, ns.out, 1.0 / sp["control_rate_hz"],
-                       exposure_times(0.0, sp["exposure_s"], sp["exposure_samples"]))
+    shutil.copyfile(ns.config, os.path.join(ns.out, "params.yaml"))
+    with open(os.path.join(ns.out, RUN_INFO), "w") as fh:
+        json.dump({"config": ns.config, "device": "attached" if ns.attach_key_file else "simulated"}, fh)
+    try:
+        ident, _run = identify_graph(params, tests, ns.out, ns.attach_key_file, progress)
+        return ident
+    except (idf.IdentifyError, GraphInterrupted, ValueError, OSError, RuntimeError) as exc:
+        from .graph import one_line
+        run = getattr(exc, "run", None)
+        done = [{"trial": r.test.trial, "test": r.test.kind, "offset_v": r.test.offset_v,
+                 "frequency_hz": r.test.frequency_hz} for r in (run.records if run else [])]
+        why = f"interrupted by signal {exc.signum}" if isinstance(exc, GraphInterrupted) else one_line(exc)
+        with open(os.path.join(ns.out, "identification.json"), "w") as fh:
+            json.dump({"error": why, "tests_done": done, "bag": os.path.join(ns.out, "bag")}, fh, indent=1)
+        print(f"mems-ilc: error: identification stopped after {len(done)} tests: {why} "
+              f"(bag and tests done in {ns.out})", file=sys.stderr)
+        return None
+
+
+def _identify_from_bag(ns) -> int:
+    """Refit from RUN_DIR/bag alone; the true column when the run's device was simulated (its
+    experiment file, RUN_DIR/params.yaml, or CONFIG, says the truth)."""
+    from .identify_graph import identify_from_bag
+    ident, info = identify_from_bag(ns.from_bag)
+    truth_file = ns.config or (os.path.join(ns.from_bag, "params.yaml") if info.get("device") == "simulated" else None)
+    truth = load_experiment(truth_file) if truth_file else None
+    out = ns.out or os.path.join(ns.from_bag, "from_bag")
+    _write_identification(ident, out, ns.model, truth, f"`mems-ilc identify --from-bag {ns.from_bag}`",
+                          truth["stage_node"]["experiment"] if truth else info.get("config", ns.from_bag))
+    return 0
+
+
+def _write_identification(ident, out, model_path, truth_params, source: str, name: str):
+    """model.yaml, identification.md / .json and Figs. 2-4 into out; the table on stdout."""
+    from .core import identify as idf
+    if truth_params is not None:
+        idf.compare(ident, truth_params)
+    os.makedirs(out, exist_ok=True)
+    model_path = model_path or os.path.join(out, "model.yaml")
+    ident.model.write(model_path, f"identified by {source}\n(order {ident.tests.order}, {len(ident.ramps)} ramps, "
+                                  f"{len(ident.sines)} sine tests, 10 Hz frames)")
+    figs = idf.figures(ident, out, ident.chain.dt, ident.chain.tau)
     table = idf.report_table(ident)
-    with open(os.path.join(ns.out, "identification.md"), "w") as fh:
-        fh.write(f"# identification of {params['stage_node']['experiment']}\n\n{table}\n")
-    with open(os.path.join(ns.out, "identification.json"), "w") as fh:
+    with open(os.path.join(out, "identification.md"), "w") as fh:
+        fh.write(f"# identification of {name}\n\n{table}\n")
+    with open(os.path.join(out, "identification.json"), "w") as fh:
         json.dump(idf.summary(ident), fh, indent=1)
     print(table)
     print(f"wrote {model_path}, {', '.join(figs)}")
-    return 0
 
 
 def main(argv=None) -> int:
@@ -430,9 +489,15 @@ def main(argv=None) -> int:
     k.add_argument("path")
     k.set_defaults(func=cmd_key)
     idn = sub.add_parser("identify", help="identify the model (pole, g(u)) from 10 Hz frames; write a model file")
-    idn.add_argument("config", help="experiment parameter file whose device is identified")
-    idn.add_argument("--out", required=True, help="directory for model.yaml, the table and Figs. 2-4")
-    idn.add_argument("--backend", choices=("core",), default="core", help="core: the simulated device, no ROS")
+    idn.add_argument("config", nargs="?", help="experiment parameter file whose device is identified "
+                     "(with --from-bag: whose simulated device is the truth)")
+    idn.add_argument("--out", default=None, help="directory for model.yaml, the table and Figs. 2-4 (graph: and "
+                     "the bag); --from-bag: default RUN_DIR/from_bag")
+    idn.add_argument("--backend", choices=("core", "graph"), default="core",
+                     help="core: the simulated device, no ROS; graph: the node graph, every test into OUT/bag")
+    idn.add_argument("--attach-key-file", default=None, metavar="KEY",
+                     help="graph: play on the stage already running with this run key file (CONFIG its parameters)")
+    idn.add_argument("--from-bag", default=None, metavar="RUN_DIR", help="refit from RUN_DIR/bag alone")
     idn.add_argument("--ramps", type=int, default=15, help="gain-curve ramps (the paper: 15)")
     idn.add_argument("--order", type=int, default=6, help="order of the fitted g(u) (the paper: 6)")
     idn.add_argument("--model", default=None, help="where to write the model file (default DIR/model.yaml)")
@@ -441,10 +506,15 @@ def main(argv=None) -> int:
     idn.add_argument("--frequencies-hz", default=",".join(map(str, Tests.frequencies_hz)), help="sine frequencies (Hz)")
     idn.add_argument("--ramp-s", type=float, default=Tests.ramp_s, help="length of one ramp (s)")
     idn.add_argument("--record-s", type=float, default=Tests.record_s, help="frames fitted per sine test (s)")
+    idn.add_argument("--settle-s", type=float, default=Tests.settle_s, help="start of each sine test left out (s)")
     idn.set_defaults(func=cmd_identify)
     ns = ap.parse_args(argv)
     if getattr(ns, "processes", False) and ns.backend != "graph":
         ap.error("--processes needs --backend graph")
+    if ns.cmd == "identify" and ns.from_bag is None and ns.out is None:
+        ap.error("identify needs --out DIR (or --from-bag RUN_DIR)")
+    if ns.cmd == "identify" and ns.attach_key_file and ns.backend != "graph":
+        ap.error("--attach-key-file needs --backend graph")
     if getattr(ns, "live", None) is not None and (ns.backend != "graph" or not 0 < ns.live < 65536):
         ap.error("--live needs --backend graph and a port in 1..65535")
     try:

@@ -28,7 +28,7 @@ the ramps first (trials 1..N), then the sines.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
@@ -36,6 +36,7 @@ from .build import camera_from_params
 from .model import Model
 from .params import from_schema
 from .plant import TrueStage, TrueStageParams, exposure_times
+from .rates import Rates
 from .stage_sim import StageSim
 
 
@@ -58,6 +59,21 @@ class Tests:
     order: int = 6                       # order of g(u) (6: eq. 2)
     gain_from_v: float = 0.5             # gain curves x / u are shown from this voltage up
     max_condition: float = 100.0         # refuse a sine design worse than this
+
+    def as_values(self) -> dict:
+        """The design as key values (repr floats, tuples comma-joined): each test's ilc/metrics in the bag."""
+        def text(v):
+            return ",".join(repr(float(x)) for x in v) if isinstance(v, tuple) else repr(v)
+        return {f"design_{f.name}": text(getattr(self, f.name)) for f in fields(self)}
+
+    @classmethod
+    def from_values(cls, values: dict):
+        out = {}
+        for f in fields(cls):
+            raw, default = values[f"design_{f.name}"], getattr(cls, f.name)
+            out[f.name] = tuple(float(x) for x in raw.split(",") if x) if isinstance(default, tuple) else \
+                type(default)(raw)
+        return cls(**out)
 
     def check(self, v_max: float, camera_rate_hz: float, control_rate_hz: float):
         lo, hi = self.ramp_v
@@ -110,6 +126,7 @@ class IdentifiedModel:
     fig4_bound_um: float           # max |h_fit(u) - x| over every frame of every ramp
     min_alias_gap_hz: float
     truth: dict = field(default_factory=dict)
+    chain: Chain | None = None
 
     @property
     def pole_rad_s(self) -> float:
@@ -190,82 +207,201 @@ def fit_gain_poly(u, x, order: int, scale_v: float) -> tuple:
     return tuple(float(c) for c in theta / scale_v ** powers)
 
 
-# ---------------------------------------------------------------- the device, through the camera
-class _Device:
-    """The simulated stage of an experiment watched by its camera: one test is one trial."""
-
-    def __init__(self, params: dict):
-        sp, cp = params["stage_node"], params["camera_node"]
-        self.sp = dict(sp, n_stages=1)
-        self.cam = camera_from_params(dict(cp, n_stages=1))
-        self.dt = 1.0 / sp["control_rate_hz"]
-        self.n_per_frame = int(round(sp["control_rate_hz"] / sp["camera_rate_hz"]))
-        self.tau = exposure_times(0.0, sp["exposure_s"], sp["exposure_samples"])
-        self.v_max = sp["v_max_v"]
-
-    def record(self, u: np.ndarray, trial: int):
-        """Play u (K,) volts; (trigger instants (F,), frames (F,) um, NaN where none was accepted).
-
-        Only frames whose exposure ends while u still plays are taken (not the one at k = K)."""
-        duration = len(u) * self.dt
-        sim = StageSim.from_params(dict(self.sp, duration_s=round(duration, 9)))
-        truth = sim.run(u[None, :], trial)
-        steps = sim.rates.frame_steps
-        steps = steps[steps * self.dt + self.tau[-1] < duration]
-        y = np.full(len(steps), np.nan)
-        for f in range(len(steps)):
-            _, m = self.cam.measure(sim.exposure(truth, trial, f), trial, f)
-            if m is not None and m.accepted[0]:
-                y[f] = m.x_um[0]
-        return steps * self.dt, y
+# ---------------------------------------------------------------- the tests as trials of the stage
+RAMP, SINE = "ramp", "sine"
 
 
-def identify(params: dict, tests: Tests = Tests(), progress=None) -> IdentifiedModel:
-    """Run the tests on the experiment's simulated device through its camera and fit the model."""
-    sp = params["stage_node"]
-    dev = _Device(params)
-    tests.check(dev.v_max, sp["camera_rate_hz"], sp["control_rate_hz"])
-    f_c = sp["camera_rate_hz"]
-    gap = _alias_gap(tests.frequencies_hz, f_c)
+@dataclass(frozen=True)
+class Chain:
+    """What the fit needs of the stage and its camera: the rates, the exposure, the voltage ceiling and
+    the stage's trial length (every test is one trial of trial_s, padded with 0 V after the test)."""
+
+    control_rate_hz: float
+    camera_rate_hz: float
+    ground_truth_rate_hz: float
+    exposure_s: float
+    exposure_samples: int
+    v_max_v: float
+    trial_s: float
+
+    @classmethod
+    def from_params(cls, sp: dict, trial_s: float | None = None):
+        """The chain of stage_node's parameters; trial_s None: the stage's own duration_s."""
+        return cls(float(sp["control_rate_hz"]), float(sp["camera_rate_hz"]), float(sp["ground_truth_rate_hz"]),
+                   float(sp["exposure_s"]), int(sp["exposure_samples"]), float(sp["v_max_v"]),
+                   float(sp["duration_s"] if trial_s is None else trial_s))
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.control_rate_hz
+
+    @property
+    def tau(self) -> np.ndarray:
+        return exposure_times(0.0, self.exposure_s, self.exposure_samples)
+
+    @property
+    def rates(self) -> Rates:
+        return Rates.from_params({"control_rate_hz": self.control_rate_hz, "camera_rate_hz": self.camera_rate_hz,
+                                  "ground_truth_rate_hz": self.ground_truth_rate_hz, "duration_s": self.trial_s})
+
+    def test_frames(self, n_samples: int) -> np.ndarray:
+        """Frame indices of a trial whose exposure ends while a test of n_samples still plays (not the
+        frames of the 0 V after it, nor the one at its last sample)."""
+        steps = self.rates.frame_steps
+        return np.flatnonzero(steps * self.dt + self.tau[-1] < n_samples * self.dt)
+
+    def frame_times(self, frames) -> np.ndarray:
+        """Trigger instants (s after the trial's sample 0) of frame indices."""
+        return self.rates.frame_steps[np.asarray(frames, dtype=int)] * self.dt
+
+    def as_values(self) -> dict:
+        return {f"chain_{k}": v for k, v in self.__dict__.items()}
+
+    @classmethod
+    def from_values(cls, values: dict):
+        kinds = {f.name: f.type for f in fields(cls)}
+        return cls(**{k: (int if kinds[k] in (int, "int") else float)(values[f"chain_{k}"]) for k in kinds})
+
+
+@dataclass(frozen=True)
+class Test:
+    """One test as one trial: a ramp or a sine, its voltages u (the test's own length)."""
+
+    trial: int
+    kind: str
+    u: np.ndarray = field(repr=False, compare=False)
+    offset_v: float = 0.0
+    frequency_hz: float = 0.0
+
+    def meta(self) -> dict:
+        """What the test is, as key values (the feedforward's meta names it in the bag)."""
+        return {"test": self.kind, "offset_v": repr(float(self.offset_v)),
+                "frequency_hz": repr(float(self.frequency_hz)), "test_samples": len(self.u)}
+
+
+def schedule(tests: Tests, dt: float) -> list:
+    """The tests in the order they play: the ramps (trials 1..N), then the sines, offset by offset."""
+    out = []
+    lo, hi = tests.ramp_v
+    k_ramp = int(round(tests.ramp_s / dt))
+    u_ramp = lo + (hi - lo) * np.arange(k_ramp) * dt / tests.ramp_s
+    for _ in range(tests.n_ramps):
+        out.append(Test(len(out) + 1, RAMP, u_ramp))
+    t_u = np.arange(int(round((tests.settle_s + tests.record_s) / dt))) * dt
+    for a in tests.offsets_v:
+        for f in tests.frequencies_hz:
+            out.append(Test(len(out) + 1, SINE, a + tests.sine_amplitude_v * np.sin(2 * np.pi * f * t_u), a, f))
+    return out
+
+
+def longest_s(tests: Tests) -> float:
+    """The longest test: the stage's trial length when identify starts the stage itself."""
+    return max(tests.ramp_s, tests.settle_s + tests.record_s)
+
+
+@dataclass
+class Record:
+    """What the camera saw of one test: the trigger instants of its frames and the frames (NaN: lost
+    or rejected)."""
+
+    test: Test
+    t_s: np.ndarray
+    y_um: np.ndarray
+
+
+def check_design(tests: Tests, chain: Chain):
+    """Refuse (IdentifyError) a design the stage cannot play or the camera cannot resolve, before any
+    test plays."""
+    tests.check(chain.v_max_v, chain.camera_rate_hz, chain.control_rate_hz)
+    gap = _alias_gap(tests.frequencies_hz, chain.camera_rate_hz)
     if gap * tests.record_s < 1.0:
         raise IdentifyError(f"the aliases of the sine frequencies (and their 2nd harmonics) come within {gap:.3g} Hz "
                             f"of each other or of 0: a {tests.record_s} s record cannot tell them apart "
                             f"(needs gap x record >= 1)")
-    trial = 0
-    ramps = []
-    k_ramp = int(round(tests.ramp_s / dev.dt))
-    lo, hi = tests.ramp_v
-    u_ramp = lo + (hi - lo) * np.arange(k_ramp) * dev.dt / tests.ramp_s
-    raw = []
-    for i in range(tests.n_ramps):
-        trial += 1
-        raw.append((trial,) + dev.record(u_ramp, trial))
-        if progress:
-            progress(f"ramp {i + 1}/{tests.n_ramps}")
-    sines = []
-    k_sine = int(round((tests.settle_s + tests.record_s) / dev.dt))
-    t_u = np.arange(k_sine) * dev.dt
-    for a in tests.offsets_v:
+    if longest_s(tests) > chain.trial_s + 1e-9:
+        raise IdentifyError(f"a test of {longest_s(tests):g} s does not fit the stage's trials of "
+                            f"duration_s = {chain.trial_s:g} s")
+    n_sine = int(round((tests.settle_s + tests.record_s) / chain.dt))
+    t = chain.frame_times(chain.test_frames(n_sine))
+    for a in tests.offsets_v:  # the frame instants of every sine test are the same; the frequencies differ
         for f in tests.frequencies_hz:
-            trial += 1
-            w = 2 * np.pi * f
-            t, y = dev.record(a + tests.sine_amplitude_v * np.sin(w * t_u), trial)
-            keep = t >= tests.settle_s - 1e-9
-            h, cond = fit_sine(t[keep], y[keep], w, tests.sine_amplitude_v)
-            if cond > tests.max_condition:
-                raise IdentifyError(f"sine {f} Hz at {a} V: the frames cannot separate it from its harmonic or "
-                                    f"the offset (condition {cond:.3g} > {tests.max_condition:g}); choose another "
-                                    f"frequency")
-            sines.append(SineFit(a, f, trial, complex(h), cond, int(np.isfinite(y[keep]).sum())))
+            _sine_condition(tests, Test(0, SINE, np.zeros(0), a, f), t[t >= tests.settle_s - 1e-9])
+
+
+def _sine_condition(tests: Tests, test: Test, t) -> float:
+    cond = float(np.linalg.cond(sine_design(t, 2 * np.pi * test.frequency_hz)))
+    if cond > tests.max_condition:
+        raise IdentifyError(f"sine {test.frequency_hz} Hz at {test.offset_v} V: the frames cannot separate it from "
+                            f"its harmonic or the offset (condition {cond:.3g} > {tests.max_condition:g}); choose "
+                            f"another frequency")
+    return cond
+
+
+# ---------------------------------------------------------------- the simulated device, through the camera
+class _Device:
+    """The simulated stage of an experiment watched by its camera: one test is one trial of chain.trial_s,
+    the test padded with 0 V, as stage_node plays it."""
+
+    def __init__(self, params: dict, chain: Chain):
+        sp, cp = params["stage_node"], params["camera_node"]
+        self.chain = chain
+        self.sim = StageSim.from_params(dict(sp, n_stages=1, duration_s=chain.trial_s))
+        self.cam = camera_from_params(dict(cp, n_stages=1, duration_s=chain.trial_s))
+
+    def record(self, test: Test) -> Record:
+        steps = self.sim.rates.steps
+        u = np.zeros(steps)
+        u[:len(test.u)] = test.u
+        truth = self.sim.run(u[None, :], test.trial)
+        frames = self.chain.test_frames(len(test.u))
+        y = np.full(len(frames), np.nan)
+        for i, f in enumerate(frames):
+            _, m = self.cam.measure(self.sim.exposure(truth, test.trial, int(f)), test.trial, int(f))
+            if m is not None and m.accepted[0]:
+                y[i] = m.x_um[0]
+        return Record(test, self.chain.frame_times(frames), y)
+
+
+def core_chain(params: dict, tests: Tests) -> Chain:
+    """The chain of the experiment's stage with trials as long as the longest test (what identify's
+    own stage plays, on either backend)."""
+    return Chain.from_params(params["stage_node"], longest_s(tests))
+
+
+def identify(params: dict, tests: Tests = Tests(), progress=None) -> IdentifiedModel:
+    """Run the tests on the experiment's simulated device through its camera and fit the model."""
+    chain = core_chain(params, tests)
+    check_design(tests, chain)
+    dev = _Device(params, chain)
+    records = []
+    for test in schedule(tests, chain.dt):
+        records.append(dev.record(test))
         if progress:
-            progress(f"sines at {a} V done")
-    pole, gains = fit_pole(sines, dev.dt, dev.tau)
+            progress(progress_line(tests, test))
+    return fit(records, tests, chain)
+
+
+def progress_line(tests: Tests, test: Test) -> str:
+    if test.kind == RAMP:
+        return f"ramp {test.trial}/{tests.n_ramps}"
+    return f"sine {test.frequency_hz:g} Hz at {test.offset_v:g} V (test {test.trial})"
+
+
+def fit(records: list, tests: Tests, chain: Chain) -> IdentifiedModel:
+    """The model from the records of every test (any backend, or a bag): pole, g(u), Fig. 4's bound."""
+    sines = [_fit_sine_record(tests, r) for r in records if r.test.kind == SINE]
+    raw = [r for r in records if r.test.kind == RAMP]
+    if not sines or not raw:
+        raise IdentifyError(f"the records hold {len(raw)} ramps and {len(sines)} sine tests: need at least one of each")
+    pole, gains = fit_pole(sines, chain.dt, chain.tau)
     # each ramp frame is credited to the voltage applied 1/p + dt/2 (hold) before the exposure's middle
-    lag = 1.0 / pole + 0.5 * dev.dt - float(np.mean(dev.tau))
-    for trial_i, t, y in raw:
-        u_eff = lo + (hi - lo) * (t - lag) / tests.ramp_s
+    lag = 1.0 / pole + 0.5 * chain.dt - float(np.mean(chain.tau))
+    lo, hi = tests.ramp_v
+    ramps = []
+    for r in raw:
+        u_eff = lo + (hi - lo) * (r.t_s - lag) / tests.ramp_s
         use = (u_eff > lo) & (u_eff <= hi)
-        ramps.append(Ramp(trial_i, u_eff[use], y[use]))
+        ramps.append(Ramp(r.test.trial, u_eff[use], r.y_um[use]))
     mean_u = ramps[0].u_v
     stack = np.vstack([r.x_um for r in ramps])
     with np.errstate(invalid="ignore"):
@@ -276,7 +412,18 @@ def identify(params: dict, tests: Tests = Tests(), progress=None) -> IdentifiedM
     model = Model(poly, pole, (lo, hi))
     h_fit = model.static_map(mean_u)
     bound = float(np.nanmax(np.abs(stack - h_fit[None, :])))
-    return IdentifiedModel(model, tests, sines, gains, ramps, mean_u, mean_x, bound, gap)
+    gap = _alias_gap(tests.frequencies_hz, chain.camera_rate_hz)
+    return IdentifiedModel(model, tests, sines, gains, ramps, mean_u, mean_x, bound, gap, chain=chain)
+
+
+def _fit_sine_record(tests: Tests, r: Record) -> SineFit:
+    keep = r.t_s >= tests.settle_s - 1e-9
+    w = 2 * np.pi * r.test.frequency_hz
+    h, cond = fit_sine(r.t_s[keep], r.y_um[keep], w, tests.sine_amplitude_v)
+    if cond > tests.max_condition:
+        _sine_condition(tests, r.test, r.t_s[keep][np.isfinite(r.y_um[keep])])
+    return SineFit(r.test.offset_v, r.test.frequency_hz, r.test.trial, complex(h), cond,
+                   int(np.isfinite(r.y_um[keep]).sum()))
 
 
 def _alias_gap(freqs, rate_hz: float) -> float:
