@@ -45,6 +45,7 @@ class IdentifyDriver(Node):
         self.run = None            # the run number of these tests on the stage
         self.stage_runs = set()    # runs the stage named on stage/status
         self.current = None        # (test, TrialBuffer, sent at, done at)
+        self.heard = 0.0           # when the stage last sent something of the current test
         self.errors, self.forged = [], 0
         self.confirmed = set()     # trials the recorder has on disk
         self.recorder_boot = None
@@ -83,6 +84,7 @@ class IdentifyDriver(Node):
         buf = self._mine(meta)
         if buf is not None:
             buf.add_applied(wire.meta_int(meta, "start"), u)
+            self.heard = time.monotonic()
 
     def _on_truth(self, msg):
         meta, x = wire.parse_series(msg, wire.UM, key=self.key)
@@ -117,6 +119,7 @@ class IdentifyDriver(Node):
         meta = {"run": self.run, "trial": test.trial, "attempt": 1, "t0_ns": 0,
                 "rate_hz": self.chain.control_rate_hz, "start": 0, **test.meta()}
         self.current = (test, TrialBuffer(self.n_stages, self.rates), time.monotonic(), None)
+        self.heard = self.current[2]
         self.pub_ff.publish(wire.series_msg(meta, u, key=self.key))
 
     def complete(self, wait_s: float) -> bool:
@@ -239,13 +242,13 @@ class GraphIdentify:
         wait_s = float(self.params["ilc_node"]["wait_timeout_s"])
         for test in idf.schedule(self.tests, self.chain.dt):
             self.driver.send(test)
-            limit = wait_s + self.chain.trial_s  # the stage plays at real time at the slowest
+            silence = 3 * wait_s  # a stage that plays sends its applied voltage every tick
             while not self.driver.complete(wait_s):
                 self._spin()
                 if self.driver.errors:
                     raise idf.IdentifyError(self.driver.errors[0])
-                if self.driver.current[3] is None and time.monotonic() - self.driver.current[2] > limit:
-                    raise idf.IdentifyError(self._lost(test, limit))
+                if self.driver.current[3] is None and time.monotonic() - self.driver.heard > silence:
+                    raise idf.IdentifyError(self._lost(test, silence))
             self.records.append(self.driver.finish())
             if self.progress:
                 self.progress(idf.progress_line(self.tests, test))
@@ -253,7 +256,7 @@ class GraphIdentify:
         return self.records
 
     def _lost(self, test, limit) -> str:
-        why = f"test {test.trial} was not played within {limit:.0f} s: stage_node lost or not running"
+        why = f"test {test.trial}: no word from stage_node for {limit:.0f} s: stage_node lost or not running"
         if self.driver.forged:
             why += f" ({self.driver.forged} messages with another key: is the key file the stage's?)"
         return why
