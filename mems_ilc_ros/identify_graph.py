@@ -33,6 +33,9 @@ from .core.trial_cycle import record_counts
 from .graph import DISCOVERY_ENV, GraphInterrupted, _StopFlag, write_param_file
 
 DRIVER = "mems_ilc_identify"
+# what the fit's chain takes from stage_node's parameters: an attached stage must have CONFIG's values
+STAGE_CHAIN = ("control_rate_hz", "camera_rate_hz", "ground_truth_rate_hz", "duration_s", "exposure_s",
+               "exposure_samples", "v_max_v", "n_stages")
 
 
 class IdentifyDriver(Node):
@@ -231,6 +234,29 @@ class GraphIdentify:
         while time.monotonic() < settle:
             self._spin()
         self.driver.run = max(self.driver.stage_runs, default=0) + 1
+        if self.attached:
+            self._check_attached_stage()
+
+    def _check_attached_stage(self, timeout_s: float = 10.0):
+        """The running stage's trial grid, exposure and ceiling are CONFIG's (the fit's chain is CONFIG's)."""
+        from rclpy.parameter import parameter_value_to_python
+        from rclpy.parameter_client import AsyncParameterClient
+        client = AsyncParameterClient(self.driver, "stage_node")
+        end = time.monotonic() + timeout_s
+        future = None
+        while future is None or not future.done():
+            if future is None and client.services_are_ready():
+                future = client.get_parameters(list(STAGE_CHAIN))
+            if time.monotonic() > end:
+                raise idf.IdentifyError(f"stage_node did not answer a parameter request within {timeout_s:.0f} s")
+            self._spin()
+        sp = self.params["stage_node"]
+        got = dict(zip(STAGE_CHAIN, (parameter_value_to_python(v) for v in future.result().values)))
+        off = [f"{k} {got[k]} (CONFIG: {sp[k]})" for k in STAGE_CHAIN
+               if got[k] is None or abs(float(got[k]) - float(sp[k])) > 1e-12 * max(1.0, abs(float(sp[k])))]
+        if off:
+            raise idf.IdentifyError("the running stage_node differs from CONFIG: " + ", ".join(off)
+                                    + " (give identify the stage's parameter file)")
 
     def _spin(self):
         if self.stop.signum:

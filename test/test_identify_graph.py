@@ -120,6 +120,13 @@ def test_identify_attaches_to_a_running_stage_with_its_key_file(tmp_path):
                               stage_params], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL)
     try:
+        other = tmp_path / "other.yaml"  # a longer exposure than the stage's: the fit's chain would be wrong
+        other.write_text(text.replace("/**/stage_node:\n  ros__parameters:\n",
+                                      "/**/stage_node:\n  ros__parameters:\n    exposure_s: 0.004\n"))
+        assert main(["identify", str(other), "--backend", "graph", "--attach-key-file", key, "--out",
+                     str(tmp_path / "other"), *SMALL_ARGS]) == 1
+        assert "the running stage_node differs from CONFIG: exposure_s 0.001 (CONFIG: 0.004)" in \
+            json.loads((tmp_path / "other" / "identification.json").read_text())["error"]
         out = tmp_path / "attached"
         assert main(["identify", str(config), "--backend", "graph", "--attach-key-file", key, "--out", str(out),
                      *SMALL_ARGS]) == 0
