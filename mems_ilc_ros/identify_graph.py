@@ -99,6 +99,9 @@ class IdentifyDriver(Node):
         v = wire.status_values(msg, key=self.key)
         if self._mine(v) is not None and self.current[3] is None:
             self.current = self.current[:3] + (time.monotonic(),)
+            if int(v.get("clipped", 0)):  # the interlock changed the input: the frames are not the test's
+                self.errors.append(f"stage_node's interlock clipped {v['clipped']} samples of test "
+                                   f"{self.current[0].trial}")
 
     def _on_stage(self, msg):
         v = wire.status_values(msg, key=self.key)

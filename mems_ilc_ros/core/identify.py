@@ -28,7 +28,7 @@ the ramps first (trials 1..N), then the sines.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -510,7 +510,19 @@ def figures(ident: IdentifiedModel, out_dir: str, dt: float, tau) -> list:
     import matplotlib.pyplot as plt
 
     paths = []
-    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, draw in (("fig2_bode.png", lambda ax: _fig2(ax, ident, dt, tau)),
+                       ("fig3_gain_curves.png", lambda ax: _fig3(ax, ident)),
+                       ("fig4_fit_error.png", lambda ax: _fig4(ax, ident))):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        draw(ax)
+        paths.append(os.path.join(out_dir, name))
+        fig.tight_layout()
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+    return paths
+
+
+def _fig2(ax, ident: IdentifiedModel, dt: float, tau):
     w_line = np.logspace(np.log10(2 * np.pi * min(ident.tests.frequencies_hz)) - 0.2,
                          np.log10(2 * np.pi * max(ident.tests.frequencies_hz)) + 0.2, 200)
     c_line = np.abs(chain_response(w_line, ident.pole_rad_s, dt, tau))
@@ -525,12 +537,9 @@ def figures(ident: IdentifiedModel, out_dir: str, dt: float, tau) -> list:
     ax.set_title("Fig. 2: frequency response per offset (10 Hz frames)")
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
-    paths.append(os.path.join(out_dir, "fig2_bode.png"))
-    fig.tight_layout()
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+
+def _fig3(ax, ident: IdentifiedModel):
     g_from = ident.tests.gain_from_v
     for r in ident.ramps:
         m = r.u_v >= g_from
@@ -542,12 +551,9 @@ def figures(ident: IdentifiedModel, out_dir: str, dt: float, tau) -> list:
     ax.set_title(f"Fig. 3: {len(ident.ramps)} gain curves and the fit")
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
-    paths.append(os.path.join(out_dir, "fig3_gain_curves.png"))
-    fig.tight_layout()
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+
+def _fig4(ax, ident: IdentifiedModel):
     h_fit = ident.model.static_map(ident.mean_u_v)
     err = np.vstack([r.x_um for r in ident.ramps]) - h_fit[None, :]
     worst = np.nanmax(np.abs(err), axis=0)
@@ -558,8 +564,3 @@ def figures(ident: IdentifiedModel, out_dir: str, dt: float, tau) -> list:
     ax.set_title("Fig. 4: error of the fit against any one curve")
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
-    paths.append(os.path.join(out_dir, "fig4_fit_error.png"))
-    fig.tight_layout()
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
-    return paths
