@@ -49,6 +49,8 @@ class IdentifyDriver(Node):
         self.stage_runs = set()    # runs the stage named on stage/status
         self.current = None        # (test, TrialBuffer, sent at, done at)
         self.heard = 0.0           # when the stage last sent something of the current test
+        self.stage_seen = False    # stage/status with this run's tag has arrived
+        self.stage_said = ""       # its last stage/status message
         self.errors, self.forged = [], 0
         self.confirmed = set()     # trials the recorder has on disk
         self.recorder_boot = None
@@ -105,8 +107,12 @@ class IdentifyDriver(Node):
 
     def _on_stage(self, msg):
         v = wire.status_values(msg, key=self.key)
+        self.stage_seen = True  # a stage_node with this run's key
+        self.stage_said = msg.message
         if "run" in v:
             self.stage_runs.add(int(v["run"]))
+        if self._mine(v) is not None:  # queued, playing: the stage has the test
+            self.heard = time.monotonic()
         if v.get("state") == "refused" and self.current is not None and self._mine(v) is not None:
             self.errors.append(f"stage_node refused test {self.current[0].trial}: {msg.message}")
 
@@ -218,7 +224,8 @@ class GraphIdentify:
                 "stage/applied_voltage": ("publishers", 1, "stage_node"),
                 "camera/measurement": ("publishers", 1, "camera_node"),
                 "sim/exposure": ("subscribers", 2, "camera_node and trial_recorder")}
-        out = []
+        out = [] if d.stage_seen else [f"no stage/status from a stage_node with this run's key ({d.forged} "
+                                       "messages with another key)"]
         for topic, (what, n, who) in need.items():
             have = (d.count_subscribers if what == "subscribers" else d.count_publishers)(topic)
             if have < n:
@@ -273,7 +280,10 @@ class GraphIdentify:
             self.driver.send(test)
             silence = 3 * wait_s  # a stage that plays sends its applied voltage every tick
             while not self.driver.complete(wait_s):
+                before = time.monotonic()
                 self._spin()
+                if time.monotonic() - before > 0.5:  # a long callback of an in-process node (the stage's
+                    self.driver.heard = time.monotonic()  # first trial, say) is the graph at work, not silence
                 if self.driver.errors:
                     raise idf.IdentifyError(self.driver.errors[0])
                 if self.driver.current[3] is None and time.monotonic() - self.driver.heard > silence:
@@ -285,7 +295,8 @@ class GraphIdentify:
         return self.records
 
     def _lost(self, test, limit) -> str:
-        why = f"test {test.trial}: no word from stage_node for {limit:.0f} s: stage_node lost or not running"
+        why = (f"test {test.trial}: no word from stage_node for {limit:.0f} s: stage_node lost or not running "
+               f"(its last status: {self.driver.stage_said or 'none'})")
         if self.driver.forged:
             why += f" ({self.driver.forged} messages with another key: is the key file the stage's?)"
         return why

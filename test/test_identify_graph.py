@@ -82,19 +82,21 @@ def test_a_refused_design_plays_nothing_and_says_why_in_one_line(tmp_path, capsy
 
 def test_a_lost_stage_keeps_the_tests_done_in_the_bag_and_says_why(tmp_path):
     p = _params()
-    p["ilc_node"]["wait_timeout_s"] = 1.0
+    p["ilc_node"]["wait_timeout_s"] = 2.0
     run = GraphIdentify(p, SMALL, str(tmp_path / "lost"))
 
     def lose_the_stage_after_two(_line):
         if len(run.records) == 2:
             run.executor.remove_node(run.nodes[0])  # stage_node: it plays nothing more
     run.progress = lose_the_stage_after_two
-    run.start()
-    with pytest.raises(idf.IdentifyError) as err:
-        run.play()
-    assert "test 3: no word from stage_node for 3 s: stage_node lost" in str(err.value)
-    assert "\n" not in str(err.value)
-    assert run.close() == []
+    try:
+        run.start()
+        with pytest.raises(idf.IdentifyError) as err:
+            run.play()
+    finally:
+        problems = run.close()
+    assert "test 3: no word from stage_node for 6 s: stage_node lost" in str(err.value)
+    assert "\n" not in str(err.value) and problems == []
     tests, _chain, records = read_identification_bag(str(tmp_path / "lost" / "bag"))
     assert tests == SMALL and [r.test.trial for r in records] == [1, 2]
     with pytest.raises(idf.IdentifyError, match="need at least one of each"):
