@@ -19,7 +19,6 @@ from typing import Callable
 import rclpy
 import yaml
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
@@ -27,7 +26,7 @@ from . import launch_file, wire
 from .core.auth import create_key_file, load_key
 from .core.params import GRAPH_NODES, NODES
 from .wire import summary_from_metrics
-from .node_common import PARENT_PID_ENV
+from .node_common import EXECUTORS, PARENT_PID_ENV, make_executor
 
 DISCOVERY_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 
@@ -229,7 +228,7 @@ class GraphHandle:
     """What an on_spin hook gets: the driver, the executor, and (processes mode) kill / restart a node."""
 
     driver: "Driver"
-    executor: SingleThreadedExecutor
+    executor: object  # node_common.make_executor's
     kill: Callable[[str], None]
     restart: Callable[[str], None]
 
@@ -265,7 +264,10 @@ class GraphRun:
 
     def __init__(self, params: dict, processes: bool = False, progress=None, domain_id=None,
                  run_dir: str | None = None, startup_timeout_s: float | None = None, record: bool | None = None,
-                 on_spin=None, network: bool = False, live_port: int | None = None):
+                 on_spin=None, network: bool = False, live_port: int | None = None, executor: str = EXECUTORS[0]):
+        if executor not in EXECUTORS:
+            raise ValueError(f"executor {executor!r}: one of {', '.join(EXECUTORS)}")
+        self.executor_kind = executor  # what the driver and the in-process nodes spin on (make_executor)
         self.params = {k: dict(v) for k, v in params.items()}
         self.ip = self.params["ilc_node"]
         self.processes = bool(processes)
@@ -323,7 +325,7 @@ class GraphRun:
         # graph stays up while the recorder writes what is in flight and closes the bag
         rclpy.init(context=self.ctx, args=["--ros-args", "--params-file", self.param_file],
                    domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor = make_executor(self.ctx, self.executor_kind)
         self.stop.install()
         if self.processes:
             self.launch = launch_file.graph_processes(self.param_file, self.record)
@@ -585,12 +587,14 @@ class GraphRun:
 
 def run_graph(params: dict, processes: bool = False, progress=None, domain_id=None, run_dir: str | None = None,
               startup_timeout_s: float | None = None, record: bool | None = None, on_spin=None,
-              network: bool = False, live_port: int | None = None) -> dict:
+              network: bool = False, live_port: int | None = None, executor: str = EXECUTORS[0]) -> dict:
     """Run every trial through the graph (GraphRun); returns the same summary dict as the core runner.
 
     With recording (the trial_recorder's `record` parameter, unless `record` says otherwise) the
     bag goes to RUN_DIR/bag. With live_port the run is served to Foxglove on ws://127.0.0.1:live_port.
+    executor: what this process spins on (node_common.EXECUTORS; the nodes of processes mode spin on
+    the first).
     """
     return GraphRun(params, processes=processes, progress=progress, domain_id=domain_id, run_dir=run_dir,
                     startup_timeout_s=startup_timeout_s, record=record, on_spin=on_spin, network=network,
-                    live_port=live_port).run()
+                    live_port=live_port, executor=executor).run()

@@ -148,9 +148,43 @@ def _die_with_parent(parent: int) -> bool:
     return os.getppid() == parent
 
 
+EXECUTORS = ("events", "single")  # make_executor's kinds: the first is what nodes and the graph spin on
+
+
+class _Wrapped:
+    """An executor of rclpy's C++ core behind a Python object whose attributes can be replaced
+    (live.attach extends shutdown), everything else passed through."""
+
+    def __init__(self, inner):
+        self._inner = inner
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+
+def make_executor(context=None, kind: str = EXECUTORS[0]):
+    """The executor a node or the graph spins on.
+
+    events: rclpy's EventsExecutor (rclpy.experimental), which reacts to each ready entity instead of
+    rebuilding a wait set of every subscription, service, QoS event and timer of every node before
+    each callback (SingleThreadedExecutor's cost grows with the entities and is paid per callback).
+    single: rclpy's SingleThreadedExecutor, also where rclpy has no EventsExecutor.
+    """
+    if kind not in EXECUTORS:
+        raise ValueError(f"executor {kind!r}: one of {', '.join(EXECUTORS)}")
+    if kind == "events":
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:  # an rclpy older than 7.1
+            pass
+        else:
+            return _Wrapped(EventsExecutor(context=context))
+    return SingleThreadedExecutor(context=context)
+
+
 def _spin(node, stop: _Stop, parent: int | None):
     """Spin until a signal, rclpy shutdown, or (parent set) the parent process is gone."""
-    executor = SingleThreadedExecutor()
+    executor = make_executor()
     executor.add_node(node)
     next_watch = time.monotonic() + PARENT_WATCH_S
     try:

@@ -96,3 +96,20 @@ def test_graph_equals_core_beyond_the_paper(name, experiments_dir, tmp_path):
     params = load_experiment(path, {"seed": 0})
     params["ilc_node"]["trials"] = 6
     assert_same(run_core(params), run_graph(params, run_dir=str(tmp_path), record=False))
+
+
+def test_either_executor_gives_the_core_numbers(tmp_path):
+    """The events executor (the default) and the single-threaded one run the same trials, bit for bit,
+    and both agree with the core."""
+    p = small_params(mode="estimator", trials=3, seed=5)
+    runs = [run_graph(p, run_dir=str(tmp_path / kind), record=False, executor=kind) for kind in ("events", "single")]
+    assert_same(runs[0], runs[1], tol=0.0)
+    assert_same(run_core(p), runs[0])
+
+
+def test_an_unknown_executor_is_refused_by_name():
+    from mems_ilc_ros.node_common import make_executor
+    with pytest.raises(ValueError, match="'multi'.*events, single"):
+        run_graph(small_params(), executor="multi")
+    with pytest.raises(ValueError, match="'multi'"):
+        make_executor(None, "multi")
