@@ -81,6 +81,19 @@ class _StopFlag:
             signal.signal(sig, old)
 
 
+def process_age_s() -> float | None:
+    """Seconds since this process started, imports and interpreter start-up included (Linux's /proc,
+    to 1/100 s); None where there is no /proc."""
+    try:
+        with open("/proc/self/stat") as fh:
+            start_ticks = int(fh.read().rsplit(")", 1)[1].split()[19])  # field 22: starttime
+        with open("/proc/uptime") as fh:
+            uptime_s = float(fh.read().split()[0])
+        return uptime_s - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def write_param_file(params: dict, path: str) -> str:
     """The effective parameters as a ROS 2 parameter file (one block per node, sim time on)."""
     doc = {}
@@ -281,6 +294,7 @@ class GraphRun:
         self.nodes, self.children, self.killed = [], {}, set()
         self.stop = _StopFlag()
         self.t_launch = self.t_start = None
+        self.cold_start_s = None  # process start to ilc/start
         self.problems = []
         self._closed = False
         self._env_before = None
@@ -410,6 +424,7 @@ class GraphRun:
     def play(self) -> dict:
         """ilc/start, then spin until ilc/status says done; GraphError names why it cannot finish."""
         self.t_start = time.monotonic()
+        self.cold_start_s = process_age_s()
         self.driver.started = True
         reply, end = None, time.monotonic() + 10.0
         while reply is None and time.monotonic() < end:  # sent again until answered: the first may precede
@@ -459,7 +474,10 @@ class GraphRun:
         return d.recorded_metrics >= len(d.records)
 
     def summary(self) -> dict:
-        """The completed trials so far, as summary.json holds them (the same dict as the core runner's)."""
+        """The completed trials so far, as summary.json holds them (the same dict as the core runner's).
+
+        wall_s: startup (start() to ilc/start), trials (ilc/start to now) and cold_start (the process's
+        start to ilc/start, imports included; None where /proc is missing or before ilc/start)."""
         records = self.driver.records if self.driver is not None else {}
         trials = [records[j] for j in sorted(records)]
         now = time.monotonic()
@@ -467,7 +485,7 @@ class GraphRun:
         t_start = self.t_start if self.t_start is not None else now
         out = {"experiment": self.ip["experiment"], "seed": self.ip["seed"], "backend": "graph",
                "processes": self.processes, "trials": trials, "final": dict(trials[-1]) if trials else None,
-               "wall_s": {"startup": t_start - t_launch, "trials": now - t_start}}
+               "wall_s": {"startup": t_start - t_launch, "trials": now - t_start, "cold_start": self.cold_start_s}}
         refused = self.refused()
         if refused:
             out["refused"] = refused
