@@ -114,3 +114,33 @@ def test_position_at_maps_only_the_steps_it_is_asked_for_and_the_values_are_unch
     st.static_map = lambda v, trial: (calls.append(np.size(v)), real(v, trial))[1]
     st.position_at(tr, t[:5], 4)
     assert calls == [3 * 5]  # 5 instants of 3 devices, not the 20 000 steps of the trial
+
+
+def test_the_short_recursion_gives_lfilters_numbers_bit_for_bit():
+    """simulate_first_order runs short inputs in Python (no scipy.signal import): lfilter's numbers exactly."""
+    from scipy.signal import lfilter  # noqa: F401 - from here on simulate_first_order takes lfilter's path
+    from mems_ilc_ros.core import plant
+    rng = np.random.default_rng(7)
+    for case in range(60):
+        n, k_len = int(rng.integers(1, 5)), int(rng.integers(1, 2500))
+        v = rng.normal(0.0, rng.uniform(0.1, 100.0), (n, k_len)) * (rng.random((n, k_len)) > 0.1)
+        a, b = ((float(rng.uniform(0.5, 0.9999)), float(rng.uniform(1e-4, 1.0))) if case % 3 == 0
+                else (rng.uniform(0.5, 0.9999, n), rng.uniform(1e-4, 1.0, n)))
+        x0 = rng.normal(0.0, 10.0, n) if case % 2 else 0.0
+        loop = np.empty((n, k_len + 1))
+        loop[:, 0] = x0
+        plant._first_order_loop(loop, v, np.broadcast_to(np.asarray(a, float), (n,)),
+                                np.broadcast_to(np.asarray(b, float), (n,)))
+        assert np.array_equal(loop, plant.simulate_first_order(v, a, b, x0)), case
+
+
+def test_a_run_of_short_trials_does_not_import_scipy_signal():
+    """scipy.signal (and the scipy.stats it brings) is seconds of a cold start: experiment D does without it."""
+    import subprocess
+    import sys
+    code = ("import sys\nfrom mems_ilc_ros.core.params import load_experiment\nfrom mems_ilc_ros.core.runner import run_core\n"
+            "from mems_ilc_ros.paper import config_dir\n"
+            "run_core(load_experiment(config_dir() + '/paper_d_sine4hz_kf_beta.yaml', {'trials': 2}))\n"
+            "print(sorted(m for m in ('scipy.signal', 'scipy.stats') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -5,6 +5,7 @@ Arrays of stages are handled throughout: inputs have shape (n_stages, K).
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -95,26 +96,49 @@ def clip_input(u, v_max=V_MAX_DEFAULT):
     return out, ClipReport(nonfinite.sum(axis=1), below.sum(axis=1), above.sum(axis=1))
 
 
+# up to this many samples (stages x steps) the recursion runs in Python rather than in scipy.signal's
+# lfilter: the same numbers, bit for bit, about 0.1 us a sample, and a run of short trials never imports
+# scipy.signal (with scipy.stats, 0.5-2.5 s of a cold start); beyond it, or once scipy.signal is
+# loaded anyway, lfilter
+LOOP_SAMPLES = 100_000
+
+
 def simulate_first_order(v, a_d, b_d, x0=0.0):
     """x(k+1) = a_d x(k) + b_d v(k) for v of shape (n, K); returns x of shape (n, K+1).
 
     a_d and b_d may be scalars or per-stage arrays of shape (n,).
     """
-    from scipy.signal import lfilter
-
     v = np.atleast_2d(v)
     n, k_len = v.shape
     x = np.empty((n, k_len + 1))
+    x[:, 0] = x0
+    if n * k_len <= LOOP_SAMPLES and "scipy.signal" not in sys.modules:
+        _first_order_loop(x, v, np.broadcast_to(np.asarray(a_d, dtype=float), (n,)),
+                          np.broadcast_to(np.asarray(b_d, dtype=float), (n,)))
+        return x
+    from scipy.signal import lfilter
+
     if np.ndim(a_d) == 0 and np.ndim(b_d) == 0:  # one model for every stage: one filter call
-        x[:, 0] = x0
         x[:, 1:], _ = lfilter([float(b_d)], [1.0, -float(a_d)], v, axis=1, zi=(float(a_d) * x[:, :1]))
         return x
     a_d = np.broadcast_to(np.asarray(a_d, dtype=float), (n,))
     b_d = np.broadcast_to(np.asarray(b_d, dtype=float), (n,))
-    x[:, 0] = x0
     for i in range(n):
         x[i, 1:], _ = lfilter([b_d[i]], [1.0, -a_d[i]], v[i], zi=[a_d[i] * x[i, 0]])
     return x
+
+
+def _first_order_loop(x, v, a, b):
+    """x[:, k + 1] = a x[:, k] + b v[:, k] with lfilter's operations (the delay a x, plus b v): its numbers."""
+    bv = v * b[:, None]
+    for i in range(len(a)):
+        ai, y = float(a[i]), float(x[i, 0])
+        out = []
+        append = out.append
+        for c in bv[i].tolist():
+            y = ai * y + c
+            append(y)
+        x[i, 1:] = out
 
 
 @dataclass
