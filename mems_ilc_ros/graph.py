@@ -117,7 +117,7 @@ class Driver(Node):
     without its state file): `reset` then holds (completed trials, True for an ilc/reset).
     """
 
-    def __init__(self, context, recording=False, total=0, key: bytes | None = None):
+    def __init__(self, context, recording=False, total=0, key: bytes | None = None, duration_s: float = 0.0):
         super().__init__("mems_ilc_driver", context=context)
         self.key = key          # the run's key: what does not carry its tag is counted, never followed
         self.forged = 0
@@ -143,6 +143,12 @@ class Driver(Node):
         self.command = wire.publisher(self, "ilc/command")  # start / reset, tagged: only this driver's count
         self.replies = {}  # seq -> (success, message) of ilc_node's answers
         self.progress = None
+        self.clock_ns = None  # the stage's last /clock, followed in long trials only (for progress lines)
+        if duration_s >= LONG_TRIAL_S:
+            wire.subscribe(self, "/clock", self._on_clock)
+
+    def _on_clock(self, msg):
+        self.clock_ns = wire.stamp_ns(msg.clock)  # shown, never acted on: /clock carries no tag
 
     def _tagged(self, handler):
         def on_message(msg):
@@ -221,6 +227,10 @@ class Driver(Node):
         if self.count_subscribers("ilc/command") < 1:
             out.append("nobody reads ilc/command (ilc_node)")
         return out
+
+
+LONG_TRIAL_S = 30.0      # trials at least this long report their progress while they play ...
+PROGRESS_EVERY_S = 5.0   # ... every this many wall seconds
 
 
 def _progress_printer(driver, progress):
@@ -347,7 +357,8 @@ class GraphRun:
                 self._launch(name)
         else:
             self._create_nodes()
-        self.driver = Driver(self.ctx, recording=self.record, total=self.ip["trials"], key=self.key)
+        self.driver = Driver(self.ctx, recording=self.record, total=self.ip["trials"], key=self.key,
+                             duration_s=self.ip["duration_s"] if self.progress else 0.0)
         if self.progress:
             self.driver.progress = _progress_printer(self.driver, self.progress)
         for n in self.nodes + [self.driver]:
@@ -436,7 +447,8 @@ class GraphRun:
         if reply is None or not reply[0]:
             raise GraphError(f"ilc/start failed: {reply[1] if reply else 'no answer from ilc_node'}")
         stall = 3 * self.ip["wait_timeout_s"] + self.ip["duration_s"] + 30.0
-        self.driver.last_progress = time.monotonic()
+        self.driver.last_progress = self._shown = time.monotonic()
+        self._shown_at = None
         while not self.driver.finished():
             self._step(stall)
         if self.record:  # the bag holds every trial before the graph goes down
@@ -461,6 +473,21 @@ class GraphRun:
                              f"ilc_node went back to idle (restarted without state_file?) after {done} trials")
         if time.monotonic() - d.last_progress > stall:
             raise GraphError(f"no trial completed for {stall:.0f} s; ilc_node says: {d.status!r}")
+        if d.clock_ns is not None and time.monotonic() - self._shown >= PROGRESS_EVERY_S:
+            self._show_trial_progress()
+
+    def _show_trial_progress(self):
+        """One line on the trial under way: how much of it is simulated, at what real-time factor."""
+        from .stage_node import trial_t0_ns
+        d, now = self.driver, time.monotonic()
+        trial, duration = len(d.records) + 1, self.ip["duration_s"]
+        done_s = min(max((d.clock_ns - trial_t0_ns(trial, duration)) / 1e9, 0.0), duration)
+        if self._shown_at is not None and done_s > self._shown_at[1]:
+            rate = f"  {(done_s - self._shown_at[1]) / (now - self._shown_at[0]):.1f}x real time"
+        else:
+            rate = ""
+        self.progress(f"trial {trial:3d}/{d.total}  {done_s:.0f} of {duration:g} s simulated{rate}")
+        self._shown, self._shown_at = now, (now, done_s)
 
     def _catch_up(self, timeout_s, both: bool = False) -> bool:
         """Spin until the recorder confirms every trial the driver has seen (or timeout_s passes); with

@@ -113,3 +113,17 @@ def test_an_unknown_executor_is_refused_by_name():
         run_graph(small_params(), executor="multi")
     with pytest.raises(ValueError, match="'multi'"):
         make_executor(None, "multi")
+
+
+def test_a_long_trial_reports_its_progress_while_it_plays(tmp_path, monkeypatch):
+    """Trials of LONG_TRIAL_S or more print how much of them is simulated, every PROGRESS_EVERY_S of wall time."""
+    import re
+    from mems_ilc_ros import graph
+    monkeypatch.setattr(graph, "PROGRESS_EVERY_S", 0.2)
+    p = small_params(mode="estimator", trials=1, seed=3, duration_s=graph.LONG_TRIAL_S)
+    lines = []
+    run_graph(p, run_dir=str(tmp_path), record=False, progress=lines.append)
+    done = [float(m.group(1)) for m in (re.match(r"trial +1/1 +(\d+) of 30 s simulated", x) for x in lines) if m]
+    assert done, lines
+    assert done == sorted(done) and 0.0 <= done[0] and done[-1] <= graph.LONG_TRIAL_S
+    assert any(x.startswith("trial   1/1  rms10") for x in lines), lines  # the trial's own line follows
