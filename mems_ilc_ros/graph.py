@@ -134,6 +134,7 @@ class Driver(Node):
         self.notes = []
         self.stage_state = ("", {})
         self.stage_state_at = 0.0
+        self.first_play_at = None  # when the stage said it plays trial 1 of this run (after its start-up checks)
         self.last_progress = time.monotonic()
         self.recorded_metrics = 0
         for topic, handler in (("ilc/metrics", self._on_metrics), ("ilc/status", self._on_status),
@@ -210,6 +211,8 @@ class Driver(Node):
         if msg.name == "stage_node":
             self.stage_state = (msg.message, wire.status_values(msg))
             self.stage_state_at = time.monotonic()
+            if self.started and self.first_play_at is None and self.stage_state[1].get("state") == "playing":
+                self.first_play_at = self.stage_state_at
         # the other nodes' errors (a refused feedforward, a trial without its input) are for the
         # ILC to handle; it reports on ilc/status what makes the experiment fail
         if wire.level_of(msg) >= 2:
@@ -503,8 +506,9 @@ class GraphRun:
     def summary(self) -> dict:
         """The completed trials so far, as summary.json holds them (the same dict as the core runner's).
 
-        wall_s: startup (start() to ilc/start), trials (ilc/start to now) and cold_start (the process's
-        start to ilc/start, imports included; None where /proc is missing or before ilc/start)."""
+        wall_s: startup (start() to ilc/start), trials (ilc/start to now), cold_start (the process's
+        start to ilc/start, imports included; None where /proc is missing or before ilc/start) and
+        to_first_play (ilc/start to the stage playing trial 1: its checks before it plays)."""
         records = self.driver.records if self.driver is not None else {}
         trials = [records[j] for j in sorted(records)]
         now = time.monotonic()
@@ -512,11 +516,18 @@ class GraphRun:
         t_start = self.t_start if self.t_start is not None else now
         out = {"experiment": self.ip["experiment"], "seed": self.ip["seed"], "backend": "graph",
                "processes": self.processes, "trials": trials, "final": dict(trials[-1]) if trials else None,
-               "wall_s": {"startup": t_start - t_launch, "trials": now - t_start, "cold_start": self.cold_start_s}}
+               "wall_s": {"startup": t_start - t_launch, "trials": now - t_start, "cold_start": self.cold_start_s,
+                          "to_first_play": self._to_first_play()}}
         refused = self.refused()
         if refused:
             out["refused"] = refused
         return out
+
+    def _to_first_play(self) -> float | None:
+        d = self.driver
+        if d is None or d.first_play_at is None or self.t_start is None:
+            return None
+        return d.first_play_at - self.t_start
 
     def refused(self) -> dict:
         """What the run's nodes refused or counted as not theirs: the stage's last refused_* counts,
