@@ -7,9 +7,12 @@
 * linear cost: the core's cost per simulated second for trials of 2 s to 600 s
 * estimator: KF + RTS smoother + beta search over one 2-s trial at 1 kHz against the floor of the
   same recursion with cached gains (open-loop filter, forward pass, smoother), and filterpy's forward pass
-* experiment D: the core, the graph in one process (with and without recording the bag) and one
-  process per node; real-time factor (RTF) = simulated seconds / wall seconds
-* the graph with arrays of devices
+* experiment D: the core, the graph in one process (with and without recording the bag, on the
+  EventsExecutor and on rclpy's SingleThreadedExecutor) and one process per node; real-time factor
+  (RTF) = simulated seconds / wall seconds
+* `mems-ilc run` of D as a whole process (core and graph) and the graph's cold start
+* the graph's wall time per simulated second for trials of 2 s and longer
+* the graph with arrays of devices, up to 256 in a taller frame
 
 Times are the best of several repeats (wall clock; CPU time for the trial lengths). The machine may be
 shared: ratios taken in the same run are the figures to compare.
@@ -222,48 +225,109 @@ def bench_experiment_d(processes: bool):
     from .core.params import load_experiment
     from .graph import run_graph
 
-    path = _d_path()
-    params = load_experiment(path, {"seed": 0})
+    params = load_experiment(_d_path(), {"seed": 0})
     sim_s = params["ilc_node"]["trials"] * params["ilc_node"]["duration_s"]
     run_core(params)  # warm-up: imports, caches
     t_core = _best(lambda: run_core(params), repeat=3)
     run_graph(params, record=False)  # warm-up of the graph in this process
-    graph = run_graph(params, record=False)
-    t_graph = graph["wall_s"]["trials"]
-    rec = run_graph(params, record=True)["wall_s"]
-    t_rec = rec["trials"]
+    walls, last = {}, {}
+    for _ in range(3):  # the three kinds in turn, so that a change of load reaches each alike
+        for kind in (("events", True), ("events", False), ("single", False)):
+            last[kind] = run_graph(params, record=kind[1], executor=kind[0])
+            walls.setdefault(kind, []).append(last[kind]["wall_s"])
+    t_rec, t_graph, t_single = (min(w["trials"] for w in walls[k])
+                                for k in (("events", True), ("events", False), ("single", False)))
+    wait = min(w["to_first_play"] for w in walls[("events", True)])
     core = run_core(params)
-    same = max(abs(a[k] - b[k]) for a, b in zip(core["trials"], graph["trials"])
+    same = max(abs(a[k] - b[k]) for a, b in zip(core["trials"], last[("events", False)]["trials"])
                for k in ("rms_100hz_um", "rms_estimator_um"))
     rows = [("experiment D, core backend", t_core, "s", f"RTF {sim_s / t_core:.1f}x"),
             ("experiment D, graph in one process, recording the bag", t_rec, "s",
              f"RTF {sim_s / t_rec:.1f}x {_goal(sim_s / t_rec >= 40, '>= 40x')}; graph/core {t_rec / t_core:.2f} "
-             f"{_goal(t_rec / t_core <= 1.5, '<= 1.5')}; plus {rec['startup']:.2f} s start-up"),
+             f"{_goal(t_rec / t_core <= 1.5, '<= 1.5')}; best of 3"),
+            ("  of which ilc/start to the stage playing trial 1 (its reader wait)", wait, "s",
+             f"without it RTF {sim_s / (t_rec - wait):.1f}x, graph/core {(t_rec - wait) / t_core:.2f}"),
             ("experiment D, graph in one process, no recording", t_graph, "s",
              f"RTF {sim_s / t_graph:.1f}x; with / without recording {t_rec / t_graph:.2f}; "
-             f"max |graph - core| {same:.1e} um {_goal(same <= 1e-9, '<= 1e-9')}")]
+             f"max |graph - core| {same:.1e} um {_goal(same <= 1e-9, '<= 1e-9')}"),
+            ("experiment D, same, on rclpy's SingleThreadedExecutor", t_single, "s",
+             f"RTF {sim_s / t_single:.1f}x; the EventsExecutor is {t_single / t_graph:.2f}x faster")]
     if processes:
-        wall = run_graph(params, processes=True, record=False)["wall_s"]
+        wall = min((run_graph(params, processes=True, record=False)["wall_s"] for _ in range(2)),
+                   key=lambda w: w["trials"])
         t_proc = wall["trials"]
         rows.append(("experiment D, graph with one process per node", t_proc, "s",
                      f"RTF {sim_s / t_proc:.1f}x; graph/core {t_proc / t_core:.2f}; "
-                     f"plus {wall['startup']:.1f} s to start the processes"))
+                     f"plus {wall['startup']:.1f} s to start the processes; best of 2"))
     return rows
 
 
-def bench_graph_arrays(sizes=SIZES):
-    """The graph in one process with arrays of devices: 3 trials of D."""
+def bench_whole_process(repeat=3):
+    """`mems-ilc run` of D from the command line to its exit, core and graph (recording), in turn; and
+    the graph's cold start: the process's start to ilc/start, imports included."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+
+    walls, cold = {"core": [], "graph": []}, []
+    with tempfile.TemporaryDirectory(prefix="mems_ilc_bench_") as tmp:
+        for i in range(repeat):
+            for backend in ("core", "graph"):
+                out = os.path.join(tmp, f"{backend}{i}")
+                t0 = time.perf_counter()
+                subprocess.run([sys.executable, "-m", "mems_ilc_ros.cli", "run", _d_path(), "--out", out,
+                                "--backend", backend], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                walls[backend].append(time.perf_counter() - t0)
+                if backend == "graph":
+                    with open(os.path.join(out, "summary.json")) as fh:
+                        cold.append(json.load(fh)["wall_s"]["cold_start"])
+    t_core, t_graph = min(walls["core"]), min(walls["graph"])
+    rows = [("mems-ilc run D, whole process, core backend", t_core, "s", f"best of {repeat}"),
+            ("mems-ilc run D, whole process, graph recording the bag", t_graph, "s",
+             f"graph/core {t_graph / t_core:.2f} {_goal(t_graph / t_core <= 1.5, '<= 1.5')}; best of {repeat}")]
+    if all(c is not None for c in cold):
+        rows.append(("mems-ilc run D, graph: process start to ilc/start (cold start)", min(cold), "s",
+                     f"worst {max(cold):.2f} s {_goal(min(cold) < 1.0, '< 1 s')}"))
+    return rows
+
+
+def bench_graph_trial_length(durations=(2.0, 60.0)):
+    """The graph in one process: wall time per simulated second for trials of 2 s and longer."""
+    from .core.params import load_experiment
+    from .graph import run_graph
+
+    rows, per_s = [], {}
+    for d in durations:
+        trials = 2 if d <= 10 else 1
+        params = load_experiment(_d_path(), {"seed": 0, "trials": trials, "duration_s": d})
+        per_s[d] = min(run_graph(params, record=False)["wall_s"]["trials"] for _ in range(2 if d <= 10 else 1)) / (trials * d)
+        rows.append((f"graph, {trials} trial(s) of {d:g} s: wall per simulated second", per_s[d] * 1e3, "ms", ""))
+    ratio = max(per_s.values()) / min(per_s.values())
+    rows.append((f"graph: wall per simulated second, {min(durations):g} s to {max(durations):g} s trials: max / min",
+                 ratio, "x", _goal(ratio <= 1.5, "flat within 1.5x")))
+    return rows
+
+
+def bench_graph_arrays(sizes=SIZES, big=(256, 4096)):
+    """The graph in one process with arrays of devices: 3 trials of D; and `big` devices in a frame of
+    1280 x big[1] px (the frame size is a camera_node parameter)."""
     from .core.params import load_experiment
     from .graph import run_graph
 
     path = _d_path()
     rows = []
-    for n in sizes:
+    for n in tuple(sizes) + ((big[0],) if big else ()):
         params = load_experiment(path, {"seed": 0, "n_stages": n, "trials": 3})
+        label = f"{n:3d} devices"
+        if n not in sizes:
+            params["camera_node"]["height_px"] = big[1]
+            label += f", 1280x{big[1]} frame"
         sim_s = 3 * params["ilc_node"]["duration_s"]
         wall = run_graph(params, record=False)["wall_s"]["trials"]
-        rows.append((f"{n:3d} devices: graph in one process, 3 trials of D", wall, "s",
-                     f"RTF {sim_s / wall:.1f}x" + (" " + _goal(sim_s / wall >= 5, ">= 5x at 64") if n == 64 else "")))
+        goal = {64: _goal(sim_s / wall >= 5, ">= 5x at 64"), big[0] if big else None: _goal(sim_s / wall >= 1, ">= 1x")}
+        rows.append((f"{label}: graph in one process, 3 trials of D", wall, "s",
+                     f"RTF {sim_s / wall:.1f}x " + goal.get(n, "")))
     return rows
 
 
@@ -278,7 +342,8 @@ def main(argv=None):
     rows += bench_trial_length((2.0, 30.0, 120.0) if ns.quick else (2.0, 30.0, 600.0))
     rows += bench_estimator()
     if not ns.no_graph:
-        rows += bench_experiment_d(not ns.no_processes) + bench_graph_arrays()
+        rows += bench_experiment_d(not ns.no_processes) + bench_whole_process()
+        rows += bench_graph_trial_length((2.0, 30.0) if ns.quick else (2.0, 60.0)) + bench_graph_arrays()
     width = max(len(r[0]) for r in rows)
     print(f"{'what':<{width}}  {'value':>10}     ratio, goal")
     for name, value, unit, note in rows:
