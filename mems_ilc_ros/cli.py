@@ -10,7 +10,6 @@ import signal
 import sys
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor
 
 from . import paper as paper_mod
 from .core.params import ParamError, load_experiment
@@ -252,6 +251,8 @@ def cmd_paper(ns) -> int:
     results = {}
     print(f"running experiments A-D, seeds {ns.seeds}, backend {ns.backend}"
           f"{' (processes)' if ns.processes else ''}, {ns.jobs} at a time", flush=True)
+    from concurrent.futures import ProcessPoolExecutor  # here: multiprocessing is 60 ms of every command's start
+
     from .progress import Progress
     with ProcessPoolExecutor(max_workers=ns.jobs) as pool, Progress(len(jobs), "paper") as bar:
         for key, seed, summary, secs in pool.map(_job, jobs):
