@@ -322,9 +322,14 @@ def bench_graph_arrays(sizes=SIZES, big=(256, 4096)):
         label = f"{n:3d} devices"
         if n not in sizes:
             params["camera_node"]["height_px"] = big[1]
+            params["ilc_node"]["wait_timeout_s"] = 60.0  # a trial of 2 s may take longer than the default wait
             label += f", 1280x{big[1]} frame"
         sim_s = 3 * params["ilc_node"]["duration_s"]
-        wall = run_graph(params, record=False)["wall_s"]["trials"]
+        try:
+            wall = run_graph(params, record=False)["wall_s"]["trials"]
+        except Exception as exc:  # noqa: BLE001 - the row says why; the other sizes still run
+            rows.append((f"{label}: graph in one process failed: {exc}"[:84], 0.0, "", ""))
+            continue
         goal = {64: _goal(sim_s / wall >= 5, ">= 5x at 64"), big[0] if big else None: _goal(sim_s / wall >= 1, ">= 1x")}
         rows.append((f"{label}: graph in one process, 3 trials of D", wall, "s",
                      f"RTF {sim_s / wall:.1f}x " + goal.get(n, "")))
@@ -338,17 +343,23 @@ def main(argv=None):
     ap.add_argument("--no-graph", action="store_true", help="skip every graph run")
     ap.add_argument("--quick", action="store_true", help="trials of 2 s to 120 s for the linear cost (not 600 s)")
     ns = ap.parse_args(argv)
-    rows = bench_arrays() + bench_array_run()
-    rows += bench_trial_length((2.0, 30.0, 120.0) if ns.quick else (2.0, 30.0, 600.0))
-    rows += bench_estimator()
+    sections = [bench_arrays, bench_array_run,
+                lambda: bench_trial_length((2.0, 30.0, 120.0) if ns.quick else (2.0, 30.0, 600.0)), bench_estimator]
     if not ns.no_graph:
-        rows += bench_experiment_d(not ns.no_processes) + bench_whole_process()
-        rows += bench_graph_trial_length((2.0, 30.0) if ns.quick else (2.0, 60.0)) + bench_graph_arrays()
-    width = max(len(r[0]) for r in rows)
-    print(f"{'what':<{width}}  {'value':>10}     ratio, goal")
-    for name, value, unit, note in rows:
-        print(f"{name:<{width}}  {value:10.3f} {unit:<3} {note}")
-    return 0
+        sections += [lambda: bench_experiment_d(not ns.no_processes), bench_whole_process,
+                     lambda: bench_graph_trial_length((2.0, 30.0) if ns.quick else (2.0, 60.0)), bench_graph_arrays]
+    width = 84
+    print(f"{'what':<{width}}  {'value':>10}     ratio, goal", flush=True)
+    failed = 0
+    for section in sections:  # each row as soon as it is measured; a section that fails says so
+        try:
+            rows = section()
+        except Exception as exc:  # noqa: BLE001 - the other sections still run
+            failed += 1
+            rows = [(f"{getattr(section, '__name__', 'a section')} failed: {type(exc).__name__}: {exc}"[:width], 0.0, "", "")]
+        for name, value, unit, note in rows:
+            print(f"{name:<{width}}  {value:10.3f} {unit:<3} {note}", flush=True)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
