@@ -24,9 +24,11 @@ import os
 import time
 from contextlib import contextmanager
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as mems-ilc (cli.py), before numpy loads
 
-from .core.params import from_schema
+import numpy as np  # noqa: E402
+
+from .core.params import from_schema  # noqa: E402
 
 SIZES = (1, 4, 16, 64)
 
@@ -270,20 +272,23 @@ def bench_whole_process(repeat=3):
     import sys
     import tempfile
 
-    walls, cold = {"core": [], "graph": []}, []
+    walls, cold = {"core": [], "graph": [], "blas": []}, []
     with tempfile.TemporaryDirectory(prefix="mems_ilc_bench_") as tmp:
         for i in range(repeat):
-            for backend in ("core", "graph"):
-                out = os.path.join(tmp, f"{backend}{i}")
+            for kind in ("core", "graph", "blas"):  # blas: the core with OpenBLAS on 2 threads (its default here)
+                out = os.path.join(tmp, f"{kind}{i}")
+                env = dict(os.environ, OPENBLAS_NUM_THREADS="2" if kind == "blas" else "1")
                 t0 = time.perf_counter()
-                subprocess.run([sys.executable, "-m", "mems_ilc_ros.cli", "run", _d_path(), "--out", out,
-                                "--backend", backend], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-                walls[backend].append(time.perf_counter() - t0)
-                if backend == "graph":
+                subprocess.run([sys.executable, "-m", "mems_ilc_ros.cli", "run", _d_path(), "--out", out, "--backend",
+                                "graph" if kind == "graph" else "core"], check=True, env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                walls[kind].append(time.perf_counter() - t0)
+                if kind == "graph":
                     with open(os.path.join(out, "summary.json")) as fh:
                         cold.append(json.load(fh)["wall_s"]["cold_start"])
-    t_core, t_graph = min(walls["core"]), min(walls["graph"])
-    rows = [("mems-ilc run D, whole process, core backend", t_core, "s", f"best of {repeat}"),
+    t_core, t_graph, t_blas = min(walls["core"]), min(walls["graph"]), min(walls["blas"])
+    rows = [("mems-ilc run D, whole process, core backend", t_core, "s",
+             f"best of {repeat}; with OpenBLAS on 2 threads {t_blas:.2f} s: {t_blas / t_core:.2f}x"),
             ("mems-ilc run D, whole process, graph recording the bag", t_graph, "s",
              f"graph/core {t_graph / t_core:.2f} {_goal(t_graph / t_core <= 1.5, '<= 1.5')}; best of {repeat}")]
     if all(c is not None for c in cold):
@@ -301,7 +306,8 @@ def bench_graph_trial_length(durations=(2.0, 60.0)):
     for d in durations:
         trials = 2 if d <= 10 else 1
         params = load_experiment(_d_path(), {"seed": 0, "trials": trials, "duration_s": d})
-        per_s[d] = min(run_graph(params, record=False)["wall_s"]["trials"] for _ in range(2 if d <= 10 else 1)) / (trials * d)
+        walls = [run_graph(params, record=False)["wall_s"]["trials"] for _ in range(2 if d <= 10 else 1)]
+        per_s[d] = min(walls) / (trials * d)
         rows.append((f"graph, {trials} trial(s) of {d:g} s: wall per simulated second", per_s[d] * 1e3, "ms", ""))
     ratio = max(per_s.values()) / min(per_s.values())
     rows.append((f"graph: wall per simulated second, {min(durations):g} s to {max(durations):g} s trials: max / min",
@@ -356,7 +362,8 @@ def main(argv=None):
             rows = section()
         except Exception as exc:  # noqa: BLE001 - the other sections still run
             failed += 1
-            rows = [(f"{getattr(section, '__name__', 'a section')} failed: {type(exc).__name__}: {exc}"[:width], 0.0, "", "")]
+            what = f"{getattr(section, '__name__', 'a section')} failed: {type(exc).__name__}: {exc}"
+            rows = [(what[:width], 0.0, "", "")]
         for name, value, unit, note in rows:
             print(f"{name:<{width}}  {value:10.3f} {unit:<3} {note}", flush=True)
     return 1 if failed else 0

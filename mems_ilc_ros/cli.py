@@ -11,8 +11,13 @@ import sys
 import time
 import traceback
 
-from . import paper as paper_mod
-from .core.params import ParamError, load_experiment
+# one BLAS thread, set before numpy loads (a value already in the environment wins): the products of
+# a run are small, and next to the nodes' threads on shared cores OpenBLAS's spinning workers cost
+# far more than they save (a loaded 2-core machine: experiment D 2-3x slower with them)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from . import paper as paper_mod  # noqa: E402 - after the BLAS setting
+from .core.params import ParamError, load_experiment  # noqa: E402
 
 
 class RunFailed(RuntimeError):

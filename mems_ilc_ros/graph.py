@@ -387,6 +387,7 @@ class GraphRun:
         log = open(self._log(name), mode)
         env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain_id), **{DISCOVERY_ENV: self.discovery,
                                                                      PARENT_PID_ENV: str(os.getpid())})
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")  # as mems-ilc itself (cli.py): one BLAS thread a node
         try:
             # the command line the package's launch file gives this node (launch_file.py reads it)
             proc = subprocess.Popen(self.launch[name].argv, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,

@@ -127,3 +127,14 @@ def test_a_long_trial_reports_its_progress_while_it_plays(tmp_path, monkeypatch)
     assert done, lines
     assert done == sorted(done) and 0.0 <= done[0] and done[-1] <= graph.LONG_TRIAL_S
     assert any(x.startswith("trial   1/1  rms10") for x in lines), lines  # the trial's own line follows
+
+
+def test_mems_ilc_runs_on_one_blas_thread_unless_told_otherwise():
+    import subprocess
+    import sys
+    code = "import mems_ilc_ros.cli, numpy, os; print(os.environ['OPENBLAS_NUM_THREADS'])"
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          check=True).stdout.strip() == "1"
+    assert subprocess.run([sys.executable, "-c", code], env=dict(env, OPENBLAS_NUM_THREADS="3"), capture_output=True,
+                          text=True, check=True).stdout.strip() == "3"

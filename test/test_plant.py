@@ -138,8 +138,8 @@ def test_a_run_of_short_trials_does_not_import_scipy_signal():
     """scipy.signal (and the scipy.stats it brings) is seconds of a cold start: experiment D does without it."""
     import subprocess
     import sys
-    code = ("import sys\nfrom mems_ilc_ros.core.params import load_experiment\nfrom mems_ilc_ros.core.runner import run_core\n"
-            "from mems_ilc_ros.paper import config_dir\n"
+    code = ("import sys\nfrom mems_ilc_ros.core.params import load_experiment\n"
+            "from mems_ilc_ros.core.runner import run_core\nfrom mems_ilc_ros.paper import config_dir\n"
             "run_core(load_experiment(config_dir() + '/paper_d_sine4hz_kf_beta.yaml', {'trials': 2}))\n"
             "print(sorted(m for m in ('scipy.signal', 'scipy.stats') if m in sys.modules))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
