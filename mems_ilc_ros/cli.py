@@ -10,10 +10,14 @@ import signal
 import sys
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor
 
-from . import paper as paper_mod
-from .core.params import ParamError, load_experiment
+# one BLAS thread, set before numpy loads (a value already in the environment wins): the products of
+# a run are small, and next to the nodes' threads on shared cores OpenBLAS's spinning workers cost
+# far more than they save (a loaded 2-core machine: experiment D 2-3x slower with them)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from . import paper as paper_mod  # noqa: E402 - after the BLAS setting
+from .core.params import ParamError, load_experiment  # noqa: E402
 
 
 class RunFailed(RuntimeError):
@@ -252,6 +256,8 @@ def cmd_paper(ns) -> int:
     results = {}
     print(f"running experiments A-D, seeds {ns.seeds}, backend {ns.backend}"
           f"{' (processes)' if ns.processes else ''}, {ns.jobs} at a time", flush=True)
+    from concurrent.futures import ProcessPoolExecutor  # here: multiprocessing is 60 ms of every command's start
+
     from .progress import Progress
     with ProcessPoolExecutor(max_workers=ns.jobs) as pool, Progress(len(jobs), "paper") as bar:
         for key, seed, summary, secs in pool.map(_job, jobs):

@@ -19,7 +19,6 @@ from typing import Callable
 import rclpy
 import yaml
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
@@ -27,7 +26,7 @@ from . import launch_file, wire
 from .core.auth import create_key_file, load_key
 from .core.params import GRAPH_NODES, NODES
 from .wire import summary_from_metrics
-from .node_common import PARENT_PID_ENV
+from .node_common import EXECUTORS, PARENT_PID_ENV, make_executor
 
 DISCOVERY_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 
@@ -82,6 +81,19 @@ class _StopFlag:
             signal.signal(sig, old)
 
 
+def process_age_s() -> float | None:
+    """Seconds since this process started, imports and interpreter start-up included (Linux's /proc,
+    to 1/100 s); None where there is no /proc."""
+    try:
+        with open("/proc/self/stat") as fh:
+            start_ticks = int(fh.read().rsplit(")", 1)[1].split()[19])  # field 22: starttime
+        with open("/proc/uptime") as fh:
+            uptime_s = float(fh.read().split()[0])
+        return uptime_s - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def write_param_file(params: dict, path: str) -> str:
     """The effective parameters as a ROS 2 parameter file (one block per node, sim time on)."""
     doc = {}
@@ -105,7 +117,7 @@ class Driver(Node):
     without its state file): `reset` then holds (completed trials, True for an ilc/reset).
     """
 
-    def __init__(self, context, recording=False, total=0, key: bytes | None = None):
+    def __init__(self, context, recording=False, total=0, key: bytes | None = None, duration_s: float = 0.0):
         super().__init__("mems_ilc_driver", context=context)
         self.key = key          # the run's key: what does not carry its tag is counted, never followed
         self.forged = 0
@@ -122,6 +134,7 @@ class Driver(Node):
         self.notes = []
         self.stage_state = ("", {})
         self.stage_state_at = 0.0
+        self.first_play_at = None  # when the stage said it plays trial 1 of this run (after its start-up checks)
         self.last_progress = time.monotonic()
         self.recorded_metrics = 0
         for topic, handler in (("ilc/metrics", self._on_metrics), ("ilc/status", self._on_status),
@@ -131,6 +144,12 @@ class Driver(Node):
         self.command = wire.publisher(self, "ilc/command")  # start / reset, tagged: only this driver's count
         self.replies = {}  # seq -> (success, message) of ilc_node's answers
         self.progress = None
+        self.clock_ns = None  # the stage's last /clock, followed in long trials only (for progress lines)
+        if duration_s >= LONG_TRIAL_S:
+            wire.subscribe(self, "/clock", self._on_clock)
+
+    def _on_clock(self, msg):
+        self.clock_ns = wire.stamp_ns(msg.clock)  # shown, never acted on: /clock carries no tag
 
     def _tagged(self, handler):
         def on_message(msg):
@@ -192,6 +211,8 @@ class Driver(Node):
         if msg.name == "stage_node":
             self.stage_state = (msg.message, wire.status_values(msg))
             self.stage_state_at = time.monotonic()
+            if self.started and self.first_play_at is None and self.stage_state[1].get("state") == "playing":
+                self.first_play_at = self.stage_state_at
         # the other nodes' errors (a refused feedforward, a trial without its input) are for the
         # ILC to handle; it reports on ilc/status what makes the experiment fail
         if wire.level_of(msg) >= 2:
@@ -209,6 +230,10 @@ class Driver(Node):
         if self.count_subscribers("ilc/command") < 1:
             out.append("nobody reads ilc/command (ilc_node)")
         return out
+
+
+LONG_TRIAL_S = 30.0      # trials at least this long report their progress while they play ...
+PROGRESS_EVERY_S = 5.0   # ... every this many wall seconds
 
 
 def _progress_printer(driver, progress):
@@ -229,7 +254,7 @@ class GraphHandle:
     """What an on_spin hook gets: the driver, the executor, and (processes mode) kill / restart a node."""
 
     driver: "Driver"
-    executor: SingleThreadedExecutor
+    executor: object  # node_common.make_executor's
     kill: Callable[[str], None]
     restart: Callable[[str], None]
 
@@ -265,7 +290,10 @@ class GraphRun:
 
     def __init__(self, params: dict, processes: bool = False, progress=None, domain_id=None,
                  run_dir: str | None = None, startup_timeout_s: float | None = None, record: bool | None = None,
-                 on_spin=None, network: bool = False, live_port: int | None = None):
+                 on_spin=None, network: bool = False, live_port: int | None = None, executor: str = EXECUTORS[0]):
+        if executor not in EXECUTORS:
+            raise ValueError(f"executor {executor!r}: one of {', '.join(EXECUTORS)}")
+        self.executor_kind = executor  # what the driver and the in-process nodes spin on (make_executor)
         self.params = {k: dict(v) for k, v in params.items()}
         self.ip = self.params["ilc_node"]
         self.processes = bool(processes)
@@ -279,6 +307,7 @@ class GraphRun:
         self.nodes, self.children, self.killed = [], {}, set()
         self.stop = _StopFlag()
         self.t_launch = self.t_start = None
+        self.cold_start_s = None  # process start to ilc/start
         self.problems = []
         self._closed = False
         self._env_before = None
@@ -323,7 +352,7 @@ class GraphRun:
         # graph stays up while the recorder writes what is in flight and closes the bag
         rclpy.init(context=self.ctx, args=["--ros-args", "--params-file", self.param_file],
                    domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor = make_executor(self.ctx, self.executor_kind)
         self.stop.install()
         if self.processes:
             self.launch = launch_file.graph_processes(self.param_file, self.record)
@@ -331,7 +360,8 @@ class GraphRun:
                 self._launch(name)
         else:
             self._create_nodes()
-        self.driver = Driver(self.ctx, recording=self.record, total=self.ip["trials"], key=self.key)
+        self.driver = Driver(self.ctx, recording=self.record, total=self.ip["trials"], key=self.key,
+                             duration_s=self.ip["duration_s"] if self.progress else 0.0)
         if self.progress:
             self.driver.progress = _progress_printer(self.driver, self.progress)
         for n in self.nodes + [self.driver]:
@@ -357,6 +387,7 @@ class GraphRun:
         log = open(self._log(name), mode)
         env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain_id), **{DISCOVERY_ENV: self.discovery,
                                                                      PARENT_PID_ENV: str(os.getpid())})
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")  # as mems-ilc itself (cli.py): one BLAS thread a node
         try:
             # the command line the package's launch file gives this node (launch_file.py reads it)
             proc = subprocess.Popen(self.launch[name].argv, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
@@ -408,6 +439,7 @@ class GraphRun:
     def play(self) -> dict:
         """ilc/start, then spin until ilc/status says done; GraphError names why it cannot finish."""
         self.t_start = time.monotonic()
+        self.cold_start_s = process_age_s()
         self.driver.started = True
         reply, end = None, time.monotonic() + 10.0
         while reply is None and time.monotonic() < end:  # sent again until answered: the first may precede
@@ -419,7 +451,8 @@ class GraphRun:
         if reply is None or not reply[0]:
             raise GraphError(f"ilc/start failed: {reply[1] if reply else 'no answer from ilc_node'}")
         stall = 3 * self.ip["wait_timeout_s"] + self.ip["duration_s"] + 30.0
-        self.driver.last_progress = time.monotonic()
+        self.driver.last_progress = self._shown = time.monotonic()
+        self._shown_at = None
         while not self.driver.finished():
             self._step(stall)
         if self.record:  # the bag holds every trial before the graph goes down
@@ -444,6 +477,21 @@ class GraphRun:
                              f"ilc_node went back to idle (restarted without state_file?) after {done} trials")
         if time.monotonic() - d.last_progress > stall:
             raise GraphError(f"no trial completed for {stall:.0f} s; ilc_node says: {d.status!r}")
+        if d.clock_ns is not None and time.monotonic() - self._shown >= PROGRESS_EVERY_S:
+            self._show_trial_progress()
+
+    def _show_trial_progress(self):
+        """One line on the trial under way: how much of it is simulated, at what real-time factor."""
+        from .stage_node import trial_t0_ns
+        d, now = self.driver, time.monotonic()
+        trial, duration = len(d.records) + 1, self.ip["duration_s"]
+        done_s = min(max((d.clock_ns - trial_t0_ns(trial, duration)) / 1e9, 0.0), duration)
+        if self._shown_at is not None and done_s > self._shown_at[1]:
+            rate = f"  {(done_s - self._shown_at[1]) / (now - self._shown_at[0]):.1f}x real time"
+        else:
+            rate = ""
+        self.progress(f"trial {trial:3d}/{d.total}  {done_s:.0f} of {duration:g} s simulated{rate}")
+        self._shown, self._shown_at = now, (now, done_s)
 
     def _catch_up(self, timeout_s, both: bool = False) -> bool:
         """Spin until the recorder confirms every trial the driver has seen (or timeout_s passes); with
@@ -457,7 +505,11 @@ class GraphRun:
         return d.recorded_metrics >= len(d.records)
 
     def summary(self) -> dict:
-        """The completed trials so far, as summary.json holds them (the same dict as the core runner's)."""
+        """The completed trials so far, as summary.json holds them (the same dict as the core runner's).
+
+        wall_s: startup (start() to ilc/start), trials (ilc/start to now), cold_start (the process's
+        start to ilc/start, imports included; None where /proc is missing or before ilc/start) and
+        to_first_play (ilc/start to the stage playing trial 1: its checks before it plays)."""
         records = self.driver.records if self.driver is not None else {}
         trials = [records[j] for j in sorted(records)]
         now = time.monotonic()
@@ -465,11 +517,18 @@ class GraphRun:
         t_start = self.t_start if self.t_start is not None else now
         out = {"experiment": self.ip["experiment"], "seed": self.ip["seed"], "backend": "graph",
                "processes": self.processes, "trials": trials, "final": dict(trials[-1]) if trials else None,
-               "wall_s": {"startup": t_start - t_launch, "trials": now - t_start}}
+               "wall_s": {"startup": t_start - t_launch, "trials": now - t_start, "cold_start": self.cold_start_s,
+                          "to_first_play": self._to_first_play()}}
         refused = self.refused()
         if refused:
             out["refused"] = refused
         return out
+
+    def _to_first_play(self) -> float | None:
+        d = self.driver
+        if d is None or d.first_play_at is None or self.t_start is None:
+            return None
+        return d.first_play_at - self.t_start
 
     def refused(self) -> dict:
         """What the run's nodes refused or counted as not theirs: the stage's last refused_* counts,
@@ -585,12 +644,14 @@ class GraphRun:
 
 def run_graph(params: dict, processes: bool = False, progress=None, domain_id=None, run_dir: str | None = None,
               startup_timeout_s: float | None = None, record: bool | None = None, on_spin=None,
-              network: bool = False, live_port: int | None = None) -> dict:
+              network: bool = False, live_port: int | None = None, executor: str = EXECUTORS[0]) -> dict:
     """Run every trial through the graph (GraphRun); returns the same summary dict as the core runner.
 
     With recording (the trial_recorder's `record` parameter, unless `record` says otherwise) the
     bag goes to RUN_DIR/bag. With live_port the run is served to Foxglove on ws://127.0.0.1:live_port.
+    executor: what this process spins on (node_common.EXECUTORS; the nodes of processes mode spin on
+    the first).
     """
     return GraphRun(params, processes=processes, progress=progress, domain_id=domain_id, run_dir=run_dir,
                     startup_timeout_s=startup_timeout_s, record=record, on_spin=on_spin, network=network,
-                    live_port=live_port).run()
+                    live_port=live_port, executor=executor).run()

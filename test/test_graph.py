@@ -96,3 +96,45 @@ def test_graph_equals_core_beyond_the_paper(name, experiments_dir, tmp_path):
     params = load_experiment(path, {"seed": 0})
     params["ilc_node"]["trials"] = 6
     assert_same(run_core(params), run_graph(params, run_dir=str(tmp_path), record=False))
+
+
+def test_either_executor_gives_the_core_numbers(tmp_path):
+    """The events executor (the default) and the single-threaded one run the same trials, bit for bit,
+    and both agree with the core."""
+    p = small_params(mode="estimator", trials=3, seed=5)
+    runs = [run_graph(p, run_dir=str(tmp_path / kind), record=False, executor=kind) for kind in ("events", "single")]
+    assert_same(runs[0], runs[1], tol=0.0)
+    assert_same(run_core(p), runs[0])
+
+
+def test_an_unknown_executor_is_refused_by_name():
+    from mems_ilc_ros.node_common import make_executor
+    with pytest.raises(ValueError, match="'multi'.*events, single"):
+        run_graph(small_params(), executor="multi")
+    with pytest.raises(ValueError, match="'multi'"):
+        make_executor(None, "multi")
+
+
+def test_a_long_trial_reports_its_progress_while_it_plays(tmp_path, monkeypatch):
+    """Trials of LONG_TRIAL_S or more print how much of them is simulated, every PROGRESS_EVERY_S of wall time."""
+    import re
+    from mems_ilc_ros import graph
+    monkeypatch.setattr(graph, "PROGRESS_EVERY_S", 0.2)
+    p = small_params(mode="estimator", trials=1, seed=3, duration_s=graph.LONG_TRIAL_S)
+    lines = []
+    run_graph(p, run_dir=str(tmp_path), record=False, progress=lines.append)
+    done = [float(m.group(1)) for m in (re.match(r"trial +1/1 +(\d+) of 30 s simulated", x) for x in lines) if m]
+    assert done, lines
+    assert done == sorted(done) and 0.0 <= done[0] and done[-1] <= graph.LONG_TRIAL_S
+    assert any(x.startswith("trial   1/1  rms10") for x in lines), lines  # the trial's own line follows
+
+
+def test_mems_ilc_runs_on_one_blas_thread_unless_told_otherwise():
+    import subprocess
+    import sys
+    code = "import mems_ilc_ros.cli, numpy, os; print(os.environ['OPENBLAS_NUM_THREADS'])"
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          check=True).stdout.strip() == "1"
+    assert subprocess.run([sys.executable, "-c", code], env=dict(env, OPENBLAS_NUM_THREADS="3"), capture_output=True,
+                          text=True, check=True).stdout.strip() == "3"
