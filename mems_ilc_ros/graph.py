@@ -265,8 +265,9 @@ class GraphRun:
 
     def __init__(self, params: dict, processes: bool = False, progress=None, domain_id=None,
                  run_dir: str | None = None, startup_timeout_s: float | None = None, record: bool | None = None,
-                 on_spin=None, network: bool = False, live_port: int | None = None):
+                 on_spin=None, network: bool = False, live_port: int | None = None, wrap=None):
         self.params = {k: dict(v) for k, v in params.items()}
+        self.wrap = wrap  # processes mode: (node name, argv) -> the argv started, e.g. on a test host
         self.ip = self.params["ilc_node"]
         self.processes = bool(processes)
         self.record = bool(self.params["trial_recorder"]["record"] if record is None else record)
@@ -355,11 +356,12 @@ class GraphRun:
 
     def _launch(self, name, mode="w"):
         log = open(self._log(name), mode)
+        argv = self.launch[name].argv if self.wrap is None else self.wrap(name, self.launch[name].argv)
         env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain_id), **{DISCOVERY_ENV: self.discovery,
                                                                      PARENT_PID_ENV: str(os.getpid())})
         try:
             # the command line the package's launch file gives this node (launch_file.py reads it)
-            proc = subprocess.Popen(self.launch[name].argv, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+            proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                     start_new_session=True)  # the terminal's Ctrl-C is for mems-ilc alone
         except BaseException:
             log.close()
@@ -585,7 +587,7 @@ class GraphRun:
 
 def run_graph(params: dict, processes: bool = False, progress=None, domain_id=None, run_dir: str | None = None,
               startup_timeout_s: float | None = None, record: bool | None = None, on_spin=None,
-              network: bool = False, live_port: int | None = None) -> dict:
+              network: bool = False, live_port: int | None = None, wrap=None) -> dict:
     """Run every trial through the graph (GraphRun); returns the same summary dict as the core runner.
 
     With recording (the trial_recorder's `record` parameter, unless `record` says otherwise) the
@@ -593,4 +595,4 @@ def run_graph(params: dict, processes: bool = False, progress=None, domain_id=No
     """
     return GraphRun(params, processes=processes, progress=progress, domain_id=domain_id, run_dir=run_dir,
                     startup_timeout_s=startup_timeout_s, record=record, on_spin=on_spin, network=network,
-                    live_port=live_port).run()
+                    live_port=live_port, wrap=wrap).run()

@@ -1,0 +1,81 @@
+"""The node graph spread over several hosts: each node's process, and the driver, on the host a layout gives.
+
+    layout = {"a": ("driver", "stage_node", "ilc_node"), "b": ("camera_node",),
+              "c": ("estimator_node", "trial_recorder")}          # THREE_HOSTS
+    with netns.TestNet(tuple(layout)) as net:
+        summary = run_on_hosts(params, net, layout, run_dir="runs/d3")
+
+The nodes are started from the package's launch file as in `--processes` runs (graph.py, launch_file.
+graph_processes), each inside its host's network namespace; the driver (mems-ilc's own node) runs in
+this process with its thread moved into its host's namespace for the run. Every process gets the
+run's ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET (discovery by multicast on the hosts'
+subnet: no peer list to keep) and FASTDDS_BUILTIN_TRANSPORTS=UDPv4, so that all data cross the links
+(no shared memory between processes on one machine). stage_node's /clock gives every host the same
+sim time.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+
+from .core.params import GRAPH_NODES
+
+DRIVER = "driver"
+TRANSPORT_ENV = "FASTDDS_BUILTIN_TRANSPORTS"
+THREE_HOSTS = {"a": (DRIVER, "stage_node", "ilc_node"), "b": ("camera_node",),
+               "c": ("estimator_node", "trial_recorder")}
+
+
+class LayoutError(ValueError):
+    """A layout that does not place every node of the run exactly once; the message says which."""
+
+
+def host_of(layout: dict, record: bool) -> dict:
+    """{node or 'driver': host} of layout, checked: every node of the run on exactly one host."""
+    where = {}
+    for host, nodes in layout.items():
+        for n in nodes:
+            if n in where:
+                raise LayoutError(f"{n} is placed on both {where[n]} and {host}")
+            where[n] = host
+    need = set(GRAPH_NODES) | {DRIVER} | ({"trial_recorder"} if record else set())
+    missing, extra = sorted(need - set(where)), sorted(set(where) - need)
+    if missing:
+        raise LayoutError(f"no host for {', '.join(missing)}")
+    if extra:
+        raise LayoutError(f"{', '.join(extra)} is not a node of this run (nodes: {', '.join(sorted(need))})")
+    return where
+
+
+@contextlib.contextmanager
+def network_env():
+    """UDPv4 only, for this process and the nodes it starts (they inherit os.environ)."""
+    before = os.environ.get(TRANSPORT_ENV)
+    os.environ[TRANSPORT_ENV] = "UDPv4"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(TRANSPORT_ENV, None)
+        else:
+            os.environ[TRANSPORT_ENV] = before
+
+
+def run_on_hosts(params: dict, net, layout: dict, run_dir: str, record: bool | None = None, on_spin=None,
+                 progress=None, domain_id=None, startup_timeout_s: float = 60.0) -> dict:
+    """Every trial through the graph with the nodes on layout's hosts of net (a netns.TestNet); the
+    summary as run_graph's, with 'hosts' (the layout) added."""
+    from .graph import GraphRun
+
+    rec = bool(params["trial_recorder"]["record"] if record is None else record)
+    where = host_of(layout, rec)
+
+    def wrap(name, argv):
+        return net.command(where[name], argv)
+
+    with network_env(), net.entered(where[DRIVER]):
+        run = GraphRun(params, processes=True, progress=progress, domain_id=domain_id, run_dir=run_dir,
+                       startup_timeout_s=startup_timeout_s, record=rec, on_spin=on_spin, network=True, wrap=wrap)
+        summary = run.run()
+    summary["hosts"] = {h: list(nodes) for h, nodes in layout.items()}
+    return summary
