@@ -10,7 +10,9 @@ graph_processes), each inside its host's network namespace; the driver (mems-ilc
 this process with its thread moved into its host's namespace for the run. Every process gets the
 run's ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET (discovery by multicast on the hosts'
 subnet: no peer list to keep) and FASTDDS_BUILTIN_TRANSPORTS=UDPv4, so that all data cross the links
-(no shared memory between processes on one machine). stage_node's /clock gives every host the same
+(no shared memory between processes on one machine), and FASTRTPS_DEFAULT_PROFILES_FILE names
+RUN_DIR/fastdds_profiles.xml: reliable writers' heartbeats every 0.1 s instead of 3 s, so that a
+message lost on the network is sent again within a fraction of a second. stage_node's /clock gives every host the same
 sim time.
 """
 from __future__ import annotations
@@ -22,6 +24,19 @@ from .core.params import GRAPH_NODES
 
 DRIVER = "driver"
 TRANSPORT_ENV = "FASTDDS_BUILTIN_TRANSPORTS"
+PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"  # Fast DDS 2.x (the Jazzy wheels' 2.14)
+HEARTBEAT_PERIOD_S = 0.1  # Fast DDS's default is 3 s: a reliable message lost last in a burst waits that long
+PROFILES_XML = """<?xml version="1.0" encoding="UTF-8"?>
+<!-- Reliable writers announce what they sent every {ns} ns (Fast DDS's default: 3 s), so that a
+     message lost on the network is asked for again within about that long. -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <data_writer profile_name="mems_ilc_network_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>{ns}</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
+</profiles>
+"""
 THREE_HOSTS = {"a": (DRIVER, "stage_node", "ilc_node"), "b": ("camera_node",),
                "c": ("estimator_node", "trial_recorder")}
 
@@ -47,18 +62,28 @@ def host_of(layout: dict, record: bool) -> dict:
     return where
 
 
+def write_profiles(path: str, heartbeat_period_s: float = HEARTBEAT_PERIOD_S) -> str:
+    """The Fast DDS profile file of a run over a network (PROFILES_XML) at path."""
+    with open(path, "w") as fh:
+        fh.write(PROFILES_XML.format(ns=int(round(heartbeat_period_s * 1e9))))
+    return path
+
+
 @contextlib.contextmanager
-def network_env():
-    """UDPv4 only, for this process and the nodes it starts (they inherit os.environ)."""
-    before = os.environ.get(TRANSPORT_ENV)
-    os.environ[TRANSPORT_ENV] = "UDPv4"
+def network_env(profiles_file: str):
+    """UDPv4 only and the network profile, for this process and the nodes it starts (they inherit
+    os.environ); the values before are put back after."""
+    set_to = {TRANSPORT_ENV: "UDPv4", PROFILES_ENV: os.path.abspath(profiles_file)}
+    before = {k: os.environ.get(k) for k in set_to}
+    os.environ.update(set_to)
     try:
         yield
     finally:
-        if before is None:
-            os.environ.pop(TRANSPORT_ENV, None)
-        else:
-            os.environ[TRANSPORT_ENV] = before
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def run_on_hosts(params: dict, net, layout: dict, run_dir: str, record: bool | None = None, on_spin=None,
@@ -73,7 +98,9 @@ def run_on_hosts(params: dict, net, layout: dict, run_dir: str, record: bool | N
     def wrap(name, argv):
         return net.command(where[name], argv)
 
-    with network_env(), net.entered(where[DRIVER]):
+    os.makedirs(run_dir, exist_ok=True)
+    profiles = write_profiles(os.path.join(run_dir, "fastdds_profiles.xml"))
+    with network_env(profiles), net.entered(where[DRIVER]):
         run = GraphRun(params, processes=True, progress=progress, domain_id=domain_id, run_dir=run_dir,
                        startup_timeout_s=startup_timeout_s, record=rec, on_spin=on_spin, network=True, wrap=wrap)
         summary = run.run()

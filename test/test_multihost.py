@@ -59,3 +59,43 @@ def test_experiment_d_over_three_hosts_equals_one_process(tmp_path):
     assert spread["hosts"]["b"] == ["camera_node"]
     assert_same(run_graph(p, run_dir=str(tmp_path / "one")), spread, tol=1e-9)
     assert (tmp_path / "hosts" / "bag").is_dir()
+
+
+def test_a_repeat_names_the_node_whose_data_did_not_come():
+    """What a cut link looks like to the ILC: the trial's frames (or its estimate) never come; the repeat's
+    ilc/status carries the missing node as a value."""
+    from test_trial_cycle import cycle, of, started
+    from mems_ilc_ros.core import trial_cycle as tc
+    import numpy as np
+
+    for frames, node in ((False, "camera_node"), (True, "estimator_node")):
+        c = cycle()
+        s = started(c)
+        lr = c.learner
+        r = lr.reference
+        c.handle(tc.StageStatus(1.0, "boot-1", "playing", s.key))
+        c.handle(tc.Applied(1.0, s.key, 0, s.u))
+        c.handle(tc.Truth(1.0, s.key, 0, r[:, lr.rates.truth_steps]))
+        if frames:
+            y = r[:, lr.rates.frame_steps]
+            for f in range(y.shape[1]):
+                c.handle(tc.Frame(1.0, s.key, f, y[:, f].copy(), np.ones(y.shape[0])))
+        c.handle(tc.TrialDone(1.0, s.key, "boot-1"))
+        out = c.handle(tc.Tick(1.0 + 2.1 * c.p["wait_timeout_s"], recorder_present=True))
+        (status,) = [st for st in of(out, tc.Status) if st.values.get("missing")]
+        assert status.values["missing"] == node and status.level == 1
+        assert of(out, tc.Send)[0].key == tc.TrialId(s.key.run, 1, 2)
+
+
+@needs_netns
+def test_host_b_cut_for_5_s_mid_run_replays_the_trial_and_loses_none(tmp_path):
+    from mems_ilc_ros.netfaults import run_cut
+    p = small_params(mode="estimator", trials=4, seed=4)
+    r = run_cut(p, str(tmp_path / "cut"), "b", cut_s=5.0, after_trial=1)
+    assert [e[0] for e in r["events"]] == ["cut", "restored"] and r["events"][0][2] == 2
+    assert r["cut_s"] >= 5.0
+    assert (2, "camera_node") in r["missing"]             # the ILC named what it missed, as a value
+    trials = r["summary"]["trials"]
+    assert [t["trial"] for t in trials] == [1, 2, 3, 4]   # no trial lost
+    assert trials[1]["attempts"] >= 2                     # the cut trial was played again
+    assert r["bag"] == {1: 1, 2: 1, 3: 1, 4: 1}           # the bag holds each trial once

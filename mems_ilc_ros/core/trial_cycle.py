@@ -522,11 +522,11 @@ class TrialCycle:
         if not (buf.frames_complete and buf.u_complete) and waited < wait:
             return
         if buf.frames_received == 0:
-            return self._repeat(now, "no camera frames arrived (is camera_node running?)")
+            return self._repeat(now, "no camera frames arrived (is camera_node running?)", missing="camera_node")
         if not buf.truth_complete:
             return self._error(f"trial {self.trial}: ground truth incomplete (stage_node)")
         if not buf.u_complete:
-            return self._repeat(now, "the applied voltage did not all arrive (stage_node)")
+            return self._repeat(now, "the applied voltage did not all arrive (stage_node)", missing="stage_node")
         if not np.array_equal(buf.u, self.u):
             self.counts["applied_mismatch"] += 1
             return self._repeat(now, "stage_node applied an input the ILC did not send: not learnt from")
@@ -538,7 +538,7 @@ class TrialCycle:
         if estimator and (self.est is None or self.beta is None):
             if waited < 2 * wait:
                 return
-            return self._repeat(now, "no estimate arrived (is estimator_node running?)")
+            return self._repeat(now, "no estimate arrived (is estimator_node running?)", missing="estimator_node")
         if buf.frames_received < buf.frames_expected:
             self._emit(Log(WARN, f"trial {self.trial}: {buf.frames_expected - buf.frames_received} frames "
                                  f"missing {buf.missing_frames()}; learning from the rest"))
@@ -554,13 +554,14 @@ class TrialCycle:
                                  "rejected like occluded frames"))
         return out
 
-    def _repeat(self, now, why):
-        """Play the same input again as a new attempt of the same trial, up to max_repeats."""
+    def _repeat(self, now, why, missing=None):
+        """Play the same input again as a new attempt of the same trial, up to max_repeats; `missing`
+        (a value of the status) names the node whose data did not come."""
         if self.attempt > self.p["max_repeats"]:
             return self._error(f"trial {self.trial}: {why}; gave up after {self.attempt} attempts")
         self.counts["repeats"] += 1
         self._emit(Log(WARN, f"trial {self.trial} attempt {self.attempt}: {why}: repeating with the same input"))
-        self._status(WARN, f"repeating trial {self.trial}: {why}")
+        self._status(WARN, f"repeating trial {self.trial}: {why}", **({"missing": missing} if missing else {}))
         self._send(now, self.trial, self.u, self.attempt + 1)
 
     def _learn(self, now, frames):

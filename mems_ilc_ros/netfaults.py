@@ -1,0 +1,113 @@
+"""Experiment D over three test hosts with a bad network: a lossy, slow link, or a link cut mid-run.
+
+run_lossy: host b's frames pass a forwarder that drops `loss` of them and delays the rest (netns.forward).
+run_cut:   one host's link is down for cut_s seconds while the stage plays a trial in real time; the ILC
+           reports the node it misses, plays the cut trial again once the link is back, and the bag
+           holds every trial once.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import time
+
+from . import netns, wire
+from .multihost import THREE_HOSTS, run_on_hosts
+
+CUT_WAIT_S = 2.0      # the ILC's wait_timeout_s in a cut run: it gives up on a trial's data this soon
+CUT_REPEATS = 20      # ... and plays it again this often at most (a 5-s cut needs a few)
+
+
+def _fresh(out):
+    if os.path.exists(out):
+        shutil.rmtree(out)
+    os.makedirs(out)
+    return out
+
+
+def bag_trials(bag_path: str) -> dict:
+    """{trial: attempts with metrics in the bag} of the bag's run: 1 each when it holds every trial once."""
+    from .bag import read_bag
+    bag = read_bag(bag_path)
+    out = {}
+    for td in bag.trials.values():
+        if td.completed:
+            out[td.trial] = out.get(td.trial, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def run_lossy(params: dict, out: str, loss=0.05, delay_s=0.020, jitter_s=0.005, seed=0, progress=None) -> dict:
+    """Experiment D on THREE_HOSTS with host b's link impaired; the summary, the forwarder's counts, wall time."""
+    _fresh(out)
+    t0 = time.monotonic()
+    with netns.TestNet(tuple(THREE_HOSTS), impaired=("b",), loss=loss, delay_s=delay_s, jitter_s=jitter_s,
+                       seed=seed) as net:
+        summary = run_on_hosts(params, net, THREE_HOSTS, run_dir=out, progress=progress)
+        counts = net.forwarder_counts("b")
+    return {"summary": summary, "forwarded": counts, "wall_s": time.monotonic() - t0,
+            "bag": bag_trials(os.path.join(out, "bag"))}
+
+
+def _cut_hook(net, host, after_trial, cut_s, events, missing, progress):
+    """An on_spin hook: once trial 1 is done, ilc_node's wait_timeout_s lowered to CUT_WAIT_S (trial 1
+    keeps the default: a stage that has just started waits for its readers first); host's link down
+    while the stage plays trial after_trial + 1, up cut_s later; the ILC's repeats (ilc/status values
+    `missing`) collected in `missing`."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    state = {"sub": None, "set": None}
+
+    def on_status(msg):
+        v = wire.status_values(msg)
+        if v.get("missing"):
+            missing.append((int(v["trial"]), v["missing"]))
+
+    def lowered(d) -> bool:
+        if state["set"] is None and d.records:
+            client = AsyncParameterClient(d, "ilc_node")
+            state["set"] = client.set_parameters([Parameter("wait_timeout_s", value=CUT_WAIT_S)])
+        future = state["set"]
+        if future is None or not future.done():
+            return False
+        if not future.result().results[0].successful:
+            raise RuntimeError(f"ilc_node refused wait_timeout_s={CUT_WAIT_S}: {future.result().results[0].reason}")
+        return True
+
+    def hook(handle):
+        d = handle.driver
+        if state["sub"] is None:
+            state["sub"] = wire.subscribe(d, "ilc/status", on_status)
+        message, values = d.stage_state
+        if not events and lowered(d) and len(d.records) >= after_trial and message == "playing" \
+                and values.get("trial") == str(after_trial + 1):
+            net.cut(host)
+            events.append(("cut", host, after_trial + 1, time.monotonic()))
+            progress(f"link of host {host} down during trial {after_trial + 1}")
+        elif len(events) == 1 and time.monotonic() - events[0][3] >= cut_s:
+            net.restore(host)
+            events.append(("restored", host, len(d.records), time.monotonic()))
+            progress(f"link of host {host} up again after {events[1][3] - events[0][3]:.1f} s")
+    return hook
+
+
+def cut_params(params: dict) -> dict:
+    """A cut run's settings: real-time playback (the cut falls mid-trial), enough repeats."""
+    p = {k: dict(v) for k, v in params.items()}
+    p["stage_node"]["real_time_factor"] = 1.0
+    p["ilc_node"]["max_repeats"] = CUT_REPEATS
+    p["estimator_node"]["trial_timeout_s"] = CUT_WAIT_S / 2
+    return p
+
+
+def run_cut(params: dict, out: str, host: str, cut_s: float = 5.0, after_trial: int = 1, progress=None) -> dict:
+    """Experiment D on THREE_HOSTS, host's link cut for cut_s during trial after_trial + 1 (see cut_params)."""
+    _fresh(out)
+    say = progress or (lambda _line: None)
+    events, missing = [], []
+    t0 = time.monotonic()
+    with netns.TestNet(tuple(THREE_HOSTS)) as net:
+        hook = _cut_hook(net, host, after_trial, cut_s, events, missing, say)
+        summary = run_on_hosts(cut_params(params), net, THREE_HOSTS, run_dir=out, on_spin=hook, progress=progress)
+    return {"summary": summary, "events": [e[:3] for e in events], "missing": missing,
+            "cut_s": events[1][3] - events[0][3] if len(events) == 2 else None,
+            "wall_s": time.monotonic() - t0, "bag": bag_trials(os.path.join(out, "bag"))}
