@@ -25,6 +25,7 @@ from .core.params import GRAPH_NODES
 DRIVER = "driver"
 TRANSPORT_ENV = "FASTDDS_BUILTIN_TRANSPORTS"
 PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"  # Fast DDS 2.x (the Jazzy wheels' 2.14)
+NETWORK_SETTLE_S = 1.5   # the wait after the driver sees a connected graph, before ilc/start
 HEARTBEAT_PERIOD_S = 0.1  # Fast DDS's default is 3 s: a reliable message lost last in a burst waits that long
 PROFILES_XML = """<?xml version="1.0" encoding="UTF-8"?>
 <!-- Reliable writers announce what they sent every {ns} ns (Fast DDS's default: 3 s), so that a
@@ -69,6 +70,26 @@ def write_profiles(path: str, heartbeat_period_s: float = HEARTBEAT_PERIOD_S) ->
     return path
 
 
+def _run(run) -> dict:
+    """GraphRun.run() with a longer settle between a connected graph and the first trial: the driver
+    sees every reader, but each writer on another host matches them on its own, a moment later."""
+    import time
+    try:
+        run.start()
+        end = time.monotonic() + NETWORK_SETTLE_S
+        while time.monotonic() < end:
+            run.executor.spin_once(timeout_sec=0.02)
+        summary = run.play()
+    except BaseException:
+        run.close()
+        raise
+    problems = run.close()
+    if problems:
+        from .graph import GraphError
+        raise GraphError("; ".join(problems))
+    return summary
+
+
 @contextlib.contextmanager
 def network_env(profiles_file: str):
     """UDPv4 only and the network profile, for this process and the nodes it starts (they inherit
@@ -103,6 +124,6 @@ def run_on_hosts(params: dict, net, layout: dict, run_dir: str, record: bool | N
     with network_env(profiles), net.entered(where[DRIVER]):
         run = GraphRun(params, processes=True, progress=progress, domain_id=domain_id, run_dir=run_dir,
                        startup_timeout_s=startup_timeout_s, record=rec, on_spin=on_spin, network=True, wrap=wrap)
-        summary = run.run()
+        summary = _run(run)
     summary["hosts"] = {h: list(nodes) for h, nodes in layout.items()}
     return summary

@@ -26,14 +26,17 @@ def _fresh(out):
 
 
 def bag_trials(bag_path: str) -> dict:
-    """{trial: attempts with metrics in the bag} of the bag's run: 1 each when it holds every trial once."""
+    """{trial: its attempt} of the bag's run, one per trial: the attempt that completed it (bag.BagRun.
+    completed; an earlier attempt the recorder reported incomplete was played again and is not counted)."""
     from .bag import read_bag
-    bag = read_bag(bag_path)
-    out = {}
-    for td in bag.trials.values():
-        if td.completed:
-            out[td.trial] = out.get(td.trial, 0) + 1
-    return dict(sorted(out.items()))
+    return {td.trial: td.attempt for td in read_bag(bag_path).completed}
+
+
+def once_in_bag(result: dict) -> bool:
+    """Every trial of the summary is in the bag once, by the very attempt the summary reports."""
+    trials = result["summary"]["trials"]
+    return result["bag"] == {t["trial"]: t["attempts"] for t in trials} and \
+        [t["trial"] for t in trials] == list(range(1, len(trials) + 1))
 
 
 def run_lossy(params: dict, out: str, loss=0.05, delay_s=0.020, jitter_s=0.005, seed=0, progress=None) -> dict:

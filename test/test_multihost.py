@@ -89,7 +89,7 @@ def test_a_repeat_names_the_node_whose_data_did_not_come():
 
 @needs_netns
 def test_host_b_cut_for_5_s_mid_run_replays_the_trial_and_loses_none(tmp_path):
-    from mems_ilc_ros.netfaults import run_cut
+    from mems_ilc_ros.netfaults import once_in_bag, run_cut
     p = small_params(mode="estimator", trials=4, seed=4)
     r = run_cut(p, str(tmp_path / "cut"), "b", cut_s=5.0, after_trial=1)
     assert [e[0] for e in r["events"]] == ["cut", "restored"] and r["events"][0][2] == 2
@@ -98,4 +98,4 @@ def test_host_b_cut_for_5_s_mid_run_replays_the_trial_and_loses_none(tmp_path):
     trials = r["summary"]["trials"]
     assert [t["trial"] for t in trials] == [1, 2, 3, 4]   # no trial lost
     assert trials[1]["attempts"] >= 2                     # the cut trial was played again
-    assert r["bag"] == {1: 1, 2: 1, 3: 1, 4: 1}           # the bag holds each trial once
+    assert once_in_bag(r) and sorted(r["bag"]) == [1, 2, 3, 4]  # the bag holds each trial once
