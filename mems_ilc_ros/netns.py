@@ -166,6 +166,14 @@ class TestNet:
         self.forwarder_logs: dict[str, str] = {}
         self._closed = False
 
+    @classmethod
+    def attached(cls, tag: str, hosts) -> "TestNet":
+        """Another process's net (its tag and some of its hosts), to run things on: this object
+        neither makes nor removes anything (close() does nothing)."""
+        net = cls(tuple(hosts))
+        net.tag, net.switch, net._closed = tag, f"{tag}-sw", True
+        return net
+
     # ---- names
     def ns(self, host: str) -> str:
         if host not in self.hosts:
