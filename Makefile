@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 JOBS   ?= 2
 
-.PHONY: setup demo demo-core test bench faults attack clean
+.PHONY: setup demo demo-core test bench faults attack scale clean
 
 setup: $(STAMP)
 
@@ -36,6 +36,10 @@ faults: setup
 
 attack: setup
 	$(PY) -m mems_ilc_ros.attack --out runs/attack
+
+# the graph over processes, test hosts (network namespaces: needs root) and 4 cameras, and on a bad network
+scale: setup
+	$(PY) -m mems_ilc_ros.scale --out runs/scale
 
 clean:
 	rm -rf $(VENV) build install log runs .pytest_cache
