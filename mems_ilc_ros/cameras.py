@@ -110,7 +110,7 @@ def run_groups(params: dict, cameras: int, mode: str, out: str, domain_base: int
     net = None
     if mode == "hosts":
         net = netns.TestNet(("ctl",) + tuple(f"cam{g}" for g in range(cameras))).open()
-    procs = []
+    procs, logs = [], []
     t0 = time.monotonic()
     try:
         for g, p in enumerate(groups):
@@ -118,14 +118,16 @@ def run_groups(params: dict, cameras: int, mode: str, out: str, domain_base: int
                              "group" if net is None else "group-hosts")
             if net is not None:
                 cmd += [net.tag, f"cam{g}"]
-            procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(
-                os.path.join(out, f"group{g}", "group.log"), "w"), stdin=subprocess.DEVNULL))
+            logs.append(open(os.path.join(out, f"group{g}", "group.log"), "w"))
+            procs.append(subprocess.Popen(cmd, stdout=logs[-1], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
         codes = [p.wait(timeout=timeout_s) for p in procs]
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
                 p.wait()
+        for fh in logs:
+            fh.close()
         if net is not None:
             net.close()
     wall = time.monotonic() - t0

@@ -39,25 +39,26 @@ def once_in_bag(result: dict) -> bool:
         [t["trial"] for t in trials] == list(range(1, len(trials) + 1))
 
 
-def run_lossy(params: dict, out: str, loss=0.05, delay_s=0.020, jitter_s=0.005, seed=0, progress=None) -> dict:
+def run_lossy(params: dict, out: str, loss=0.05, delay_s=0.020, jitter_s=0.005, seed=0) -> dict:
     """Experiment D on THREE_HOSTS with host b's link impaired; the summary, the forwarder's counts, wall time."""
     _fresh(out)
     t0 = time.monotonic()
     with netns.TestNet(tuple(THREE_HOSTS), impaired=("b",), loss=loss, delay_s=delay_s, jitter_s=jitter_s,
                        seed=seed) as net:
-        summary = run_on_hosts(params, net, THREE_HOSTS, run_dir=out, progress=progress)
+        summary = run_on_hosts(params, net, THREE_HOSTS, run_dir=out)
         counts = net.forwarder_counts("b")
     return {"summary": summary, "forwarded": counts, "wall_s": time.monotonic() - t0,
             "bag": bag_trials(os.path.join(out, "bag"))}
 
 
-def _cut_hook(net, host, after_trial, cut_s, events, missing, progress):
-    """An on_spin hook: once trial 1 is done, ilc_node's wait_timeout_s lowered to CUT_WAIT_S (trial 1
-    keeps the default: a stage that has just started waits for its readers first); host's link down
-    while the stage plays trial after_trial + 1, up cut_s later; the ILC's repeats (ilc/status values
-    `missing`) collected in `missing`."""
+def cut_hook(net, report: dict, host: str, after_trial: int, cut_s: float):
+    """An on_spin hook (run in the driver's process): once trial 1 is done, ilc_node's wait_timeout_s
+    lowered to CUT_WAIT_S (trial 1 keeps the default: a stage that has just started waits for its
+    readers first); host's link down while the stage plays trial after_trial + 1, up cut_s later.
+    report gets the events and the ILC's repeats naming a missing node (ilc/status value `missing`)."""
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
+    events, missing = report.setdefault("events", []), report.setdefault("missing", [])
     state = {"sub": None, "set": None}
 
     def on_status(msg):
@@ -85,12 +86,14 @@ def _cut_hook(net, host, after_trial, cut_s, events, missing, progress):
                 and values.get("trial") == str(after_trial + 1):
             net.cut(host)
             events.append(("cut", host, after_trial + 1, time.monotonic()))
-            progress(f"link of host {host} down during trial {after_trial + 1}")
         elif len(events) == 1 and time.monotonic() - events[0][3] >= cut_s:
             net.restore(host)
             events.append(("restored", host, len(d.records), time.monotonic()))
-            progress(f"link of host {host} up again after {events[1][3] - events[0][3]:.1f} s")
+            report["cut_s"] = events[1][3] - events[0][3]
     return hook
+
+
+HOOKS = {"cut": cut_hook}
 
 
 def cut_params(params: dict) -> dict:
@@ -102,15 +105,14 @@ def cut_params(params: dict) -> dict:
     return p
 
 
-def run_cut(params: dict, out: str, host: str, cut_s: float = 5.0, after_trial: int = 1, progress=None) -> dict:
+def run_cut(params: dict, out: str, host: str, cut_s: float = 5.0, after_trial: int = 1) -> dict:
     """Experiment D on THREE_HOSTS, host's link cut for cut_s during trial after_trial + 1 (see cut_params)."""
     _fresh(out)
-    say = progress or (lambda _line: None)
-    events, missing = [], []
     t0 = time.monotonic()
     with netns.TestNet(tuple(THREE_HOSTS)) as net:
-        hook = _cut_hook(net, host, after_trial, cut_s, events, missing, say)
-        summary = run_on_hosts(cut_params(params), net, THREE_HOSTS, run_dir=out, on_spin=hook, progress=progress)
-    return {"summary": summary, "events": [e[:3] for e in events], "missing": missing,
-            "cut_s": events[1][3] - events[0][3] if len(events) == 2 else None,
+        summary = run_on_hosts(cut_params(params), net, THREE_HOSTS, run_dir=out,
+                               hook={"kind": "cut", "host": host, "after_trial": after_trial, "cut_s": cut_s})
+    rep = summary["hook"]
+    return {"summary": summary, "events": [e[:3] for e in rep.get("events", [])],
+            "missing": [tuple(m) for m in rep.get("missing", [])], "cut_s": rep.get("cut_s"),
             "wall_s": time.monotonic() - t0, "bag": bag_trials(os.path.join(out, "bag"))}

@@ -3,8 +3,6 @@
     with TestNet(("a", "b", "c")) as net:          # root and `ip netns` needed (NetUnavailable otherwise)
         net.address("b")                            # '10.77.0.2'
         net.command("b", [exe, "--ros-args", ...])  # ['ip', 'netns', 'exec', NS_B, exe, ...]
-        with net.entered("a"):                      # this thread (and what it starts) on host a
-            ...
         net.cut("b"); net.restore("b")              # host b's link down / up
 
 The layout: a switch namespace holds a bridge; each host is a namespace of its own with one veth
@@ -24,7 +22,6 @@ from __future__ import annotations
 
 import atexit
 import contextlib
-import ctypes
 import itertools
 import os
 import re
@@ -38,7 +35,6 @@ IP_TIMEOUT_S = 10.0
 PREFIX = "mems"
 SUBNET = "10.77.0"          # /24: hosts .1 .. .250, private, never routed anywhere
 MULTICAST = "224.0.0.0/4"   # DDS discovery (SPDP) multicast
-_CLONE_NEWNET = 0x40000000
 _counter = itertools.count(1)
 _live: dict[str, "TestNet"] = {}
 _handlers_installed = False
@@ -291,21 +287,6 @@ class TestNet:
 
     def restore(self, host):
         ip("-n", self.switch, "link", "set", f"p-{host}", "up")
-
-    # ---- this process on a host
-    @contextlib.contextmanager
-    def entered(self, host):
-        """This thread in host's namespace for the block (threads it starts stay there): an rclpy
-        context made inside talks to host's peers only."""
-        libc = ctypes.CDLL(None, use_errno=True)
-        with open("/proc/thread-self/ns/net") as back, open(f"/run/netns/{self.ns(host)}") as there:
-            if libc.setns(there.fileno(), _CLONE_NEWNET) != 0:
-                raise NetError(f"setns into {self.ns(host)}: {os.strerror(ctypes.get_errno())}")
-            try:
-                yield
-            finally:
-                if libc.setns(back.fileno(), _CLONE_NEWNET) != 0:
-                    raise NetError(f"setns back: {os.strerror(ctypes.get_errno())}")
 
 
 def _no_udp_checksum(frame: bytes) -> bytes:

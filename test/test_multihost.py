@@ -1,7 +1,4 @@
 """The graph over several test hosts (network namespaces): same figures as one process, and link faults."""
-import os
-import subprocess
-
 import pytest
 
 from conftest import small_params
@@ -24,40 +21,20 @@ def test_a_layout_places_every_node_once():
         host_of(THREE_HOSTS, record=False)
 
 
-def _nodes_in(ns):
-    """The node names (`__node:=NAME`) of the processes running in namespace ns."""
-    names = set()
-    for pid in netns.ip("netns", "pids", ns).stdout.split():
-        try:
-            with open(f"/proc/{pid}/cmdline", "rb") as fh:
-                args = fh.read().split(b"\0")
-        except OSError:
-            continue
-        names |= {a.decode()[8:] for a in args if a.startswith(b"__node:=")}
-    return names
-
-
-def _inode(path):
-    return os.stat(path).st_ino
-
-
 @needs_netns
 def test_experiment_d_over_three_hosts_equals_one_process(tmp_path):
     p = small_params(mode="estimator", trials=3, seed=4)
-    seen = {}
-
-    def where(handle):
-        if not seen and handle.driver.records:
-            seen.update({h: _nodes_in(net.ns(h)) for h in net.hosts})
-            seen["driver"] = _inode("/proc/thread-self/ns/net") == _inode(f"/run/netns/{net.ns('a')}")
-
+    # an in-process run first: the driver's own process, on host a, is unaffected by this one's DDS
+    one = run_graph(p, run_dir=str(tmp_path / "one"))
     with netns.TestNet(tuple(THREE_HOSTS)) as net:
-        spread = run_on_hosts(p, net, THREE_HOSTS, run_dir=str(tmp_path / "hosts"), on_spin=where)
+        spread = run_on_hosts(p, net, THREE_HOSTS, run_dir=str(tmp_path / "hosts"))
     assert net.exists() == []
-    assert seen == {"a": {"stage_node", "ilc_node"}, "b": {"camera_node"},
-                    "c": {"estimator_node", "trial_recorder"}, "driver": True}
+    # each node ran where it was placed (its process found in that host's namespace); the driver is
+    # the one on host a without a node name
+    assert spread["placement"] == {"a": ["ilc_node", "stage_node"], "b": ["camera_node"],
+                                   "c": ["estimator_node", "trial_recorder"]}
     assert spread["hosts"]["b"] == ["camera_node"]
-    assert_same(run_graph(p, run_dir=str(tmp_path / "one")), spread, tol=1e-9)
+    assert_same(one, spread, tol=1e-9)
     assert (tmp_path / "hosts" / "bag").is_dir()
 
 
