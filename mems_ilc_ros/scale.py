@@ -164,7 +164,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mems_ilc_ros.scale", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="runs/scale")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--trials-256", type=int, default=5, help="trials of the 256-device runs")
+    ap.add_argument("--trials-256", type=int, default=3, help="trials of the 256-device runs")
     ns = ap.parse_args(argv)
     os.makedirs(ns.out, exist_ok=True)
     t0 = time.monotonic()
