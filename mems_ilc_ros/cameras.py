@@ -29,7 +29,8 @@ from .core.params import from_schema
 from .core.vision import CameraParams, VisionError, array_layout
 
 FRAME_SIZES = ((1280, 1024), (2560, 2048), (5120, 4096))
-GROUP_WAIT_S = 120.0  # ilc_node's wait_timeout_s in a group run (a trial's data, the stage's report)
+GROUP_WAIT_S = 120.0  # ilc_node's wait_timeout_s in a group run (a trial's data, the stage's report);
+#                      estimator_node's trial_timeout_s half that: frames late under load are not lost
 
 
 def frame_for(n_devices: int, camera_params: dict) -> tuple[int, int]:
@@ -110,6 +111,7 @@ def run_groups(params: dict, cameras: int, mode: str, out: str, domain_base: int
         g["trial_recorder"]["record"] = record
         # groups side by side share the cores: a trial may take far longer than its sim time
         g["ilc_node"]["wait_timeout_s"] = max(g["ilc_node"]["wait_timeout_s"], GROUP_WAIT_S)
+        g["estimator_node"]["trial_timeout_s"] = max(g["estimator_node"]["trial_timeout_s"], GROUP_WAIT_S / 2)
     net = None
     if mode == "hosts":
         net = netns.TestNet(("ctl",) + tuple(f"cam{g}" for g in range(cameras))).open()

@@ -45,7 +45,7 @@ def test_a_repeat_names_the_node_whose_data_did_not_come():
     from mems_ilc_ros.core import trial_cycle as tc
     import numpy as np
 
-    for frames, node in ((False, "camera_node"), (True, "estimator_node")):
+    for frames, node in ((0, "camera_node"), (2, "camera_node"), (None, "estimator_node")):
         c = cycle()
         s = started(c)
         lr = c.learner
@@ -53,9 +53,9 @@ def test_a_repeat_names_the_node_whose_data_did_not_come():
         c.handle(tc.StageStatus(1.0, "boot-1", "playing", s.key))
         c.handle(tc.Applied(1.0, s.key, 0, s.u))
         c.handle(tc.Truth(1.0, s.key, 0, r[:, lr.rates.truth_steps]))
-        if frames:
+        if frames != 0:  # none, the first two only (too few good ones), or all of them
             y = r[:, lr.rates.frame_steps]
-            for f in range(y.shape[1]):
+            for f in range(y.shape[1] if frames is None else frames):
                 c.handle(tc.Frame(1.0, s.key, f, y[:, f].copy(), np.ones(y.shape[0])))
         c.handle(tc.TrialDone(1.0, s.key, "boot-1"))
         out = c.handle(tc.Tick(1.0 + 2.1 * c.p["wait_timeout_s"], recorder_present=True))

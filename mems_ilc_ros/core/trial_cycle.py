@@ -534,7 +534,8 @@ class TrialCycle:
         frames = self._screened(buf.frames)
         if self.learner.needs_repeat(frames):
             return self._repeat(now, f"{self.learner.good_fraction(frames):.0%} good frames, fewer than "
-                                     f"min_good_frames {self.p['min_good_frames']:.0%}")
+                                     f"min_good_frames {self.p['min_good_frames']:.0%}",
+                                missing="camera_node" if buf.frames_received < buf.frames_expected else None)
         if estimator and (self.est is None or self.beta is None):
             if waited < 2 * wait:
                 return
