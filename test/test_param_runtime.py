@@ -81,7 +81,7 @@ def _node_classes():
 
 STRINGS = {"experiment": "other_experiment", "auth_key_file": "/nonexistent/key", "image_topic": "camera/other",
            "reference_csv": "reference.csv", "state_file": "/nonexistent/state.json", "bag_path": "other_bag",
-           "model_file": "/nonexistent/model.yaml"}
+           "model_file": "/nonexistent/model.yaml", "driver": "other_driver"}
 
 
 def changed(p, current):

@@ -150,6 +150,11 @@ STAGE = [
        choices=("clip", "reject")),
     _p("real_time_factor", 0.0, "sim seconds per wall second; 0 runs as fast as the graph allows", min=0.0),
     _p("tick_s", 0.1, "sim time advanced per tick (one /clock message and one chunk per topic)", positive=True),
+    _p("driver", "sim", "the device behind the stage: a driver of the entry-point group mems_ilc_ros.stage_drivers "
+       "(stage_driver.py); sim: the simulated stage", pattern=r"[A-Za-z][A-Za-z0-9_.-]*",
+       pattern_text="must start with a letter and hold only letters, digits and _ . - (an entry-point name)"),
+    _p("lifecycle_autostart", True, "the managed stage configures and activates itself when it starts; false: it "
+       "waits in unconfigured for the lifecycle services (change_state)"),
 ]
 
 CAMERA = [
@@ -272,6 +277,8 @@ WHY_FIXED = {
     "model_pole_rad_s": "the model is read when the node starts",
     "model_v_valid_v": "the model is read when the node starts",
     "allow_unauthenticated": "the run's key is loaded when the node starts",
+    "driver": "the driver is chosen when the node starts",
+    "lifecycle_autostart": "it acts only when the node starts",
     "state_file": "the state file is chosen when the node starts",
     "commands_need_tag": "who may start and reset the run is fixed when the node starts",
     "bag_path": "the bag is created when the node starts",
