@@ -11,11 +11,15 @@ import traceback
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.lifecycle import LifecycleNodeMixin
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from .core import auth
 from .core.params import ParamError, is_ros_param, node_schema, read_only, read_only_reason, rules_reason
+
+RCLError = _rclpy.RCLError
 
 
 def _descriptor(p, fixed: bool) -> ParameterDescriptor:
@@ -119,6 +123,38 @@ class ExperimentNode(Node):
 
     def params_changed(self):
         """Called after an accepted parameter change (the new values are in self.p)."""
+
+
+class ManagedExperimentNode(LifecycleNodeMixin, ExperimentNode):
+    """An ExperimentNode that is also a managed (lifecycle) node: the same parameters, key and on-set
+    callbacks, plus the standard lifecycle services (<node>/change_state, <node>/get_state, ...) and
+    the transition callbacks on_configure, on_activate, on_deactivate, on_cleanup, on_shutdown and
+    on_error, which a subclass overrides. The node starts in unconfigured."""
+
+    def __init__(self, node_name: str, **kwargs):
+        ExperimentNode.__init__(self, node_name, **kwargs)
+        LifecycleNodeMixin.__init__(self, enable_communication_interface=True)
+        # rclpy raises out of the executor on a transition the current state does not have: one
+        # peer's request would end the node. It is refused instead (success false), and logged.
+        srv = self._service_change_state
+        inner = srv.callback
+
+        def change_state(request, response):
+            try:
+                return inner(request, response)
+            except RCLError as exc:
+                t = request.transition
+                self.get_logger().warn(f"lifecycle transition {t.label or t.id} refused in state "
+                                       f"{self.lifecycle_state}: {exc}")
+                response.success = False
+                return response
+        srv.callback = change_state
+
+    @property
+    def lifecycle_state(self) -> str:
+        """The state's label: unconfigured, inactive, active, finalized (or a transition's, such as
+        configuring, while one runs)."""
+        return self._state_machine.current_state[1]
 
 
 PARENT_PID_ENV = "MEMS_ILC_PARENT_PID"  # set by mems-ilc for the nodes it starts: end with it
