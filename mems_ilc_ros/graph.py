@@ -208,6 +208,8 @@ class Driver(Node):
             out.append("nobody publishes ilc/metrics (ilc_node)")
         if self.count_subscribers("ilc/command") < 1:
             out.append("nobody reads ilc/command (ilc_node)")
+        if self.stage_state[1].get("ready") != "1":  # its readers' wait is over before ilc/start, not after
+            out.append(f"stage_node is not ready (lifecycle {self.stage_state[1].get('lifecycle', '?')})")
         return out
 
 
