@@ -77,6 +77,13 @@ def test_layout_and_ament_index(install):
     assert "Apache License" in (share / "LICENSE").read_text()
     assert (share / "launch" / "experiment.launch.xml").read_text() == open(
         os.path.join(REPO, "launch", "experiment.launch.xml")).read()
+    # the installed metadata carries the stage drivers' entry points (stage_driver.py reads them)
+    code = ("import json;from importlib.metadata import distribution;d=distribution('mems_ilc_ros');"
+            "print(json.dumps([str(d.locate_file('')),[[e.name,e.value] for e in d.entry_points "
+            "if e.group=='mems_ilc_ros.stage_drivers']]))")
+    where, drivers = json.loads(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                                               text=True, check=True, cwd=install).stdout)
+    assert where.startswith(str(_site)) and drivers == [["sim", "mems_ilc_ros.sim_driver:SimDriver"]]
 
 
 def test_the_installed_launch_file_names_the_installed_executables_and_experiments(install, tmp_path):
