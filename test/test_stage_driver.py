@@ -396,3 +396,18 @@ def _bag_safe_stops(bag: Path):
             if meta.get("safe") == "1":
                 safe.extend(u.tolist())
     return safe, lifecycle
+
+
+def test_a_peer_that_deactivates_the_stage_mid_run_ends_the_run_with_the_refusal_named(tmp_path):
+    from mems_ilc_ros.graph import GraphError, GraphRun
+    run = GraphRun(small_params(trials=3), run_dir=str(tmp_path / "run"), record=False)
+    deactivated = []
+
+    def peer(handle):
+        stage = run.nodes[0]
+        if len(handle.driver.records) >= 1 and not deactivated:
+            deactivated.append(stage.trigger_deactivate())   # what change_state from any peer does
+    run.on_spin = peer
+    with pytest.raises(GraphError, match="stage_node refused this run's feedforward: inactive"):
+        run.run()
+    assert len(deactivated) == 1 and run.nodes[0].refused["inactive"] >= 1
