@@ -150,6 +150,13 @@ class ManagedExperimentNode(LifecycleNodeMixin, ExperimentNode):
                 return response
         srv.callback = change_state
 
+    def destroy_node(self):
+        # rclpy's LifecycleNode leaves its state machine, which holds the node's handle, to the garbage
+        # collector: until then the node stays on the graph (a node that failed to start, kept by a
+        # traceback, would be seen by every later node of the process)
+        super().destroy_node()
+        self._state_machine.destroy_when_not_in_use()
+
     @property
     def lifecycle_state(self) -> str:
         """The state's label: unconfigured, inactive, active, finalized (or a transition's, such as

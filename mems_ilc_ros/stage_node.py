@@ -54,9 +54,19 @@ class StageNode(ManagedExperimentNode):
 
     def __init__(self, **kwargs):
         super().__init__("stage_node", **kwargs)
+        self.driver = None          # the open device (configured, inactive or active)
+        try:
+            self._start()
+        except BaseException:  # a stage that cannot start leaves no node (and no open device) behind
+            if self.driver is not None:
+                self.destroy_node()
+            else:
+                super().destroy_node()
+            raise
+
+    def _start(self):
         self.rates = Rates.from_params(self.p)
         self.driver_cls = stage_driver.load(self.p["driver"])
-        self.driver = None          # the open device (configured, inactive or active)
         self._boot = f"{os.getpid()}-{time.time_ns()}"
         if self.key is None and not self.p["allow_unauthenticated"]:
             raise ParamError("stage_node: auth_key_file is empty: without the run's key any process on the ROS "
