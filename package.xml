@@ -42,6 +42,7 @@
        no key for it (only for the foxglove_bridge and foxglove_msgs ROS packages): pip install -r
        requirements.txt installs it, pinned -->
 
+  <test_depend>lifecycle_msgs</test_depend>         <!-- test_stage_driver: a lifecycle services client -->
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-pytest-xdist</test_depend>   <!-- make test: pytest -n 2 -->
   <test_depend>python3-colcon-common-extensions</test_depend>  <!-- test_colcon_layout builds with colcon -->

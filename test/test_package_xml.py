@@ -19,7 +19,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 KEYS = {
     "rclpy": "rclpy", "std_msgs": "std_msgs", "sensor_msgs": "sensor_msgs", "diagnostic_msgs": "diagnostic_msgs",
     "std_srvs": "std_srvs", "rcl_interfaces": "rcl_interfaces", "rosgraph_msgs": "rosgraph_msgs",
-    "ament_index_python": "ament_index_python",
+    "ament_index_python": "ament_index_python", "lifecycle_msgs": "lifecycle_msgs",
     "numpy": "python3-numpy", "scipy": "python3-scipy", "cv2": "python3-opencv", "yaml": "python3-yaml",
     "matplotlib": "python3-matplotlib", "psutil": "python3-psutil", "rosbags": "python3-rosbags-pip",
     "filterpy": "python3-filterpy-pip", "mcap": "mcap-ros2-support", "mcap_ros2": "mcap-ros2-support",
