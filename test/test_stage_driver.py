@@ -400,7 +400,7 @@ def _bag_safe_stops(bag: Path):
 
 def test_a_peer_that_deactivates_the_stage_mid_run_ends_the_run_with_the_refusal_named(tmp_path):
     from mems_ilc_ros.graph import GraphError, GraphRun
-    run = GraphRun(small_params(trials=3), run_dir=str(tmp_path / "run"), record=False)
+    run = GraphRun(small_params(trials=3), run_dir=str(tmp_path / "run"), record=True)
     deactivated = []
 
     def peer(handle):
@@ -411,3 +411,5 @@ def test_a_peer_that_deactivates_the_stage_mid_run_ends_the_run_with_the_refusal
     with pytest.raises(GraphError, match="stage_node refused this run's feedforward: inactive"):
         run.run()
     assert len(deactivated) == 1 and run.nodes[0].refused["inactive"] >= 1
+    safe, lifecycle = _bag_safe_stops(tmp_path / "run" / "bag")  # the deactivation's 0 V, in the bag
+    assert safe[:1] == [[0.0]] and "inactive" in lifecycle
