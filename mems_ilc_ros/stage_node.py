@@ -77,7 +77,7 @@ class StageNode(ManagedExperimentNode):
         self._refusal_reported = 0.0
         self._make_publishers()
         wire.subscribe(self, "ilc/feedforward", self._on_feedforward)
-        self._pending = None        # (meta, u) waiting to be played
+        self._pending = None        # (run, trial, attempt, u) waiting to be played
         self._played = set()        # (run, trial, attempt) already played
         self._trial = None          # the trial being played
         self._last = None           # (run, trial, attempt) last played
