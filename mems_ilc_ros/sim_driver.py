@@ -20,6 +20,10 @@ class SimDriver(StageDriver):
         self._key = None     # (trial, attempt) of it
 
     def on_configure(self):
+        # the true stage's filter (core/plant.simulate_first_order) is imported when the device opens,
+        # so that the first trial written does not wait for the import (a cold import under load takes
+        # seconds, and a trial's clock runs from the feedforward's send)
+        import scipy.signal  # noqa: F401
         self.sim = StageSim.from_params(self.p)
 
     def on_cleanup(self):
