@@ -357,25 +357,40 @@ def test_a_driver_without_truth_or_exposure_plays_with_the_outputs_it_has(lab, t
         assert wire.status_values(b.got["stage/trial_done"][0])["clipped"] == str(int(np.sum((u < 0) | (u > b.sp["v_max_v"]))))
 
 
+def _calls(log: Path) -> list:
+    return [json.loads(line) for line in log.read_text().splitlines()]
+
+
+def test_a_run_through_a_driver_of_another_package_equals_the_sim_drivers(lab, tmp_path, monkeypatch):
+    from mems_ilc_ros.graph import GraphRun
+    log = tmp_path / "labstage.jsonl"
+    monkeypatch.setenv("LABSTAGE_LOG", str(log))
+    lab_run = GraphRun(small_params(trials=2, stage_node__driver="loopback"), run_dir=str(tmp_path / "lab"),
+                       record=False).run()
+    sim_run = GraphRun(small_params(trials=2), run_dir=str(tmp_path / "sim"), record=False).run()
+    assert lab_run["trials"] == sim_run["trials"]                # the same device behind another package's class
+    writes = [(c["trial"], c["attempt"]) for c in _calls(log) if c["call"] == "write"]
+    assert writes == [(1, 1), (2, 1)]
+    v_max = small_params()["stage_node"]["v_max_v"]
+    assert all(0.0 <= c["lo"] <= c["hi"] <= v_max for c in _calls(log) if c["call"] == "write")
+
+
 def test_a_run_through_a_driver_of_another_package_in_its_own_process(lab, tmp_path, monkeypatch):
-    """--processes: stage_node finds the lab's driver by entry point; the run equals the sim driver's,
-    and the bag holds the stage's 0 V at its exit."""
+    """--processes: stage_node finds the lab's driver by entry point in its own process, and the bag
+    holds the stage's 0 V at its exit."""
     from mems_ilc_ros.graph import GraphRun
     log = tmp_path / "labstage.jsonl"
     monkeypatch.setenv("LABSTAGE_LOG", str(log))
     lab_run = GraphRun(small_params(trials=2, stage_node__driver="loopback"), processes=True,
                        run_dir=str(tmp_path / "lab"), record=True).run()
-    sim_run = GraphRun(small_params(trials=2), run_dir=str(tmp_path / "sim"), record=False).run()
-    for a, b in zip(lab_run["trials"], sim_run["trials"]):
-        assert a["rms_100hz_um"] == pytest.approx(b["rms_100hz_um"], abs=1e-9)
-        assert a["rms_10hz_um"] == pytest.approx(b["rms_10hz_um"], abs=1e-9)
-    calls = [json.loads(line) for line in log.read_text().splitlines()]
-    assert [c["call"] for c in calls] == ["on_configure", "on_activate", "write", "write", "output_zero",
-                                          "on_shutdown"]
+    assert [t["trial"] for t in lab_run["trials"]] == [1, 2]
+    calls = _calls(log)
+    names = [c["call"] for c in calls]
+    # a trial may be played again (the recorder missed some of its messages under load): writes in order
+    assert names[:2] == ["on_configure", "on_activate"] and names[-2:] == ["output_zero", "on_shutdown"]
+    writes = [(c["trial"], c["attempt"]) for c in calls if c["call"] == "write"]
+    assert set(names[2:-2]) == {"write"} and writes == sorted(writes) and {w[0] for w in writes} == {1, 2}
     assert {c["pid"] for c in calls} != {os.getpid()}        # the stage's own process
-    assert [(c["trial"], c["attempt"]) for c in calls if c["call"] == "write"] == [(1, 1), (2, 1)]
-    v_max = small_params()["stage_node"]["v_max_v"]
-    assert all(0.0 <= c["lo"] <= c["hi"] <= v_max for c in calls if c["call"] == "write")
     safe, lifecycle = _bag_safe_stops(tmp_path / "lab" / "bag")
     assert safe == [[0.0]] and lifecycle[-1] == "finalized"
 
