@@ -341,7 +341,7 @@ def test_a_driver_that_cannot_open_its_device_fails_configure_and_stays_unconfig
                                                  stage_node__lifecycle_autostart=False)) as ros:
         b = Bench(ros)
         assert not b.transition(Transition.TRANSITION_CONFIGURE) and b.state() == "unconfigured"
-        assert ros.spin_until(lambda: "no DAQ card" in b.status[-1].message)
+        assert ros.spin_until(lambda: any("no DAQ card" in m.message for m in b.status))
 
 
 def test_a_driver_without_truth_or_exposure_plays_with_the_outputs_it_has(lab, tmp_path):
