@@ -191,7 +191,7 @@ def _die_with_parent(parent: int) -> bool:
     return os.getppid() == parent
 
 
-EXECUTORS = ("events", "single")  # make_executor's kinds: the first is what nodes and the graph spin on
+EXECUTORS = ("events", "single")  # make_executor's kinds: the first is what the one-process graph spins on
 
 
 class _Wrapped:
@@ -227,7 +227,10 @@ def make_executor(context=None, kind: str = EXECUTORS[0]):
 
 def _spin(node, stop: _Stop, parent: int | None):
     """Spin until a signal, rclpy shutdown, or (parent set) the parent process is gone."""
-    executor = make_executor()
+    # a node process spins on SingleThreadedExecutor: on EventsExecutor, trial 1 of a --processes run
+    # lost its camera frames in 1 of 6 runs (the one-process graph, whose nodes share one executor made
+    # before anything is sent, spins on EventsExecutor)
+    executor = make_executor(kind="single")
     executor.add_node(node)
     next_watch = time.monotonic() + PARENT_WATCH_S
     try:

@@ -20,10 +20,6 @@ class SimDriver(StageDriver):
         self._key = None     # (trial, attempt) of it
 
     def on_configure(self):
-        # the true stage's filter (core/plant.simulate_first_order) is imported when the device opens,
-        # so that the first trial written does not wait for the import (a cold import under load takes
-        # seconds, and a trial's clock runs from the feedforward's send)
-        import scipy.signal  # noqa: F401
         self.sim = StageSim.from_params(self.p)
 
     def on_cleanup(self):
@@ -40,9 +36,9 @@ class SimDriver(StageDriver):
         self._truth, self._key = self.sim.run(u, trial), (trial, attempt)
 
     def read(self, k0: int, k1: int) -> Readback:
-        frames = self.sim.rates.frame_steps
-        return Readback(self._truth.u_applied[:, k0:k1],
-                        [(f, int(k)) for f, k in enumerate(frames) if k0 <= k < k1])
+        frames = self.sim.rates.frame_steps  # sorted: the triggers in [k0, k1) without a scan of the trial
+        lo, hi = (int(i) for i in np.searchsorted(frames, (k0, k1)))
+        return Readback(self._truth.u_applied[:, k0:k1], [(f, int(frames[f])) for f in range(lo, hi)])
 
     def output_zero(self) -> np.ndarray:
         self._truth = None

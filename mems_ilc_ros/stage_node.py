@@ -287,7 +287,14 @@ class StageNode(ManagedExperimentNode):
         if reason:
             return self._reject("sequence", reason, meta)
         self._pending = (run, trial, attempt, u)
-        if self._ready:
+        if self._ready and self._last is None:
+            # the first feedforward since start-up plays once the readers' counts stayed steady for
+            # READERS_STEADY_S from now too: the counts seen at activation are the readers this node
+            # knows, not that the other nodes' writers and readers have matched each other (without this
+            # wait, trial 1 of a --processes run lost its camera frames in 2 of 7 runs)
+            self._ready, self._seen_readers = False, None
+            self._watch.reset()
+        elif self._ready:
             self._timer.reset()  # wake the player
         else:
             self.held_for_readers += 1  # the readers' watch wakes the player once they are all there
@@ -401,8 +408,8 @@ class StageNode(ManagedExperimentNode):
     def _publish_truth(self, tr, base, k0, hi, dt_ns):
         """The ground truth at its instants in [k0, hi) (a driver with TRUTH)."""
         rates = self.rates
-        ts = rates.truth_steps
-        sel = ts[(ts >= k0) & (ts < hi)]
+        ts = rates.truth_steps  # sorted: the instants in [k0, hi) without a scan of the trial
+        sel = ts[np.searchsorted(ts, k0):np.searchsorted(ts, hi)]
         if len(sel):
             x = self.driver.truth(sel)
             self.pub_truth.publish(wire.series_msg(

@@ -16,7 +16,7 @@ from mems_ilc_ros.cli import main as cli_main
 from mems_ilc_ros.core.build import camera_from_params
 from mems_ilc_ros.core.params import ParamError, check_rules, defaults
 from mems_ilc_ros.core.rng import stream
-from mems_ilc_ros.core.vision import (CutTemplate, TriggerPairing, VisionError, calibrate_um_per_px, cut_template,
+from mems_ilc_ros.core.vision import (CutTemplate, TriggerPairing, VisionError, calibrate_um_per_px,
                                       gray_frame)
 
 MS = 1_000_000
