@@ -22,6 +22,7 @@ import traceback
 from collections import Counter
 
 import numpy as np
+from rclpy.duration import Duration
 from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import TransitionCallbackReturn
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -165,6 +166,12 @@ class StageNode(ManagedExperimentNode):
                 self._output_zero("finalized")
                 self.driver.on_shutdown()
                 self.driver = None
+            # the 0 V message reaches its readers (the recorder) before this process may end
+            for pub in (self.pub_applied, self.pub_status._pub):
+                try:
+                    pub.wait_for_all_acked(Duration(seconds=0.5))
+                except Exception:  # noqa: BLE001 - a publisher without acknowledgements: nothing to wait for
+                    pass
             self._enter("finalized", "shut down")
         return self._transition("shutdown", body)
 
@@ -207,6 +214,12 @@ class StageNode(ManagedExperimentNode):
                 self._output_zero("finalized")
                 self.driver.on_shutdown()
                 self.driver = None
+            # the 0 V message reaches its readers (the recorder) before this process may end
+            for pub in (self.pub_applied, self.pub_status._pub):
+                try:
+                    pub.wait_for_all_acked(Duration(seconds=0.5))
+                except Exception:  # noqa: BLE001 - a publisher without acknowledgements: nothing to wait for
+                    pass
 
     def destroy_node(self):
         """Whoever ends the node (run_node, an in-process graph, a test) ends it through shutdown: 0 V."""
