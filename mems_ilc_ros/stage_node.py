@@ -162,16 +162,7 @@ class StageNode(ManagedExperimentNode):
 
     def on_shutdown(self, state):
         def body():
-            if self.driver is not None:
-                self._output_zero("finalized")
-                self.driver.on_shutdown()
-                self.driver = None
-            # the 0 V message reaches its readers (the recorder) before this process may end
-            for pub in (self.pub_applied, self.pub_status._pub):
-                try:
-                    pub.wait_for_all_acked(Duration(seconds=0.5))
-                except Exception:  # noqa: BLE001 - a publisher without acknowledgements: nothing to wait for
-                    pass
+            self._close_device("finalized")
             self._enter("finalized", "shut down")
         return self._transition("shutdown", body)
 
@@ -179,13 +170,23 @@ class StageNode(ManagedExperimentNode):
         """After a transition raised: 0 V and the device closed, back to unconfigured; if even that
         fails, finalized."""
         def body():
-            if self.driver is not None:
-                self._output_zero("unconfigured")
-                self.driver.on_shutdown()
-                self.driver = None
+            self._close_device("unconfigured")
             self._lifecycle = "unconfigured"
             self._status(wire.ERROR, self._fault or "error", "idle", {})
         return OK_RET if self._transition("error", body) == OK_RET else FAILURE_RET
+
+    def _close_device(self, lifecycle: str):
+        """0 V (if a device is open), the device closed, and the 0 V acknowledged by its readers (at
+        most 0.5 s) so that a recorder still up holds it even when this process ends next."""
+        if self.driver is not None:
+            self._output_zero(lifecycle)
+            self.driver.on_shutdown()
+            self.driver = None
+        for pub in (self.pub_applied, self.pub_status._pub):
+            try:
+                pub.wait_for_all_acked(Duration(seconds=0.5))
+            except Exception:  # noqa: BLE001 - a publisher without acknowledgements: nothing to wait for
+                pass
 
     def _enter(self, lifecycle: str, message: str):
         self._lifecycle = lifecycle
@@ -210,16 +211,7 @@ class StageNode(ManagedExperimentNode):
             if self.lifecycle_state in ("unconfigured", "inactive", "active"):
                 self.trigger_shutdown()
         finally:
-            if self.driver is not None:
-                self._output_zero("finalized")
-                self.driver.on_shutdown()
-                self.driver = None
-            # the 0 V message reaches its readers (the recorder) before this process may end
-            for pub in (self.pub_applied, self.pub_status._pub):
-                try:
-                    pub.wait_for_all_acked(Duration(seconds=0.5))
-                except Exception:  # noqa: BLE001 - a publisher without acknowledgements: nothing to wait for
-                    pass
+            self._close_device("finalized")
 
     def destroy_node(self):
         """Whoever ends the node (run_node, an in-process graph, a test) ends it through shutdown: 0 V."""
