@@ -16,6 +16,7 @@ from rclpy.lifecycle import LifecycleNodeMixin
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
+from . import wire
 from .core import auth
 from .core.params import ParamError, is_ros_param, node_schema, read_only, read_only_reason, rules_reason
 
@@ -189,6 +190,27 @@ def _die_with_parent(parent: int) -> bool:
     except (OSError, AttributeError):  # not Linux: the parent watch in the spin loop remains
         pass
     return os.getppid() == parent
+
+
+READERS_MATCH_S = 3.0  # at most this long, once, a node's first output waits for its writer's readers
+
+
+def await_readers(node, pub, topic: str, timeout_s: float = READERS_MATCH_S) -> bool:
+    """Block until pub's writer has matched every graph node that reads `topic` (wire.TOPICS), or
+    timeout_s passes; True if matched. A volatile writer's messages reach only the readers matched when
+    they are sent, and this node's discovery of another can lag the driver's view of both (trial 1 of
+    a --processes or multi-host run lost its camera frames so). Discovery runs in DDS's own threads,
+    so the wait, in a callback, does not hold it up."""
+    from .core.params import GRAPH_NODES
+    need = len([r for r in wire.TOPICS[topic].subscribers if r in GRAPH_NODES])
+    end = time.monotonic() + timeout_s
+    while pub.get_subscription_count() < need:
+        if time.monotonic() >= end:
+            node.get_logger().warn(f"{topic}: {pub.get_subscription_count()} of {need} readers matched after "
+                                   f"{timeout_s:g} s; publishing anyway")
+            return False
+        time.sleep(0.005)
+    return True
 
 
 EXECUTORS = ("events", "single")  # make_executor's kinds: the first is what the one-process graph spins on

@@ -356,9 +356,14 @@ class StageNode(ManagedExperimentNode):
         same for READERS_STEADY_S) makes the stage ready, and wakes the player if a trial waits."""
         if self._ready or self._lifecycle != "active":
             return self._watch.cancel()
-        counts = tuple(self.count_subscribers(t) for t in self._reader_topics())
+        pubs = {"stage/applied_voltage": self.pub_applied, "stage/trial_done": self.pub_done,
+                "stage/ground_truth": self.pub_truth, "sim/exposure": self.pub_exposure}
+        # every reader the graph shows, and this node's writer matched with each of them
+        graph = [self.count_subscribers(t) for t in self._reader_topics()]
+        matched = [pubs[t].get_subscription_count() for t in self._reader_topics()]
+        counts = tuple(graph)
         now = time.monotonic()
-        if min(counts) == 0:
+        if min(graph) == 0 or any(m < g for m, g in zip(matched, graph)):
             self._seen_readers = None
         elif self._seen_readers is None or self._seen_readers[0] != counts:
             self._seen_readers = (counts, now)
