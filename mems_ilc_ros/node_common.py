@@ -16,7 +16,6 @@ from rclpy.lifecycle import LifecycleNodeMixin
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from . import wire
 from .core import auth
 from .core.params import ParamError, is_ros_param, node_schema, read_only, read_only_reason, rules_reason
 
@@ -196,18 +195,16 @@ READERS_MATCH_S = 3.0  # at most this long, once, a node's first output waits fo
 
 
 def await_readers(node, pub, topic: str, timeout_s: float = READERS_MATCH_S) -> bool:
-    """Block until pub's writer has matched every graph node that reads `topic` (wire.TOPICS), or
+    """Block until pub's writer has matched every reader of `topic` that this node's graph shows, or
     timeout_s passes; True if matched. A volatile writer's messages reach only the readers matched when
-    they are sent, and this node's discovery of another can lag the driver's view of both (trial 1 of
-    a --processes or multi-host run lost its camera frames so). Discovery runs in DDS's own threads,
-    so the wait, in a callback, does not hold it up."""
-    from .core.params import GRAPH_NODES
-    need = len([r for r in wire.TOPICS[topic].subscribers if r in GRAPH_NODES])
+    they are sent, and a writer can match a reader some time after the graph shows it (trial 1 of a
+    --processes run lost its trial_done or camera frames at one reader so). Discovery runs in DDS's own
+    threads, so the wait, in a callback, does not hold it up."""
     end = time.monotonic() + timeout_s
-    while pub.get_subscription_count() < need:
+    while pub.get_subscription_count() < node.count_subscribers(topic):
         if time.monotonic() >= end:
-            node.get_logger().warn(f"{topic}: {pub.get_subscription_count()} of {need} readers matched after "
-                                   f"{timeout_s:g} s; publishing anyway")
+            node.get_logger().warn(f"{topic}: {pub.get_subscription_count()} of {node.count_subscribers(topic)} "
+                                   f"readers matched after {timeout_s:g} s; publishing anyway")
             return False
         time.sleep(0.005)
     return True
