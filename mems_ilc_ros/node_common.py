@@ -247,8 +247,8 @@ def make_executor(context=None, kind: str = EXECUTORS[0]):
 def _spin(node, stop: _Stop, parent: int | None):
     """Spin until a signal, rclpy shutdown, or (parent set) the parent process is gone."""
     # a node process spins on SingleThreadedExecutor: on EventsExecutor, trial 1 of a --processes run
-    # lost its camera frames in 1 of 6 runs (the one-process graph, whose nodes share one executor made
-    # before anything is sent, spins on EventsExecutor)
+    # lost its camera frames in 1 of 6 runs, before await_readers (the one-process graph, whose nodes
+    # share one executor made before anything is sent, spins on EventsExecutor)
     executor = make_executor(kind="single")
     executor.add_node(node)
     next_watch = time.monotonic() + PARENT_WATCH_S
