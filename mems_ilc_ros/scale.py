@@ -144,8 +144,9 @@ def fault_rows(out, seed, clean, spread, say):
         rows.append((f"host {host}: link down {r['cut_s']:.1f} s in trial {cut_trial}",
                      f"ILC reported missing: {', '.join(named) or 'nothing'}; trial {cut_trial} played "
                      f"{att} times; real-time playback",
-                     f"first {cut_trial - 1} trials {_same_until(clean, s, cut_trial - 1)}; later ones from "
-                     "a replayed attempt (its own camera noise)",
+                     (f"first {cut_trial - 1} trials {_same_until(clean, s, cut_trial - 1)}; later ones from "
+                      "a replayed attempt (its own camera noise)") if att and att > 1 else
+                     f"all {_same_until(clean, s, len(s['trials']))} (the data came late, in full: no replay)",
                      str(_lost(s, p, r["bag"])), "yes" if netfaults.once_in_bag(r) else "NO"))
     return rows
 
