@@ -313,6 +313,7 @@ class GraphRun:
         self.t_launch = self.t_start = None
         self.cold_start_s = None  # process start to ilc/start
         self.problems = []
+        self.settle_s = 0.5 if self.processes else 0.05  # spun once connected, before ilc/start
         self._closed = False
         self._env_before = None
         self.live_port = live_port  # serve the run to Foxglove on ws://127.0.0.1:live_port (live.py)
@@ -423,7 +424,7 @@ class GraphRun:
             if time.monotonic() > deadline:
                 what = missing
                 raise GraphError(f"graph not connected after {self.startup_timeout_s:.0f} s: " + "; ".join(what))
-        settle = time.monotonic() + (0.5 if self.processes else 0.05)
+        settle = time.monotonic() + self.settle_s
         while time.monotonic() < settle:  # let the publishers see the subscribers too
             self.executor.spin_once(timeout_sec=0.02)
 

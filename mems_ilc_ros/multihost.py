@@ -69,26 +69,6 @@ def write_profiles(path: str, heartbeat_period_s: float = HEARTBEAT_PERIOD_S) ->
     return path
 
 
-def _run(run) -> dict:
-    """GraphRun.run() with a longer settle between a connected graph and the first trial: the driver
-    sees every reader, but each writer on another host matches them on its own, a moment later."""
-    import time
-    try:
-        run.start()
-        end = time.monotonic() + NETWORK_SETTLE_S
-        while time.monotonic() < end:
-            run.executor.spin_once(timeout_sec=0.02)
-        summary = run.play()
-    except BaseException:
-        run.close()
-        raise
-    problems = run.close()
-    if problems:
-        from .graph import GraphError
-        raise GraphError("; ".join(problems))
-    return summary
-
-
 def network_env(profiles_file: str) -> dict:
     """The environment of every process of a run over hosts: UDPv4 only and the network profile."""
     return dict(os.environ, **{TRANSPORT_ENV: "UDPv4", PROFILES_ENV: os.path.abspath(profiles_file)})
@@ -191,8 +171,11 @@ def _driver_main(spec_path: str, result_path: str) -> int:
                    startup_timeout_s=spec["startup_timeout_s"], record=spec["record"],
                    on_spin=_hook(spec, net, report), network=True,
                    wrap=lambda name, argv: net.command(where[name], argv))
+    # a longer settle between a connected graph and the first trial: the driver sees every reader, but
+    # each writer on another host matches them on its own, a moment later
+    run.settle_s += NETWORK_SETTLE_S
     try:
-        result["summary"] = _run(run)
+        result["summary"] = run.run()
     except BaseException as exc:  # noqa: BLE001 - reported to the caller in one line
         result["error"] = one_line(exc)
         result["summary"] = run.summary()

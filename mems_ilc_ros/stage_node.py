@@ -345,22 +345,21 @@ class StageNode(ManagedExperimentNode):
         self._status(wire.OK, "playing", "playing", key)
         return True
 
-    def _reader_topics(self) -> tuple:
-        """The outputs whose readers an activated stage waits for: a (re)started stage must not play into
-        the void."""
-        return ("stage/applied_voltage", "stage/trial_done") + (("stage/ground_truth",) if self.pub_truth else ()) \
-            + (("sim/exposure",) if self.pub_exposure else ())
+    def _reader_outputs(self) -> tuple:
+        """(topic, publisher) of the outputs whose readers an activated stage waits for: a (re)started
+        stage must not play into the void."""
+        outs = (("stage/applied_voltage", self.pub_applied), ("stage/trial_done", self.pub_done),
+                ("stage/ground_truth", self.pub_truth), ("sim/exposure", self.pub_exposure))
+        return tuple((t, pub) for t, pub in outs if pub is not None)
 
     def _watch_readers(self):
         """While active and not yet ready: every reader there and none more coming (the counts stayed the
         same for READERS_STEADY_S) makes the stage ready, and wakes the player if a trial waits."""
         if self._ready or self._lifecycle != "active":
             return self._watch.cancel()
-        pubs = {"stage/applied_voltage": self.pub_applied, "stage/trial_done": self.pub_done,
-                "stage/ground_truth": self.pub_truth, "sim/exposure": self.pub_exposure}
         # every reader the graph shows, and this node's writer matched with each of them
-        graph = [self.count_subscribers(t) for t in self._reader_topics()]
-        matched = [pubs[t].get_subscription_count() for t in self._reader_topics()]
+        graph = [self.count_subscribers(t) for t, _pub in self._reader_outputs()]
+        matched = [pub.get_subscription_count() for _t, pub in self._reader_outputs()]
         counts = tuple(graph)
         now = time.monotonic()
         if min(graph) == 0 or any(m < g for m, g in zip(matched, graph)):
