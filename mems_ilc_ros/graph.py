@@ -292,12 +292,8 @@ class GraphRun:
 
     def __init__(self, params: dict, processes: bool = False, progress=None, domain_id=None,
                  run_dir: str | None = None, startup_timeout_s: float | None = None, record: bool | None = None,
-                 on_spin=None, network: bool = False, live_port: int | None = None, executor: str | None = None,
+                 on_spin=None, network: bool = False, live_port: int | None = None, executor: str = EXECUTORS[0],
                  wrap=None):
-        # the one-process graph spins on the first kind; a --processes driver, like the node processes,
-        # on SingleThreadedExecutor (a Ctrl-C'd --processes run's driver missed a trial's metrics the
-        # recorder had, on EventsExecutor)
-        executor = executor or (EXECUTORS[1] if processes else EXECUTORS[0])
         if executor not in EXECUTORS:
             raise ValueError(f"executor {executor!r}: one of {', '.join(EXECUTORS)}")
         self.executor_kind = executor  # what the driver and the in-process nodes spin on (make_executor)
@@ -654,7 +650,7 @@ class GraphRun:
 
 def run_graph(params: dict, processes: bool = False, progress=None, domain_id=None, run_dir: str | None = None,
               startup_timeout_s: float | None = None, record: bool | None = None, on_spin=None,
-              network: bool = False, live_port: int | None = None, executor: str | None = None,
+              network: bool = False, live_port: int | None = None, executor: str = EXECUTORS[0],
               wrap=None) -> dict:
     """Run every trial through the graph (GraphRun); returns the same summary dict as the core runner.
 
