@@ -7,6 +7,10 @@ second and at once on each state change (each status the node already publishes 
 topic). Its key values are numbers (as text, the way DiagnosticStatus carries them): the trial,
 the figures of the last trial, beta, frames used, and the refused_* counts the node keeps.
 
+The values sent by the 1 s timer and on each match event of an endpoint also hold the node's match
+report (wire.match_counts): the readers each of its writers has matched, the writers each reader
+has; mems-ilc starts a run once every endpoint of its nodes has matched its counterparts.
+
 The plot streams (plot/*, parameter publish_plot_streams, off by default) carry a series one
 sensor_msgs/JointState per sample, stamped with the sample's sim time (wire.plot_samples).
 """
@@ -33,7 +37,8 @@ class Diagnostics:
         ns = node.get_namespace().strip("/")
         self.hardware_id = "mems_ilc_ros" + (f"/{ns}" if ns else "")
         self.pub = wire.publisher(node, "/diagnostics")
-        node.create_timer(period_s, self.publish, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        node.create_timer(period_s, self.publish_matched, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        node._on_matched = self.publish_matched  # wire.match_events: an endpoint (un)matched a peer
 
     def update(self, level=None, message=None, values=None, publish=True):
         if level is not None:
@@ -56,13 +61,21 @@ class Diagnostics:
                                           and k != "refused_total" and isinstance(v, (int, np.integer)))
         return values
 
-    def publish(self):
+    def publish(self, matched: bool = False):
+        """With matched, the values carry the node's match report (wire.match_counts): sent from the
+        executor only (the timer, a match event), once every endpoint of the node exists."""
         if not self.node.context.ok():
             return
         # the node's name with its namespace (one /diagnostics for every namespace): 'lab1/stage_node'
         name = self.node.get_fully_qualified_name().lstrip("/")
-        self.pub.publish(wire.diagnostics_msg(name, self.level, self.message, self.snapshot(),
+        values = self.snapshot()
+        if matched:
+            values.update(wire.match_counts(self.node))
+        self.pub.publish(wire.diagnostics_msg(name, self.level, self.message, values,
                                               self.node.get_clock().now().nanoseconds, self.hardware_id))
+
+    def publish_matched(self):
+        self.publish(matched=True)
 
 
 class _Watched:

@@ -20,6 +20,7 @@ import rclpy
 import yaml
 from rclpy.context import Context
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
 from . import launch_file, wire
@@ -117,8 +118,11 @@ class Driver(Node):
     without its state file): `reset` then holds (completed trials, True for an ilc/reset).
     """
 
-    def __init__(self, context, recording=False, total=0, key: bytes | None = None, duration_s: float = 0.0):
+    def __init__(self, context, recording=False, total=0, key: bytes | None = None, duration_s: float = 0.0,
+                 nodes: tuple = ()):
         super().__init__("mems_ilc_driver", context=context)
+        self.nodes = tuple(nodes)  # the graph's nodes, whose match reports must show every endpoint matched
+        self.match_reports = {}    # node -> its last match report (wire.match_counts, from /diagnostics)
         self.key = key          # the run's key: what does not carry its tag is counted, never followed
         self.forged = 0
         self.recording = recording
@@ -134,6 +138,7 @@ class Driver(Node):
         self.notes = []
         self.stage_state = ("", {})
         self.stage_state_at = 0.0
+        self.ilc_counts = {}  # the refused_* / count_* values of ilc_node's last state (cumulative)
         self.first_play_at = None  # when the stage said it plays trial 1 of this run (after its start-up checks)
         self.last_progress = time.monotonic()
         self.recorded_metrics = 0
@@ -141,12 +146,34 @@ class Driver(Node):
                                ("stage/status", self._on_other), ("estimator/status", self._on_other),
                                ("trial_recorder/status", self._on_recorder)):
             wire.subscribe(self, topic, self._tagged(handler))
+        # every node's report, not only the last few of a burst at start-up (a volatile topic, depth 10)
+        wire.subscribe(self, "/diagnostics", self._on_diagnostics, qos=QoSProfile(
+            depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE))
         self.command = wire.publisher(self, "ilc/command")  # start / reset, tagged: only this driver's count
         self.replies = {}  # seq -> (success, message) of ilc_node's answers
         self.progress = None
         self.clock_ns = None  # the stage's last /clock, followed in long trials only (for progress lines)
         if duration_s >= LONG_TRIAL_S:
             wire.subscribe(self, "/clock", self._on_clock)
+
+    def _on_diagnostics(self, msg):
+        """Keep the match report of each of the graph's nodes (a readiness check only: it is never
+        acted on once the run has started)."""
+        for st in msg.status:
+            node = st.name.removeprefix("mems_ilc_ros: ")
+            if node in self.nodes and any(kv.key == wire.MATCH_REPORT for kv in st.values):
+                try:
+                    self.match_reports[node] = {kv.key: int(float(kv.value)) for kv in st.values
+                                                if kv.key.startswith((wire.MATCH_READERS, wire.MATCH_WRITERS))}
+                except ValueError:
+                    pass
+
+    def unmatched(self) -> list:
+        """What of the graph's endpoints (this driver's included) has not matched its counterparts yet."""
+        silent = [n for n in self.nodes if n not in self.match_reports]
+        if silent:
+            return [f"no match report from {', '.join(silent)} yet (its /diagnostics)"]
+        return wire.unmatched({**self.match_reports, self.get_name(): wire.match_counts(self)})
 
     def _on_clock(self, msg):
         self.clock_ns = wire.stamp_ns(msg.clock)  # shown, never acted on: /clock carries no tag
@@ -193,6 +220,7 @@ class Driver(Node):
         except ValueError:
             return self.errors.append(f"ilc_node: unreadable ilc/status values {v}")
         self.state = v["state"]
+        self.ilc_counts = {k: val for k, val in v.items() if k.startswith(("refused_", "count_"))}
         if not self.started:
             return
         if self.run is None and self.state == "running":
@@ -231,7 +259,7 @@ class Driver(Node):
             out.append("nobody reads ilc/command (ilc_node)")
         if self.stage_state[1].get("ready") != "1":  # its readers' wait is over before ilc/start, not after
             out.append(f"stage_node is not ready (lifecycle {self.stage_state[1].get('lifecycle', '?')})")
-        return out
+        return out or self.unmatched()
 
 
 LONG_TRIAL_S = 30.0      # trials at least this long report their progress while they play ...
@@ -366,7 +394,7 @@ class GraphRun:
         else:
             self._create_nodes()
         self.driver = Driver(self.ctx, recording=self.record, total=self.ip["trials"], key=self.key,
-                             duration_s=self.ip["duration_s"] if self.progress else 0.0)
+                             duration_s=self.ip["duration_s"] if self.progress else 0.0, nodes=self.names)
         if self.progress:
             self.driver.progress = _progress_printer(self.driver, self.progress)
         for n in self.nodes + [self.driver]:
@@ -538,14 +566,20 @@ class GraphRun:
 
     def refused(self) -> dict:
         """What the run's nodes refused or counted as not theirs: the stage's last refused_* counts,
-        the ILC's (its last trial's metrics) and the driver's own."""
+        the ILC's (its last trial's metrics, or its last state if that is later: the counts only grow)
+        and the driver's own."""
         out = {}
         if self.driver is None:
             return out
         for k, v in self.driver.stage_state[1].items():
             if k.startswith("refused_"):
                 out[f"stage_{k[8:]}"] = int(v)
-        last = self.driver.records[max(self.driver.records)] if self.driver.records else {}
+        last = dict(self.driver.records[max(self.driver.records)]) if self.driver.records else {}
+        for k, v in self.driver.ilc_counts.items():
+            try:
+                last[k] = max(int(v), int(last.get(k, 0)))
+            except ValueError:
+                pass
         out.update({f"ilc_{k[8:]}": v for k, v in last.items() if k.startswith("refused_")})
         out.update({f"ilc_{k}": v for k, v in last.items() if k.startswith("count_")})
         if self.driver.forged:

@@ -152,9 +152,9 @@ class TrialRecorder(ExperimentNode):
             if killed:
                 self._write_recovered(recovered, killed)
             for name, (conn, topic, cls) in self._conns.items():
-                self.create_subscription(cls, topic, self._writer_for(conn, name, topic, cls), qos_of(topic), raw=True)
-            self.pub_status = diagnostics.watch(self, self.create_publisher(DiagnosticStatus, "trial_recorder/status",
-                                                                            wire.STATUS_QOS))
+                self.create_subscription(cls, topic, self._writer_for(conn, name, topic, cls), qos_of(topic), raw=True,
+                                         event_callbacks=wire.match_events(self, "sub"))
+            self.pub_status = diagnostics.watch(self, wire.publisher(self, "trial_recorder/status"))
             # announce (with what the bag holds) once the publishers of the trial data are matched, so
             # that a trial played after the announcement is recorded from its first message
             self._started = time.monotonic()

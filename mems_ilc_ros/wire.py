@@ -126,16 +126,79 @@ def _topics():
 TOPICS = _topics()
 
 
+def match_events(node, kind: str):
+    """Event callbacks ("pub" or "sub") that call node._on_matched() when the endpoint matches or loses
+    a peer (diagnostics.Diagnostics sets it: the node's match report goes out at once)."""
+    from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+
+    def on_matched(_info):
+        hook = getattr(node, "_on_matched", None)
+        if hook is not None:
+            hook()
+    return (PublisherEventCallbacks if kind == "pub" else SubscriptionEventCallbacks)(matched=on_matched)
+
+
 def publisher(node, name: str):
     """node's publisher of topic `name`, with the table's type and QoS."""
     t = TOPICS[name]
-    return node.create_publisher(t.type, name, t.qos)
+    return node.create_publisher(t.type, name, t.qos, event_callbacks=match_events(node, "pub"))
 
 
-def subscribe(node, name: str, callback, topic: str | None = None):
-    """node's subscription to `name` (on `topic` when remapped), with the table's type and QoS."""
+def subscribe(node, name: str, callback, topic: str | None = None, qos: QoSProfile | None = None):
+    """node's subscription to `name` (on `topic` when remapped), with the table's type and QoS (or qos)."""
     t = TOPICS[name]
-    return node.create_subscription(t.type, topic or name, callback, t.sub_qos)
+    return node.create_subscription(t.type, topic or name, callback, qos or t.sub_qos,
+                                    event_callbacks=match_events(node, "sub"))
+
+
+# A node's match report (in its /diagnostics values): for each of its publishers of a graph topic the
+# readers its writer has matched, for each subscription the writers its reader has matched. A sample
+# reaches a reader only once both ends have matched (and a volatile one only if sent after that), so
+# a run starts when every writer and reader of the graph's nodes has matched all of its counterparts.
+MATCH_READERS, MATCH_WRITERS, MATCH_REPORT = "matched_readers:", "matched_writers:", "match_report"
+UNMATCHED_TOPICS = ("/clock", "/diagnostics")  # /clock's readers are rclpy's time sources, unreported
+
+
+def _relative(topic_name: str, namespace: str) -> str:
+    prefix = namespace.rstrip("/") + "/"
+    return topic_name[len(prefix):] if topic_name.startswith(prefix) else topic_name
+
+
+def match_counts(node) -> dict:
+    """{MATCH_READERS + topic: n, MATCH_WRITERS + topic: n} over node's endpoints on the graph's topics
+    (names relative to the node's namespace, as in TOPICS), plus MATCH_REPORT: 1."""
+    ns = node.get_namespace()
+    out = {MATCH_REPORT: 1}
+    for pub in node.publishers:
+        t = _relative(pub.topic_name, ns)
+        if t in TOPICS and t not in UNMATCHED_TOPICS:
+            out[MATCH_READERS + t] = out.get(MATCH_READERS + t, 0) + pub.get_subscription_count()
+    for sub in node.subscriptions:
+        t = _relative(sub.topic_name, ns)
+        if t in TOPICS and t not in UNMATCHED_TOPICS:
+            out[MATCH_WRITERS + t] = out.get(MATCH_WRITERS + t, 0) + sub.get_publisher_count()
+    return out
+
+
+def unmatched(reports: dict) -> list:
+    """What keeps a graph from being wholly matched, given {node: match report} of every node of it: for
+    each topic, every writer among them must have matched at least as many readers as there are
+    readers among them, and every reader as many writers (peers outside the graph may add to both)."""
+    writers, readers = {}, {}
+    for node, rep in reports.items():
+        for k, n in rep.items():
+            if k.startswith(MATCH_READERS):
+                writers.setdefault(k[len(MATCH_READERS):], {})[node] = int(n)
+            elif k.startswith(MATCH_WRITERS):
+                readers.setdefault(k[len(MATCH_WRITERS):], {})[node] = int(n)
+    out = []
+    for topic in sorted(set(writers) | set(readers)):
+        w, r = writers.get(topic, {}), readers.get(topic, {})
+        out += [f"{topic}: {node}'s writer has matched {n} of {len(r)} readers ({', '.join(sorted(r))})"
+                for node, n in sorted(w.items()) if n < len(r)]
+        out += [f"{topic}: {node}'s reader has matched {n} of {len(w)} writers ({', '.join(sorted(w))})"
+                for node, n in sorted(r.items()) if n < len(w)]
+    return out
 
 
 class WireError(ValueError):
