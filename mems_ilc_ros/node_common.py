@@ -276,12 +276,33 @@ def _safe_stop(node):
     return 0
 
 
+FLUSH_S = 0.5  # at most this long, in all, a stopping node waits for its readers to acknowledge what it sent
+
+
+def _flush(node, timeout_s: float = FLUSH_S):
+    """Wait (at most timeout_s in all) until the readers of node's publishers have acknowledged every
+    message: a process that ends right after a publish (say, the ILC's last metrics at Ctrl-C) would
+    otherwise leave one reader (the driver) without what another (the recorder) got."""
+    from rclpy.duration import Duration
+    end = time.monotonic() + timeout_s
+    for pub in list(node.publishers):
+        left = end - time.monotonic()
+        if left <= 0:
+            return
+        try:
+            if pub.get_subscription_count() > 0:
+                pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+        except Exception:  # noqa: BLE001 - best effort (a best-effort writer has nothing to wait for)
+            pass
+
+
 def run_node(node_cls, args=None) -> int:
     """main() of every node: spin until SIGINT / SIGTERM / shutdown, then stop safely and clean up.
 
     The node's own handlers take the signals (not rclpy's), so after a signal the context is still
-    up: node.safe_stop() (if the node has one) runs first and can still publish, then the node is
-    destroyed (the recorder closes its bag). A node started by mems-ilc (MEMS_ILC_PARENT_PID in its
+    up: node.safe_stop() (if the node has one) runs first and can still publish, what it sent is
+    acknowledged by its readers (at most FLUSH_S), then the node is destroyed (the recorder closes
+    its bag). A node started by mems-ilc (MEMS_ILC_PARENT_PID in its
     environment) also ends this way when mems-ilc dies, even by SIGKILL: PR_SET_PDEATHSIG sends it
     SIGTERM, and a watch of os.getppid() every PARENT_WATCH_S covers systems without prctl.
     Exit code 0 after a signal, 2 for bad parameters or a bag path it cannot use, 1 for an error.
@@ -307,6 +328,7 @@ def run_node(node_cls, args=None) -> int:
     finally:
         if node is not None:
             code = _safe_stop(node) or code
+            _flush(node)
             node.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -46,6 +46,7 @@ def trial_t0_ns(trial: int, duration_s: float) -> int:
 
 READERS_STEADY_S = 0.3   # an activated stage plays once its readers' counts stayed the same this long
 READERS_WATCH_S = 0.02   # how often it looks at them meanwhile
+ZERO_ACK_S = 0.5         # at most this long the last 0 V waits for its readers' acknowledgement
 OK_RET, FAILURE_RET, ERROR_RET = (TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE,
                                   TransitionCallbackReturn.ERROR)
 
@@ -177,14 +178,16 @@ class StageNode(ManagedExperimentNode):
 
     def _close_device(self, lifecycle: str):
         """0 V (if a device is open), the device closed, and the 0 V acknowledged by its readers (at
-        most 0.5 s) so that a recorder still up holds it even when this process ends next."""
-        if self.driver is not None:
-            self._output_zero(lifecycle)
-            self.driver.on_shutdown()
-            self.driver = None
+        most ZERO_ACK_S in all) so that a recorder still up holds it even when this process ends next."""
+        if self.driver is None:
+            return
+        self._output_zero(lifecycle)
+        self.driver.on_shutdown()
+        self.driver = None
+        end = time.monotonic() + ZERO_ACK_S
         for pub in (self.pub_applied, self.pub_status._pub):
             try:
-                pub.wait_for_all_acked(Duration(seconds=0.5))
+                pub.wait_for_all_acked(Duration(seconds=max(0.0, end - time.monotonic())))
             except Exception:  # noqa: BLE001 - a publisher without acknowledgements: nothing to wait for
                 pass
 

@@ -276,13 +276,20 @@ def test_ilc_reset_from_another_process_is_refused_and_the_run_goes_on(tmp_path,
     import rclpy
     from std_srvs.srv import Trigger
     out = tmp_path / "run"
+    from mems_ilc_ros import wire
     proc = start(long_config(tmp_path, experiments_dir), out, *(["--processes"] if processes else []))
     ctx, node, ex = ros_node("lab_user")
+    counted = set()  # the trials whose metrics count the refused call
+    wire.subscribe(node, "ilc/metrics", lambda m: counted.add(wire.status_values(m)["trial"]) if wire.status_values(
+        m).get("refused_tag_service_call") == "1" else None)
     try:
         wait_trials(proc, 2)
         res = call(ex, node.create_client(Trigger, "ilc/reset"), Trigger.Request())
         assert not res.success and "commands_need_tag" in res.message
-        wait_trials(proc, 4)  # it goes on (a line or two may have been on their way during the call)
+        end = time.monotonic() + 60  # it goes on: trials after the call count it (the run may be many
+        while len(counted) < 2 and time.monotonic() < end:  # trials further than its printed lines)
+            ex.spin_once(timeout_sec=0.05)
+        assert len(counted) >= 2, f"trials after the refused call that count it: {counted}"
         proc.send_signal(signal.SIGINT)
         rc, _stdout, err = finish(proc, timeout=60)
     finally:
@@ -292,7 +299,7 @@ def test_ilc_reset_from_another_process_is_refused_and_the_run_goes_on(tmp_path,
     assert rc == 130, err
     s = summary_of(out)
     done = assert_consecutive(s)
-    assert len(done) >= 6 and "error" not in s and s["refused"]["ilc_tag_service_call"] == 1
+    assert len(done) >= 4 and "error" not in s and s["refused"]["ilc_tag_service_call"] == 1
     assert bag_trials(out) == done
 
 
