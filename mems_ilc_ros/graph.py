@@ -196,11 +196,14 @@ class Driver(Node):
             self.progress(s)
 
     def send_command(self, command: str) -> int:
-        """Publish a tagged command for ilc_node; its answer arrives in self.replies[seq]."""
+        """Publish a tagged command for ilc_node; its answer arrives in self.replies[seq]. A start says
+        (matched=1) that every endpoint of the graph has matched, so the stage need not wait again."""
         seq = len(self.replies) + 1
         self.replies[seq] = None
-        self.command.publish(wire.status_msg("mems_ilc_driver", wire.OK, command, {"command": command, "seq": seq},
-                                             key=self.key))
+        values = {"command": command, "seq": seq}
+        if command == "start" and self.nodes and not self.unmatched():
+            values["matched"] = 1
+        self.command.publish(wire.status_msg("mems_ilc_driver", wire.OK, command, values, key=self.key))
         return seq
 
     def _on_status(self, msg):
@@ -257,8 +260,9 @@ class Driver(Node):
             out.append("nobody publishes ilc/metrics (ilc_node)")
         if self.count_subscribers("ilc/command") < 1:
             out.append("nobody reads ilc/command (ilc_node)")
-        if self.stage_state[1].get("ready") != "1":  # its readers' wait is over before ilc/start, not after
-            out.append(f"stage_node is not ready (lifecycle {self.stage_state[1].get('lifecycle', '?')})")
+        # active: it plays trial 1 of the run at once (its feedforward says the graph has matched)
+        if self.stage_state[1].get("lifecycle") != "active":
+            out.append(f"stage_node is not active (lifecycle {self.stage_state[1].get('lifecycle', '?')})")
         return out or self.unmatched()
 
 
@@ -341,7 +345,7 @@ class GraphRun:
         self.t_launch = self.t_start = None
         self.cold_start_s = None  # process start to ilc/start
         self.problems = []
-        self.settle_s = 0.5 if self.processes else 0.05  # spun once connected, before ilc/start
+        self.settle_s = 0.0  # spun once connected (every endpoint matched), before ilc/start
         self._closed = False
         self._env_before = None
         self.live_port = live_port  # serve the run to Foxglove on ws://127.0.0.1:live_port (live.py)
@@ -453,7 +457,7 @@ class GraphRun:
                 what = missing
                 raise GraphError(f"graph not connected after {self.startup_timeout_s:.0f} s: " + "; ".join(what))
         settle = time.monotonic() + self.settle_s
-        while time.monotonic() < settle:  # let the publishers see the subscribers too
+        while time.monotonic() < settle:
             self.executor.spin_once(timeout_sec=0.02)
 
     # ---- an on_spin hook's tools (processes mode)
@@ -594,6 +598,7 @@ class GraphRun:
         self._closed = True
         if self.record and self.driver is not None and self.executor is not None:
             try:
+                self._stop_the_trials()
                 self._catch_up(self.CATCH_UP_S if self.processes else 2.0, both=True)
             except Exception as exc:  # noqa: BLE001 - an in-process node's callback failed; shut down anyway
                 self.problems.append(f"at shut-down: {one_line(exc)}")
@@ -612,6 +617,23 @@ class GraphRun:
             shutil.rmtree(self.tmp, ignore_errors=True)
         self.stop.restore()  # only now: a second Ctrl-C does not cut the shut-down short
         return self.problems
+
+    def _stop_the_trials(self):
+        """ilc_node first, before the recorder's catch-up: no trial's metrics go out after it (one that
+        did, after the catch-up, reached the bag but not summary.json), and what it sent before is
+        acknowledged by the driver and the recorder (node_common.run_node), which go on spinning."""
+        if not self.processes:
+            for n in self.nodes:
+                if n.get_name() == "ilc_node":
+                    self.executor.remove_node(n)
+            return
+        child = self.children.get("ilc_node")
+        if child is None or "ilc_node" in self.killed or child[0].poll() is not None:
+            return
+        child[0].send_signal(signal.SIGINT)
+        end = time.monotonic() + self.STOP_TIMEOUT_S  # _reap says so if it has not stopped by then
+        while child[0].poll() is None and time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.02)
 
     def _destroy(self, nodes):
         """In-process nodes in the order given (the recorder is last in self.nodes and closes the bag)."""
@@ -658,13 +680,36 @@ class GraphRun:
         from rosbags.typesys import Stores, get_typestore
         try:
             with AnyReader([Path(self.bag_path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
-                metrics = sum(c.msgcount for c in reader.connections if c.topic.endswith("ilc/metrics"))
+                conns = [c for c in reader.connections if c.topic.endswith("ilc/metrics")]
+                metrics = sum(c.msgcount for c in conns)
+                raws = [raw for _c, _t, raw in reader.messages(connections=conns)]
         except Exception as exc:  # noqa: BLE001 - whatever the reader says, the bag is not usable
             self.problems.append(f"the bag {self.bag_path} is not closed and readable ({one_line(exc)})")
             return
+        if self.driver is not None:
+            self._take_from_bag(raws)
         done = len(self.driver.records) if self.driver is not None else 0
         if metrics < done:
             self.problems.append(f"the bag {self.bag_path} holds {metrics} of {done} trials")
+
+    def _take_from_bag(self, raws):
+        """The metrics of a trial that reached the bag but not the driver (it went out as the run was
+        stopped), into the driver's records: summary.json then holds every trial the bag holds. Only
+        this run's, with its tag."""
+        from diagnostic_msgs.msg import DiagnosticStatus
+        from rclpy.serialization import deserialize_message
+        d = self.driver
+        for raw in raws:
+            msg = deserialize_message(bytes(raw), DiagnosticStatus)
+            try:
+                v = wire.status_values(msg, key=self.key)
+                if d.run is not None and v.get("run") != str(d.run):
+                    continue
+                s = summary_from_metrics(msg, key=self.key)
+            except wire.WireError:  # a peer's (AuthFailure is one) or unreadable: never taken
+                continue
+            if s["trial"] not in d.records:
+                d.records[s["trial"]] = s
 
     def run(self) -> dict:
         """start(), play() and close(); the summary, or the error with the graph shut down.

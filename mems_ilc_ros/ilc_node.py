@@ -35,12 +35,14 @@ class IlcNode(ExperimentNode):
             "refused_total": 0, **{f"refused_{k}": v for k, v in self.cycle.counts.items()}})
         self.pub["ilc/metrics"] = diagnostics.watch(self, self.pub["ilc/metrics"], state=False)
         self.plots = diagnostics.PlotStreams(self, "plot/reference")
+        self.subs = {}
+        self.graph_matched = False  # a tagged start said the whole graph had matched (see _command)
         for name, decode in (("stage/ground_truth", self._truth), ("stage/applied_voltage", self._applied),
                              ("camera/measurement", self._frame), ("estimator/estimate", self._estimate),
                              ("estimator/beta", self._beta), ("stage/trial_done", self._done),
                              ("stage/status", self._stage_status), ("trial_recorder/status", self._recorder),
                              ("camera/status", self._camera_status)):
-            wire.subscribe(self, name, self._handler(name, decode))
+            self.subs[name] = wire.subscribe(self, name, self._handler(name, decode))
         self.create_service(Trigger, "ilc/start", self._service(tc.Start))
         self.create_service(Trigger, "ilc/reset", self._service(tc.Reset))
         wire.subscribe(self, "ilc/command", self._handler("ilc/command", self._command))
@@ -134,6 +136,8 @@ class IlcNode(ExperimentNode):
     def _command(self, msg, now):
         """A tagged command of the run's driver: the cycle's answer goes out on ilc/status (reply = seq)."""
         v = wire.status_values(msg, key=self.key)
+        if v["command"] == "start" and v.get("matched") == "1":
+            self.graph_matched = True  # the driver saw every endpoint of the graph matched (graph.Driver)
         event = {"start": tc.Start, "reset": tc.Reset}[v["command"]](now)
         for reply in self._do(self.cycle.handle(event)):
             self.pub["ilc/status"].publish(wire.status_msg("ilc_node", wire.OK if reply.success else wire.WARN,
@@ -147,10 +151,13 @@ class IlcNode(ExperimentNode):
                                            self.count_publishers("trial_recorder/status") > 0)))
 
     def _connected(self) -> bool:
+        """Its readers of what a trial needs have matched a writer, and its feedforward a reader (matched at
+        this end: the graph can show an endpoint before it has matched)."""
         needed = ["camera/measurement", "stage/ground_truth", "stage/trial_done", "stage/applied_voltage"]
         if self.cycle.learner.mode == "estimator":
             needed.append("estimator/estimate")
-        return all(self.count_publishers(t) > 0 for t in needed) and self.count_subscribers("ilc/feedforward") > 0
+        return all(self.subs[t].get_publisher_count() > 0 for t in needed) and \
+            self.pub["ilc/feedforward"].get_subscription_count() > 0
 
     # ---- actions out
     def _do(self, actions) -> list:
@@ -160,6 +167,8 @@ class IlcNode(ExperimentNode):
             if isinstance(a, tc.Send):
                 meta = {"run": a.key.run, "trial": a.key.trial, "attempt": a.key.attempt, "t0_ns": 0,
                         "rate_hz": self.p["control_rate_hz"], "start": 0}
+                if self.graph_matched and (a.key.trial, a.key.attempt) == (1, 1):
+                    meta["matched"] = 1  # stage_node need not wait again for the readers of trial 1
                 if a.beta_prior is not None:  # the estimator restarts from it after a crash
                     meta["beta_prior"] = ",".join(repr(float(b)) for b in a.beta_prior)
                 self.pub["ilc/feedforward"].publish(wire.series_msg(meta, a.u, key=self.key))

@@ -24,7 +24,6 @@ from .core.params import GRAPH_NODES
 DRIVER = "driver"
 TRANSPORT_ENV = "FASTDDS_BUILTIN_TRANSPORTS"
 PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"  # Fast DDS 2.x (the Jazzy wheels' 2.14)
-NETWORK_SETTLE_S = 1.5   # the wait after the driver sees a connected graph, before ilc/start
 HEARTBEAT_PERIOD_S = 0.1  # Fast DDS's default is 3 s: a reliable message lost last in a burst waits that long
 PROFILES_XML = """<?xml version="1.0" encoding="UTF-8"?>
 <!-- Reliable writers announce what they sent every {ns} ns (Fast DDS's default: 3 s), so that a
@@ -171,9 +170,6 @@ def _driver_main(spec_path: str, result_path: str) -> int:
                    startup_timeout_s=spec["startup_timeout_s"], record=spec["record"],
                    on_spin=_hook(spec, net, report), network=True,
                    wrap=lambda name, argv: net.command(where[name], argv))
-    # a longer settle between a connected graph and the first trial: the driver sees every reader, but
-    # each writer on another host matches them on its own, a moment later
-    run.settle_s += NETWORK_SETTLE_S
     try:
         result["summary"] = run.run()
     except BaseException as exc:  # noqa: BLE001 - reported to the caller in one line

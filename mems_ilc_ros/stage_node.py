@@ -295,7 +295,13 @@ class StageNode(ManagedExperimentNode):
         if reason:
             return self._reject("sequence", reason, meta)
         self._pending = (run, trial, attempt, u)
-        if self._ready and self._last is None:
+        if self._last is None and meta.get("matched") == "1":
+            # trial 1 of a mems-ilc run, whose driver saw every writer and reader of the graph matched
+            # (this node's included) before it started the run (tagged: only the run's nodes can say so)
+            self._ready = True
+            self._watch.cancel()
+            self._timer.reset()
+        elif self._ready and self._last is None:
             # the first feedforward since start-up plays once the readers' counts stayed steady for
             # READERS_STEADY_S from now too: the counts seen at activation are the readers this node
             # knows, not that the other nodes' writers and readers have matched each other (without this

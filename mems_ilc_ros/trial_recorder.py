@@ -24,7 +24,6 @@ from io import BytesIO
 
 import yaml
 
-from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.clock import Clock as SteadyClock, ClockType
 from rclpy.serialization import deserialize_message
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime

@@ -138,3 +138,42 @@ def test_mems_ilc_runs_on_one_blas_thread_unless_told_otherwise():
                           check=True).stdout.strip() == "1"
     assert subprocess.run([sys.executable, "-c", code], env=dict(env, OPENBLAS_NUM_THREADS="3"), capture_output=True,
                           text=True, check=True).stdout.strip() == "3"
+
+
+def test_a_run_starts_once_every_endpoint_of_its_nodes_has_matched(tmp_path):
+    """The driver's start-up check: every node's match report (its /diagnostics) is in, and every
+    writer of the graph has matched every reader of its topic among the nodes, and back."""
+    from mems_ilc_ros import wire
+    from mems_ilc_ros.graph import GraphRun
+    run = GraphRun(small_params(trials=1), processes=True, run_dir=str(tmp_path))
+    try:
+        run.start()
+        d = run.driver
+        assert set(d.match_reports) == set(run.names) and d.unmatched() == []
+        R, W = wire.MATCH_READERS, wire.MATCH_WRITERS
+        # camera/measurement: to estimator_node, ilc_node and the recorder; each of them has the camera
+        assert d.match_reports["camera_node"][R + "camera/measurement"] >= 3
+        for node in ("estimator_node", "ilc_node", "trial_recorder"):
+            assert d.match_reports[node][W + "camera/measurement"] >= 1
+        assert d.match_reports["stage_node"][R + "stage/trial_done"] >= 3
+    finally:
+        run.close()
+
+
+def test_a_trial_in_the_bag_but_not_at_the_driver_is_taken_from_the_bag_with_its_tag(tmp_path):
+    """A trial's metrics that went out as the run was stopped can reach the recorder and not the driver:
+    summary.json then takes them from the bag, as the bag holds them (never a peer's untagged ones)."""
+    from rclpy.serialization import serialize_message
+    from mems_ilc_ros import wire
+    from mems_ilc_ros.graph import GraphRun
+    run = GraphRun(small_params(trials=2), run_dir=str(tmp_path))
+    summary = run.run()
+    saved = run.driver.records.pop(2)
+    run._check_bag()
+    assert run.driver.records[2] == saved == summary["trials"][1] and run.problems == []
+    forged = dict(saved, trial=3)
+    run._take_from_bag([serialize_message(wire.metrics_msg(run.driver.run, forged))])  # untagged
+    run._take_from_bag([serialize_message(wire.metrics_msg(run.driver.run, forged, key=b"k" * 32))])
+    assert sorted(run.driver.records) == [1, 2]
+    run._take_from_bag([serialize_message(wire.metrics_msg(run.driver.run, forged, key=run.key))])
+    assert sorted(run.driver.records) == [1, 2, 3]  # the same message with the run's tag is taken

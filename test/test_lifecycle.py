@@ -287,9 +287,9 @@ def test_ilc_reset_from_another_process_is_refused_and_the_run_goes_on(tmp_path,
         res = call(ex, node.create_client(Trigger, "ilc/reset"), Trigger.Request())
         assert not res.success and "commands_need_tag" in res.message
         end = time.monotonic() + 60  # it goes on: trials after the call count it (the run may be many
-        while len(counted) < 2 and time.monotonic() < end:  # trials further than its printed lines)
+        while len(counted) < 3 and time.monotonic() < end:  # trials further than its printed lines)
             ex.spin_once(timeout_sec=0.05)
-        assert len(counted) >= 2, f"trials after the refused call that count it: {counted}"
+        assert len(counted) >= 3, f"trials after the refused call that count it: {counted}"
         proc.send_signal(signal.SIGINT)
         rc, _stdout, err = finish(proc, timeout=60)
     finally:
@@ -299,7 +299,9 @@ def test_ilc_reset_from_another_process_is_refused_and_the_run_goes_on(tmp_path,
     assert rc == 130, err
     s = summary_of(out)
     done = assert_consecutive(s)
-    assert len(done) >= 4 and "error" not in s and s["refused"]["ilc_tag_service_call"] == 1
+    # the last trial or two may be under way at the signal: not in summary.json (nor in the bag)
+    assert min(int(t) for t in counted) in done and "error" not in s
+    assert s["refused"]["ilc_tag_service_call"] == 1
     assert bag_trials(out) == done
 
 

@@ -218,8 +218,29 @@ def test_a_normal_run_finds_the_stage_ready_before_its_first_feedforward(tmp_pat
     summary = run.run()
     v = run.driver.stage_state[1]
     assert len(summary["trials"]) == 2
-    # GraphRun waits for the stage's ready before ilc/start: no feedforward of the run waited for readers
-    assert v["held_for_readers"] == "0" and v["driver"] == "sim"
+    # GraphRun starts the run once every endpoint has matched: no feedforward of the run waited for readers
+    assert v["held_for_readers"] == "0" and v["driver"] == "sim" and v["ready"] == "1"
+
+
+@pytest.mark.parametrize("matched", [False, True], ids=["unsaid", "matched"])
+def test_trial_1_plays_at_once_only_when_its_feedforward_says_the_graph_has_matched(tmp_path, matched):
+    """The first feedforward since start-up waits READERS_STEADY_S again for the readers (the graph's
+    other writers and readers may not have matched yet), unless it says (tagged meta matched=1) that
+    the run's driver saw every endpoint matched."""
+    ros = RosHarness(tmp_path)
+    try:
+        b = Bench(ros)
+        assert ros.spin_until(b.ready)
+        u = np.full((1, b.rates.steps), 4.0)
+        meta = {"run": 1, "trial": 1, "attempt": 1, "t0_ns": 0, "rate_hz": b.sp["control_rate_hz"], "start": 0}
+        b.pub.publish(tagged(wire.series_msg, dict(meta, **({"matched": 1} if matched else {})), u))
+        assert ros.spin_until(lambda: b.done() == [1])
+        states = [(wire.status_values(m)["state"], wire.status_values(m)["ready"]) for m in b.status]
+        queued = [ready for state, ready in states if state == "queued"]
+        assert queued[0] == ("1" if matched else "0")  # taken at once, or held for the readers' wait
+        assert ("playing", "1") in states and ("playing", "0") not in states
+    finally:
+        ros.close()
 
 
 # ---------------------------------------------------------------- drivers of a package of their own

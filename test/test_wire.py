@@ -83,3 +83,19 @@ def test_one_topic_table_serves_the_recorder_the_graph_and_the_readme():
     block = readme.split("<!-- topics: made by wire.topic_table(); test/test_wire.py checks it -->\n")[1]
     assert block.split("\n<!-- /topics -->")[0] == wire.topic_table(), \
         "README's topic table differs from wire.TOPICS: paste wire.topic_table() into it"
+
+
+def test_a_graph_is_matched_only_when_every_writer_and_reader_has_all_its_counterparts():
+    R, W = wire.MATCH_READERS, wire.MATCH_WRITERS
+    reports = {"camera_node": {R + "camera/measurement": 2},
+               "estimator_node": {W + "camera/measurement": 1, R + "estimator/estimate": 1},
+               "ilc_node": {W + "camera/measurement": 1, W + "estimator/estimate": 1}}
+    assert wire.unmatched(reports) == []
+    reports["camera_node"][R + "camera/measurement"] = 1  # its writer has not seen the ILC's reader yet
+    reports["ilc_node"][W + "estimator/estimate"] = 0     # the ILC's reader has not seen the writer yet
+    missing = wire.unmatched(reports)
+    assert missing == ["camera/measurement: camera_node's writer has matched 1 of 2 readers (estimator_node, ilc_node)",
+                       "estimator/estimate: ilc_node's reader has matched 0 of 1 writers (estimator_node)"]
+    reports["camera_node"][R + "camera/measurement"] = 3  # a peer outside the graph adds to the count
+    reports["ilc_node"][W + "estimator/estimate"] = 1
+    assert wire.unmatched(reports) == []
