@@ -72,16 +72,17 @@ def compare(params: dict, seeds, run=run_core) -> dict:
     return out
 
 
-def agreement_table(cmp: dict, field: str = "rms_100hz_um") -> tuple[str, bool]:
+def agreement_table(cmp: dict, field: str = "rms_100hz_um", labels=("in the array", "alone")) -> tuple[str, bool]:
     """Markdown: per device, the figure in the array and alone (mean and std over the seeds), the
     largest |array - alone| over the seeds, and the noise: the seed-to-seed std of the device run
-    alone. They agree within the noise when the largest difference is below that std."""
+    alone. They agree within the noise when the largest difference is below that std. labels: the
+    two runs' names in the table (cmp["array"]'s, cmp["single"]'s)."""
     a = np.array([[d[field] for d in row] for row in cmp["array"]])    # (seeds, n)
     s = np.array([[d[field] for d in row] for row in cmp["single"]])
     if len(cmp["seeds"]) < 2:
         raise ValueError("the noise (std over seeds) needs 2 or more seeds")
-    lines = ["| device | in the array: mean +- std (um) | alone: mean +- std (um) | largest difference (um) | "
-             "noise: std over seeds, alone (um) | within the noise |", "|---|---|---|---|---|---|"]
+    lines = [f"| device | {labels[0]}: mean +- std (um) | {labels[1]}: mean +- std (um) | largest difference (um) | "
+             f"noise: std over seeds, {labels[1]} (um) | within the noise |", "|---|---|---|---|---|---|"]
     ok = True
     for i in range(cmp["n"]):
         worst = float(np.abs(a[:, i] - s[:, i]).max())

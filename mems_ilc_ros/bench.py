@@ -247,7 +247,7 @@ def bench_experiment_d(processes: bool):
             ("experiment D, graph in one process, recording the bag", t_rec, "s",
              f"RTF {sim_s / t_rec:.1f}x {_goal(sim_s / t_rec >= 40, '>= 40x')}; graph/core {t_rec / t_core:.2f} "
              f"{_goal(t_rec / t_core <= 1.5, '<= 1.5')}; best of 3"),
-            ("  of which ilc/start to the stage playing trial 1 (its reader wait)", wait, "s",
+            ("  of which ilc/start to the stage playing trial 1", wait, "s",
              f"without it RTF {sim_s / (t_rec - wait):.1f}x, graph/core {(t_rec - wait) / t_core:.2f}"),
             ("experiment D, graph in one process, no recording", t_graph, "s",
              f"RTF {sim_s / t_graph:.1f}x; with / without recording {t_rec / t_graph:.2f}; "

@@ -89,6 +89,28 @@ def max_device_difference(a: dict, b: dict, keys=("rms_10hz_um", "rms_100hz_um",
     return worst
 
 
+def compare(params: dict, n_cameras: int, seeds, run=None) -> dict:
+    """Each seed: the array on n_cameras camera groups (merged) and on one camera, noise as params
+    have it; final figures per seed and device, as arrays.compare gives them (for
+    arrays.agreement_table: "array" the groups, "single" the one camera). run: a summary of a params
+    dict (default the core runner, which gives the graph's figures to 1e-9)."""
+    from .arrays import per_stage
+    if run is None:
+        from .core.runner import run_core
+
+        def run(p):
+            return run_core(p, progress=lambda _line: None)
+    n = params["ilc_node"]["n_stages"]
+    out = {"n": n, "seeds": list(seeds), "array": [], "single": []}
+    for seed in seeds:
+        p = with_shared(params, seed=seed)
+        groups = merge([run(g) for g in split(p, n_cameras)])
+        one = run(one_camera(p))
+        out["array"].append([per_stage(groups, i)[-1] for i in range(n)])
+        out["single"].append([per_stage(one, i)[-1] for i in range(n)])
+    return out
+
+
 # ---- the groups side by side
 
 def _group_cmd(params: dict, out: str, domain: int, how: str) -> list[str]:

@@ -117,6 +117,32 @@ def array_rows(out, seed, trials, say):
     return rows
 
 
+NOISE_SEEDS = (0, 1, 2)
+
+
+def noise_rows(trials, say, n=256, cams=4, seeds=NOISE_SEEDS):
+    """Noise on: every device on its group's camera against all on one camera, over seeds (the core
+    runner: the graph's figures to 1e-9), in the style of `mems-ilc arrays` summed up over the devices:
+    (figure, devices within the noise, largest difference and that device's noise, median of both)."""
+    import numpy as np
+    p = load_experiment(os.path.join(config_dir(), "array_d_4stages_beta.yaml"))
+    p = with_shared(p, n_stages=n)
+    p["ilc_node"]["trials"] = trials
+    say(f"{n} devices, noise on: {cams} cameras against one, seeds {', '.join(map(str, seeds))} (core) ...")
+    cmp = cameras.compare(p, cams, seeds)
+    rows = []
+    for field, label in (("rms_100hz_um", "final total RMS"), ("rms_estimator_um", "final estimator RMS")):
+        a = np.array([[d[field] for d in row] for row in cmp["array"]])
+        one = np.array([[d[field] for d in row] for row in cmp["single"]])
+        worst = np.abs(a - one).max(axis=0)
+        noise = one.std(axis=0, ddof=1)
+        i = int(np.argmax(worst / noise))
+        rows.append((label, f"{int(np.sum(worst <= noise))} of {n}",
+                     f"{worst[i]:.4f} um (device {i}; its noise {noise[i]:.4f} um)",
+                     f"{np.median(worst):.4f} um / {np.median(noise):.4f} um"))
+    return rows
+
+
 def fault_rows(out, seed, clean, spread, say):
     """The bad-network rows: (fault, what happened, figures, trials lost, every trial once in the bag)."""
     why = netns.unavailable_reason()
@@ -175,15 +201,22 @@ def main(argv=None) -> int:
 
     rows, ref, spread = d_rows(ns.out, ns.seed, say)
     rows += array_rows(ns.out, ns.seed, ns.trials_256, say)
+    noise = noise_rows(ns.trials_256, say)
     faults = fault_rows(ns.out, ns.seed, ref, spread, say)
     text = (table(rows, ("layout (hosts, processes, cameras, devices)", "real-time factor", "messages a second",
                          "figures equal to one process", "trials lost"))
+            + f"\n\nNoise on: 256 devices on 4 cameras against one camera, seeds {', '.join(map(str, NOISE_SEEDS))}, "
+            f"{ns.trials_256} trials (within the noise: the largest difference over the seeds at most the "
+            "seed-to-seed std of the one-camera run):\n\n"
+            + table(noise, ("figure", "devices within the noise", "largest difference against the noise",
+                            "median difference / median noise"))
             + "\n\n" + table(faults, ("fault (experiment D, 3 hosts)", "what happened", "figures",
                                       "trials lost", "every trial once in the bag")) + "\n")
     with open(os.path.join(ns.out, "scale.md"), "w") as fh:
         fh.write(text)
     print("\n" + text + f"\nwrote {os.path.join(ns.out, 'scale.md')} ({time.monotonic() - t0:.0f} s)")
     bad = any("NO" in r[3] or r[4] not in ("0", "") for r in rows) or \
+        any(not r[1].startswith(f"{256} of") for r in noise) or \
         any(r[3] != "0" or r[4] == "NO" for r in faults if r[1] != "not run")
     return 1 if bad else 0
 

@@ -38,3 +38,19 @@ def test_split_groups_give_each_devices_figures_of_the_one_camera_run(experiment
     # the comparison can fail: the devices in another order do not match
     swapped = {"trials": [dict(t, stages=t["stages"][2:] + t["stages"][:2]) for t in merged["trials"]]}
     assert cameras.max_device_difference(one, swapped) > 1e-3
+
+
+def test_with_noise_on_each_device_on_its_groups_camera_agrees_with_one_camera_within_the_noise(experiments_dir):
+    """The table of `make scale` (arrays.agreement_table's style): per device, the largest difference
+    over seeds between the groups and the one camera stays below the seed-to-seed spread."""
+    from mems_ilc_ros.arrays import agreement_table
+    p = load_experiment(os.path.join(experiments_dir, "array_d_4stages_beta.yaml"))
+    p["ilc_node"]["trials"] = 3
+    cmp = cameras.compare(p, 2, seeds=(0, 1, 2))
+    assert cmp["n"] == 4 and len(cmp["array"]) == 3 and len(cmp["single"][0]) == 4
+    text, ok = agreement_table(cmp, "rms_100hz_um", ("on its group's camera", "all on one camera"))
+    assert ok and text.count("| yes |") == 4 and "all on one camera: mean" in text
+    # with the noise on the two runs differ (other frames around the tips): the agreement is not equality
+    diff = [max(abs(a[i]["rms_100hz_um"] - s[i]["rms_100hz_um"]) for a, s in zip(cmp["array"], cmp["single"]))
+            for i in range(4)]
+    assert max(diff) > 1e-6
