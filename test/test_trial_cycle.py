@@ -229,10 +229,11 @@ def test_trials_cannot_go_below_the_trials_done():
     c = cycle()
     out = play(c, started(c))
     play(c, of(out, tc.Send)[0])
-    assert len(c.records) == 2
-    assert c.check_params(dict(c.p, trials=2)) is None
-    reason = c.check_params(dict(c.p, trials=1))
-    assert reason and "below the 2 trials already done" in reason
+    assert len(c.records) == 2 and c.phase is tc.Phase.PLAYING and c.trial == 3  # trial 3 under way
+    assert c.check_params(dict(c.p, trials=3)) is None
+    reason = c.check_params(dict(c.p, trials=2))  # trial 3 would end the run past it
+    assert reason and "below the 3 trials already done or under way" in reason
+    assert "below the 3" in c.check_params(dict(c.p, trials=1))
 
 
 def test_parameters_apply_from_the_next_update_and_keep_what_was_learnt():

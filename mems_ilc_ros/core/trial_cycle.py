@@ -379,8 +379,12 @@ class TrialCycle:
         """Why a candidate parameter set cannot apply now, or None."""
         if self.phase is not Phase.IDLE and values["n_stages"] != self.p["n_stages"]:
             return "n_stages cannot change during a run (call ilc/reset first)"
-        if values["trials"] < len(self.records):
-            return f"trials {values['trials']} is below the {len(self.records)} trials already done"
+        # a trial under way (sent, or learnt and waiting for the recorder) counts: it would end the run
+        # past the new number
+        begun = self.trial if self.phase in (Phase.PLAYING, Phase.COLLECTING, Phase.CONFIRMING) else 0
+        if values["trials"] < max(len(self.records), begun):
+            return (f"trials {values['trials']} is below the {max(len(self.records), begun)} trials already "
+                    f"done or under way")
         try:
             Learner.from_params(values, warn=lambda _msg: None)
         except ValueError as exc:
