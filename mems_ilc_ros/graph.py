@@ -682,12 +682,13 @@ class GraphRun:
             with AnyReader([Path(self.bag_path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
                 conns = [c for c in reader.connections if c.topic.endswith("ilc/metrics")]
                 metrics = sum(c.msgcount for c in conns)
-                raws = [raw for _c, _t, raw in reader.messages(connections=conns)]
+                # decoded only when the bag may hold a trial the driver lacks
+                raws = [raw for _c, _t, raw in reader.messages(connections=conns)] \
+                    if self.driver is not None and metrics > len(self.driver.records) else []
         except Exception as exc:  # noqa: BLE001 - whatever the reader says, the bag is not usable
             self.problems.append(f"the bag {self.bag_path} is not closed and readable ({one_line(exc)})")
             return
-        if self.driver is not None:
-            self._take_from_bag(raws)
+        self._take_from_bag(raws)
         done = len(self.driver.records) if self.driver is not None else 0
         if metrics < done:
             self.problems.append(f"the bag {self.bag_path} holds {metrics} of {done} trials")

@@ -279,13 +279,12 @@ def _safe_stop(node):
 FLUSH_S = 0.5  # at most this long, in all, a stopping node waits for its readers to acknowledge what it sent
 
 
-def _flush(node, timeout_s: float = FLUSH_S):
-    """Wait (at most timeout_s in all) until the readers of node's publishers have acknowledged every
-    message: a process that ends right after a publish (say, the ILC's last metrics at Ctrl-C) would
-    otherwise leave one reader (the driver) without what another (the recorder) got."""
+def wait_acked(pubs, timeout_s: float):
+    """Wait (at most timeout_s in all) until the readers of each of pubs have acknowledged every
+    message it sent; a publisher without readers, or without acknowledgements, has nothing to wait for."""
     from rclpy.duration import Duration
     end = time.monotonic() + timeout_s
-    for pub in list(node.publishers):
+    for pub in pubs:
         left = end - time.monotonic()
         if left <= 0:
             return
@@ -294,6 +293,13 @@ def _flush(node, timeout_s: float = FLUSH_S):
                 pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
         except Exception:  # noqa: BLE001 - best effort (a best-effort writer has nothing to wait for)
             pass
+
+
+def _flush(node, timeout_s: float = FLUSH_S):
+    """What node sent, acknowledged by its readers (at most timeout_s in all): a process that ends right
+    after a publish (say, the ILC's last metrics at Ctrl-C) would otherwise leave one reader (the
+    driver) without what another (the recorder) got."""
+    wait_acked(list(node.publishers), timeout_s)
 
 
 def run_node(node_cls, args=None) -> int:

@@ -22,7 +22,6 @@ import traceback
 from collections import Counter
 
 import numpy as np
-from rclpy.duration import Duration
 from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import TransitionCallbackReturn
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -33,7 +32,7 @@ from .core.params import ParamError
 from .core.plant import InputError, clip_input
 from .core.rates import Rates
 from .core.stage_sim import refusal
-from .node_common import ManagedExperimentNode, run_node
+from .node_common import ManagedExperimentNode, run_node, wait_acked
 
 REST_NS = 1_000_000_000  # sim time between trials (the stage rests at 0 V)
 
@@ -184,12 +183,7 @@ class StageNode(ManagedExperimentNode):
         self._output_zero(lifecycle)
         self.driver.on_shutdown()
         self.driver = None
-        end = time.monotonic() + ZERO_ACK_S
-        for pub in (self.pub_applied, self.pub_status._pub):
-            try:
-                pub.wait_for_all_acked(Duration(seconds=max(0.0, end - time.monotonic())))
-            except Exception:  # noqa: BLE001 - a publisher without acknowledgements: nothing to wait for
-                pass
+        wait_acked((self.pub_applied, self.pub_status._pub), ZERO_ACK_S)
 
     def _enter(self, lifecycle: str, message: str):
         self._lifecycle = lifecycle
@@ -367,11 +361,10 @@ class StageNode(ManagedExperimentNode):
         if self._ready or self._lifecycle != "active":
             return self._watch.cancel()
         # every reader the graph shows, and this node's writer matched with each of them
-        graph = [self.count_subscribers(t) for t, _pub in self._reader_outputs()]
-        matched = [pub.get_subscription_count() for _t, pub in self._reader_outputs()]
-        counts = tuple(graph)
+        outs = self._reader_outputs()
+        counts = tuple(self.count_subscribers(t) for t, _pub in outs)
         now = time.monotonic()
-        if min(graph) == 0 or any(m < g for m, g in zip(matched, graph)):
+        if min(counts) == 0 or any(pub.get_subscription_count() < n for (_t, pub), n in zip(outs, counts)):
             self._seen_readers = None
         elif self._seen_readers is None or self._seen_readers[0] != counts:
             self._seen_readers = (counts, now)

@@ -169,14 +169,12 @@ def match_counts(node) -> dict:
     (names relative to the node's namespace, as in TOPICS), plus MATCH_REPORT: 1."""
     ns = node.get_namespace()
     out = {MATCH_REPORT: 1}
-    for pub in node.publishers:
-        t = _relative(pub.topic_name, ns)
-        if t in TOPICS and t not in UNMATCHED_TOPICS:
-            out[MATCH_READERS + t] = out.get(MATCH_READERS + t, 0) + pub.get_subscription_count()
-    for sub in node.subscriptions:
-        t = _relative(sub.topic_name, ns)
-        if t in TOPICS and t not in UNMATCHED_TOPICS:
-            out[MATCH_WRITERS + t] = out.get(MATCH_WRITERS + t, 0) + sub.get_publisher_count()
+    for endpoints, prefix, matched in ((node.publishers, MATCH_READERS, lambda e: e.get_subscription_count()),
+                                       (node.subscriptions, MATCH_WRITERS, lambda e: e.get_publisher_count())):
+        for e in endpoints:
+            t = _relative(e.topic_name, ns)
+            if t in TOPICS and t not in UNMATCHED_TOPICS:
+                out[prefix + t] = out.get(prefix + t, 0) + matched(e)
     return out
 
 
