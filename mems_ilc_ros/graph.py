@@ -123,6 +123,7 @@ class Driver(Node):
         super().__init__("mems_ilc_driver", context=context)
         self.nodes = tuple(nodes)  # the graph's nodes, whose match reports must show every endpoint matched
         self.match_reports = {}    # node -> its last match report (wire.match_counts, from /diagnostics)
+        self.local_nodes = [self]  # nodes of this process whose endpoints count too (the driver, a live view)
         self.key = key          # the run's key: what does not carry its tag is counted, never followed
         self.forged = 0
         self.recording = recording
@@ -169,11 +170,13 @@ class Driver(Node):
                     pass
 
     def unmatched(self) -> list:
-        """What of the graph's endpoints (this driver's included) has not matched its counterparts yet."""
+        """What of the graph's endpoints (this driver's and a live view's included) has not matched its
+        counterparts yet."""
         silent = [n for n in self.nodes if n not in self.match_reports]
         if silent:
             return [f"no match report from {', '.join(silent)} yet (its /diagnostics)"]
-        return wire.unmatched({**self.match_reports, self.get_name(): wire.match_counts(self)})
+        local = {n.get_name(): wire.match_counts(n) for n in self.local_nodes}
+        return wire.unmatched({**self.match_reports, **local})
 
     def _on_clock(self, msg):
         self.clock_ns = wire.stamp_ns(msg.clock)  # shown, never acted on: /clock carries no tag
@@ -405,7 +408,8 @@ class GraphRun:
             self.executor.add_node(n)
         if self.live_port is not None:
             from . import live
-            live.attach(self.ctx, self.executor, self.params, port=self.live_port, key=self.key)
+            view = live.attach(self.ctx, self.executor, self.params, port=self.live_port, key=self.key)
+            self.driver.local_nodes.append(view)  # the view's readers match before trial 1 too
         self.handle = GraphHandle(self.driver, self.executor, self.kill, self.restart)
         self._wait_connected()
 
