@@ -21,7 +21,7 @@ from . import diagnostics, wire
 from .core.build import camera_from_params
 from .core.rates import Rates
 from .core.vision import PAIR_COUNTS, TriggerPairing
-from .node_common import ExperimentNode, await_readers, run_node
+from .node_common import ExperimentNode, await_readers_once, run_node
 
 
 class CameraNode(ExperimentNode):
@@ -41,7 +41,6 @@ class CameraNode(ExperimentNode):
             wire.subscribe(self, "camera/frames", self._on_image, topic=self.p["image_topic"])
         self.frames = 0
         self.rejected = 0
-        self._readers_awaited = False
         self._status_sent = None
         self._odd_sent = (0,) * (len(PAIR_COUNTS) - 1)
         self.plots = diagnostics.PlotStreams(self, "plot/measurement")
@@ -80,9 +79,7 @@ class CameraNode(ExperimentNode):
         if not match.accepted.all():
             self.rejected += int((~match.accepted).sum())
             self.get_logger().warn(f"frame {meta}: rejected: {'; '.join(r for r in match.reasons if r)}")
-        if not self._readers_awaited:  # once: the first measurement waits for its readers' match
-            self._readers_awaited = True
-            await_readers(self, self.pub_meas, "camera/measurement")
+        await_readers_once(self, ((self.pub_meas, "camera/measurement"),))  # the first one only
         self.pub_meas.publish(wire.measurement_msg(meta, t_ns, np.where(match.accepted, match.x_um, np.nan),
                                                    match.score, key=self.key))
         self.plots.publish("plot/measurement", [t_ns], np.where(match.accepted, match.x_um, np.nan)[:, None])

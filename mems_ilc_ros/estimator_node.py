@@ -21,7 +21,7 @@ from .core.assembly import AssemblyError, TrialBuffer
 from .core.build import estimator_from_params
 from .core.estimation import TrialEstimator
 from .core.rates import Rates
-from .node_common import ExperimentNode, await_readers, run_node
+from .node_common import ExperimentNode, await_readers_once, run_node
 
 
 class EstimatorNode(ExperimentNode):
@@ -33,7 +33,6 @@ class EstimatorNode(ExperimentNode):
         self.trials = self._trial_estimator()
         self.pub_est = wire.publisher(self, "estimator/estimate")
         self.pub_beta = wire.publisher(self, "estimator/beta")
-        self._readers_awaited = False
         self.pub_res = wire.publisher(self, "estimator/mean_residual")
         self.pub_status = diagnostics.watch(self, wire.publisher(self, "estimator/status"))
         self.plots = diagnostics.PlotStreams(self, "plot/estimate")
@@ -117,10 +116,7 @@ class EstimatorNode(ExperimentNode):
                                    f"{buf.frames_expected} frames (missing {buf.missing_frames()})")
         res, beta = self.trials.estimate(key.run, key.trial, buf.u, buf.frames, self._prior.get(key[:2]))
         base = {"run": key.run, "trial": key.trial, "attempt": key.attempt, "t0_ns": buf.stage_report.get("t0_ns", 0)}
-        if not self._readers_awaited:  # once: the first estimate waits for its readers' match
-            self._readers_awaited = True
-            for pub, topic in ((self.pub_est, "estimator/estimate"), (self.pub_beta, "estimator/beta")):
-                await_readers(self, pub, topic)
+        await_readers_once(self, ((self.pub_est, "estimator/estimate"), (self.pub_beta, "estimator/beta")))
         self.pub_est.publish(wire.series_msg(dict(base, rate_hz=self.p["control_rate_hz"], start=0),
                                              res.x_smooth, wire.UM, key=self.key))
         self.plots.series("plot/estimate", int(base["t0_ns"]), self.p["control_rate_hz"], res.x_smooth)

@@ -210,6 +210,16 @@ def await_readers(node, pub, topic: str, timeout_s: float = READERS_MATCH_S) -> 
     return True
 
 
+def await_readers_once(node, outputs):
+    """await_readers for each (publisher, topic) of outputs, on the node's first call only: its first
+    output waits for its readers' match, the later ones go out at once."""
+    if getattr(node, "_readers_awaited", False):
+        return
+    node._readers_awaited = True
+    for pub, topic in outputs:
+        await_readers(node, pub, topic)
+
+
 EXECUTORS = ("events", "single")  # make_executor's kinds: the first is what the one-process graph spins on
 
 
