@@ -266,7 +266,7 @@ class Driver(Node):
         # active: it plays trial 1 of the run at once (its feedforward says the graph has matched)
         if self.stage_state[1].get("lifecycle") != "active":
             out.append(f"stage_node is not active (lifecycle {self.stage_state[1].get('lifecycle', '?')})")
-        return out or self.unmatched()
+        return out
 
 
 LONG_TRIAL_S = 30.0      # trials at least this long report their progress while they play ...
@@ -324,6 +324,7 @@ class GraphRun:
     STOP_TIMEOUT_S = 10.0     # a node that has not exited this long after SIGINT is killed
     RECORDER_STOP_S = 30.0    # the recorder closes the bag; it gets longer
     CATCH_UP_S = 5.0          # at shut-down, the recorder may confirm trials the driver has seen
+    MATCH_WAIT_S = 10.0       # endpoints unmatched this long after every node is there: start all the same
 
     def __init__(self, params: dict, processes: bool = False, progress=None, domain_id=None,
                  run_dir: str | None = None, startup_timeout_s: float | None = None, record: bool | None = None,
@@ -448,15 +449,26 @@ class GraphRun:
                 raise GraphError(f"{name} exited with code {proc.returncode} (log: {self._log(name)})")
 
     def _wait_connected(self):
+        """Until every node is there and every endpoint matched (the match reports). Endpoints still
+        unmatched MATCH_WAIT_S after the rest is there start the run all the same, without the start's
+        matched=1 (the stage then waits for its readers itself), with a note saying which."""
         deadline = time.monotonic() + self.startup_timeout_s
+        connected_at = None
         while True:
             if self.stop.signum:
                 raise GraphInterrupted(self.stop.signum, self.summary())
             self.executor.spin_once(timeout_sec=0.05)
             self._check_children()
-            missing = self.driver.missing_connections()
+            base = self.driver.missing_connections()
+            missing = base or self.driver.unmatched()
             if not missing:
                 break
+            if not base:
+                connected_at = connected_at or time.monotonic()
+                if time.monotonic() - connected_at > self.MATCH_WAIT_S:
+                    self.driver.notes.append(f"started with endpoints unmatched after {self.MATCH_WAIT_S:.0f} s: "
+                                             + "; ".join(missing))
+                    break
             if time.monotonic() > deadline:
                 what = missing
                 raise GraphError(f"graph not connected after {self.startup_timeout_s:.0f} s: " + "; ".join(what))

@@ -177,3 +177,16 @@ def test_a_trial_in_the_bag_but_not_at_the_driver_is_taken_from_the_bag_with_its
     assert sorted(run.driver.records) == [1, 2]
     run._take_from_bag([serialize_message(wire.metrics_msg(run.driver.run, forged, key=run.key))])
     assert sorted(run.driver.records) == [1, 2, 3]  # the same message with the run's tag is taken
+
+
+def test_endpoints_still_unmatched_after_the_bound_start_the_run_without_matched(tmp_path, monkeypatch):
+    """A match that never completes does not stop the run: after MATCH_WAIT_S it starts with a note,
+    and its start does not say matched=1 (the stage waits for its readers itself)."""
+    from mems_ilc_ros.graph import Driver, GraphRun
+    monkeypatch.setattr(GraphRun, "MATCH_WAIT_S", 0.5)
+    monkeypatch.setattr(Driver, "unmatched", lambda self: ["x: a writer has matched 0 of 1 readers"])
+    run = GraphRun(small_params(trials=2), run_dir=str(tmp_path), record=False)
+    summary = run.run()
+    assert len(summary["trials"]) == 2 and any("unmatched after 0 s" in n or "unmatched after 1 s" in n
+                                               for n in run.driver.notes)
+    assert summary["wall_s"]["to_first_play"] > 0.25  # the stage's own 0.3 s wait, without matched=1
