@@ -40,11 +40,19 @@ ARRAYS = (
     PaperExperiment("16x D+beta(u)+no", "array_d_16stages_betau_noilc.yaml", ("beta(u)", "norm-optimal")),
 )
 # Another device: D's method on device B (pole 60 rad/s, static map 0.9 h(u) (1 + 0.03 (u - 4.5))), with the
-# paper's model and with the model identified from the device's own 10 Hz frames (mems-ilc identify).
+# paper's model and with the model identified from the device's own 10 Hz frames (mems-ilc identify); trial 1
+# from 0 V (D's) or from the model's dynamic inverse of eq. 1 (first_input: model_inverse), D's device beside.
+# figures: (device, model, trial 1's input)
 DEVICES = (
-    PaperExperiment("B-dev paper model", "device_b_d_sine4hz_kf_beta.yaml", ("paper's eq. 1-2",)),
+    PaperExperiment("D model start", "beyond_d_sine4hz_kf_beta_model_start.yaml",
+                    ("paper's", "paper's eq. 1-2", "model inverse")),
+    PaperExperiment("B-dev paper model", "device_b_d_sine4hz_kf_beta.yaml", ("B", "paper's eq. 1-2", "0 V")),
     PaperExperiment("B-dev identified", "device_b_d_sine4hz_kf_beta_identified.yaml",
-                    ("identified (config/models/device_b.yaml)",)),
+                    ("B", "identified (config/models/device_b.yaml)", "0 V")),
+    PaperExperiment("B-dev paper model, model start", "device_b_d_sine4hz_kf_beta_model_start.yaml",
+                    ("B", "paper's eq. 1-2", "model inverse")),
+    PaperExperiment("B-dev identified, model start", "device_b_d_sine4hz_kf_beta_identified_model_start.yaml",
+                    ("B", "identified (config/models/device_b.yaml)", "model inverse")),
 )
 GOALS = {"rms_100hz_um": 0.12, "rms_estimator_um": 0.08}  # for beta(u): total and estimator RMS
 
@@ -117,22 +125,25 @@ def _array_rows(results: dict) -> list:
 
 
 def _device_rows(results: dict) -> list:
-    """Another device with D's method: its rows with the paper's and the identified model."""
+    """Another device with D's method: its rows with the paper's and the identified model, D's beside."""
     lines = []
     devices = [e for e in DEVICES if e.key in results]
     if devices:
         lines += ["", "Another device, D's method (scalar beta, P-type): device B, true pole 60 rad/s and static map "
                   "0.9 h(u) (1 + 0.03 (u - 4.5)), wear and contact spread as D's (D on the paper's device: "
                   "total 0.252 um in the paper):", "",
-                  "| exp | model | total RMS (um) | estimator RMS (um) | final beta | total RMS per seed (um) |",
-                  "|---|---|---|---|---|---|"]
-        for exp in devices:
-            runs = results[exp.key]
+                  "| exp | device | model | trial 1's input | total RMS (um) | estimator RMS (um) | final beta | "
+                  "total RMS per seed (um) |", "|---|---|---|---|---|---|---|---|"]
+        rows = [(e.key, e.figures) for e in devices]
+        if "D" in results:
+            rows.insert(0, ("D", ("paper's", "paper's eq. 1-2", "0 V")))
+        for key, (device, model, start) in rows:
+            runs = results[key]
             tot = np.array([r["final"]["rms_100hz_um"] for r in runs])
             est = np.array([r["final"]["rms_estimator_um"] for r in runs])
             beta = np.array([r["final"]["beta"] for r in runs])
-            lines.append(f"| {exp.key} | {exp.figures[0]} | {tot.mean():.3f} | {est.mean():.3f} | {beta.mean():.4f} | "
-                         + " / ".join(f"{v:.3f}" for v in tot) + " |")
+            lines.append(f"| {key} | {device} | {model} | {start} | {tot.mean():.3f} | {est.mean():.3f} | "
+                         f"{beta.mean():.4f} | " + " / ".join(f"{v:.3f}" for v in tot) + " |")
     return lines
 
 

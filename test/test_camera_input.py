@@ -147,6 +147,32 @@ def test_the_cut_template_measures_the_standin_tip_to_its_noise(tmp_path):
     assert abs(err.mean()) < 0.15 and 0.1 < err.std() < 0.35
 
 
+def test_a_template_cut_from_one_device_of_an_array_finds_every_device(tmp_path):
+    # four rendered devices; the template is cut (from a PNG, with an ROI) around the first device at rest
+    p = dict(defaults("camera_node"), n_stages=4, width_px=1280, height_px=256)
+    synthetic = camera_from_params(p)
+    m0 = synthetic.matcher
+    th, tw = m0.template.shape
+    left, top = (int(v) for v in synthetic.rest_px[0] + (m0._tx, m0._ty))
+    png = str(tmp_path / "rest.png")
+    cv2.imwrite(png, synthetic.renderer.render(np.zeros((4, 1)), noise=False)[0])
+    path = str(tmp_path / "tip.npz")
+    assert cli_main(["template", png, "--roi", f"{left},{top},{tw},{th}", "--out", path]) == 0
+    cut = camera_from_params(dict(p, template_file=path))
+    rng = np.random.default_rng(5)
+    diffs = []
+    for k in range(30):
+        x = rng.uniform(-2.0, 70.0, 4)
+        frame = cut.renderer.render(np.repeat(x[:, None], 5, axis=1), stream(7, "array", k))[0]
+        a, b = cut.matcher.match(frame), m0.match(frame)
+        assert a.accepted.all() and b.accepted.all()
+        diffs.append(a.x_um - b.x_um)
+        assert np.abs(a.x_um - x).max() < 1.0  # every device, not only the one the template came from
+    diffs = np.array(diffs)
+    # the cut tip is the synthetic one rendered at a whole-pixel rest place: the two agree far inside the noise
+    assert np.abs(diffs).max() < 0.01, np.abs(diffs).max()
+
+
 def test_um_per_px_from_a_known_move(tmp_path, capsys):
     s = sc.StandinSettings(um_per_px=0.41, rest_px=(110.0, 61.0))
     frames = [draw for draw in (sc.draw(s, np.full((1, 5), x), stream(5, "cal", i)) for i, x in enumerate((0.0, 60.0)))]

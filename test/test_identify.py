@@ -137,5 +137,7 @@ def test_the_paper_table_has_device_bs_rows_with_beta():
                     for i in range(2)] for e in DEVICES}
     text, _ok = table(runs, [0, 1])
     rows = [line for line in text.splitlines() if line.startswith("| B-dev")]
-    assert len(rows) == 2 and "| 0.800 | 0.050 | 0.9500 | 0.300 / 1.300 |" in rows[1]
-    assert "identified (config/models/device_b.yaml)" in rows[1]
+    assert len(rows) == 4 and all("| 0.800 | 0.050 | 0.9500 | 0.300 / 1.300 |" in row for row in rows)
+    assert "| B | identified (config/models/device_b.yaml) | 0 V |" in rows[1]
+    assert "| B | identified (config/models/device_b.yaml) | model inverse |" in rows[3]
+    assert "| D model start | paper's | paper's eq. 1-2 | model inverse |" in text

@@ -53,6 +53,25 @@ def test_first_input_inverse_tracks_static_reference():
     assert not ilc.first_input(r, "zero", 10.0, "estimator", 1).any()
 
 
+def test_model_inverse_first_input_puts_the_model_on_the_reference_after_its_start():
+    from mems_ilc_ros.core.model import Model
+    from mems_ilc_ros.core.plant import simulate_first_order
+    dt = 1e-3
+    t = np.arange(2001) * dt
+    r = (25.0 + 9.5 * np.sin(2 * np.pi * 4.0 * t))[None, :]
+    slow = Model((0.9 * 2.0, 0.5), 60.0, (0.0, 10.0))  # any model: g(u) = 1.8 u + 0.5
+    for model in (slow, ilc.PAPER):
+        u = ilc.first_input(r, "model_inverse", 10.0, "estimator", 100, model, dt)
+        a_d, b_d = model.discretize(dt)
+        x = simulate_first_order(model.static_map(u), a_d, b_d)
+        saturated = np.flatnonzero(u[0] >= 10.0 - 1e-12)
+        assert 0 < saturated.size < 10 and saturated.max() < 10  # 25 um from rest: a few steps at v_max
+        np.testing.assert_allclose(x[0, saturated.max() + 2:], r[0, saturated.max() + 2:], atol=1e-4)  # h^-1 on a grid
+        assert abs(x[0, saturated.max() + 1] - r[0, saturated.max() + 1]) < 25.0  # catches up from where it is
+    with pytest.raises(ValueError, match="needs the control period"):
+        ilc.first_input(r, "model_inverse", 10.0, "estimator", 100, slow)
+
+
 def test_metrics_never_score_k0_and_skip_rejected_frames():
     r = np.zeros((1, 201))
     x = np.zeros((1, 201))

@@ -46,14 +46,43 @@ def convergence_check(gamma: float, r_um: np.ndarray, v_max: float, skip_first: 
     return ConvergenceReport(gamma, float(u_lo), float(u_hi), lo, hi, bool(lo > 0 and hi < 2))
 
 
+def model_inverse_input(r_um: np.ndarray, v_max: float, dt: float, model: Model = PAPER,
+                        x0_um: float = 0.0) -> np.ndarray:
+    """The input (n, K) under which the model of eq. 1 (discretized as eq. 3) follows r from rest.
+
+    Step by step from x(0) = x0: the static value s(k) = (r(k+1) - A_d x(k)) / B_d that would put the
+    model on r at k+1, kept inside [h(0), h(v_max)], u(k) = h^-1(s(k)), and x(k+1) = A_d x(k) + B_d h(u(k))
+    from the input actually given: after a step the stage cannot follow at v_max, the input catches
+    up from where the model really is instead of asking for the impossible again.
+    """
+    r = np.atleast_2d(np.asarray(r_um, dtype=float))
+    n, kp1 = r.shape
+    a_d, b_d = model.discretize(dt)
+    grid = np.linspace(model.branch_start_v, min(v_max, model.monotonic_limit_v()), 4001)  # as h^-1 of the model
+    h_grid = model.static_map(grid)
+    s_lo, s_hi = max(float(h_grid[0]), 0.0), float(h_grid[-1])
+    u = np.empty((n, kp1 - 1))
+    x = np.full(n, float(x0_um))
+    for k in range(kp1 - 1):
+        s = np.clip((r[:, k + 1] - a_d * x) / b_d, s_lo, s_hi)
+        u[:, k] = np.interp(s, h_grid, grid)
+        x = a_d * x + b_d * s
+    return np.clip(u, 0.0, v_max)
+
+
 def first_input(r_um: np.ndarray, kind: str, v_max: float, mode: str, n_per_frame: int,
-                model: Model = PAPER) -> np.ndarray:
-    """Trial-1 input (n, K): zero (the paper) or the inverse gain curve of the shifted reference."""
+                model: Model = PAPER, dt: float | None = None) -> np.ndarray:
+    """Trial-1 input (n, K): zero (the paper), the inverse gain curve of the shifted reference
+    (inverse), or the model's dynamic inverse of eq. 1 from rest (model_inverse; needs dt)."""
     r = np.atleast_2d(r_um)
     n, kp1 = r.shape
     steps = kp1 - 1
     if kind == "zero":
         return np.zeros((n, steps))
+    if kind == "model_inverse":
+        if dt is None:
+            raise ValueError("first_input model_inverse needs the control period dt")
+        return model_inverse_input(r, v_max, dt, model)
     if kind != "inverse":
         raise ValueError(f"unknown first_input {kind!r}")
     if mode == "estimator":

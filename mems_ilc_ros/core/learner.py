@@ -120,7 +120,7 @@ class Learner:
 
     def first_input(self) -> np.ndarray:
         return ilc_mod.first_input(self.reference, self.first, self.v_max, self.mode, self.rates.n_per_frame,
-                                   self.model)
+                                   self.model, self.rates.grid.dt)
 
     def _law(self):
         """The update u_{j+1} = L(u_j, e_j), chosen once from mode and law."""

@@ -216,8 +216,9 @@ ILC = [
     _p("trials", 15, "number of trials", min=1, max=100000),
     _p("mode", "estimator", "measurement: learn from 10 Hz frames (A, B); estimator: from the estimate (C, D)",
        choices=("measurement", "estimator")),
-    _p("first_input", "zero", "trial 1 input: zero (the paper) or inverse (h^-1 of the reference)",
-       choices=("zero", "inverse")),
+    _p("first_input", "zero", "trial 1 input: zero (the paper), inverse (h^-1 of the reference) or "
+       "model_inverse (eq. 1 inverted along the model's own response from rest)",
+       choices=("zero", "inverse", "model_inverse")),
     _p("bound_policy", "error", "when 0 < gamma h'(u) < 2 fails over the reference: error or warn",
        choices=("error", "warn")),
     _p("ilc_law", "p_type", "estimator mode: p_type (eq. 5), q_filtered (zero-phase low-pass Q on eq. 5) or "
