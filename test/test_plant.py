@@ -122,25 +122,27 @@ def test_the_short_recursion_gives_lfilters_numbers_bit_for_bit():
     from mems_ilc_ros.core import plant
     rng = np.random.default_rng(7)
     for case in range(60):
-        n, k_len = int(rng.integers(1, 5)), int(rng.integers(1, 2500))
+        n, k_len = int(rng.integers(1, 5)) if case % 4 else int(rng.integers(8, 300)), int(rng.integers(1, 2500))
         v = rng.normal(0.0, rng.uniform(0.1, 100.0), (n, k_len)) * (rng.random((n, k_len)) > 0.1)
         a, b = ((float(rng.uniform(0.5, 0.9999)), float(rng.uniform(1e-4, 1.0))) if case % 3 == 0
                 else (rng.uniform(0.5, 0.9999, n), rng.uniform(1e-4, 1.0, n)))
         x0 = rng.normal(0.0, 10.0, n) if case % 2 else 0.0
-        loop = np.empty((n, k_len + 1))
-        loop[:, 0] = x0
-        plant._first_order_loop(loop, v, np.broadcast_to(np.asarray(a, float), (n,)),
-                                np.broadcast_to(np.asarray(b, float), (n,)))
-        assert np.array_equal(loop, plant.simulate_first_order(v, a, b, x0)), case
+        for recursion in (plant._first_order_loop, plant._first_order_steps):
+            loop = np.empty((n, k_len + 1))
+            loop[:, 0] = x0
+            recursion(loop, v, np.broadcast_to(np.asarray(a, float), (n,)), np.broadcast_to(np.asarray(b, float), (n,)))
+            assert np.array_equal(loop, plant.simulate_first_order(v, a, b, x0)), (case, recursion.__name__)
 
 
-def test_a_run_of_short_trials_does_not_import_scipy_signal():
-    """scipy.signal (and the scipy.stats it brings) is seconds of a cold start: experiment D does without it."""
+@pytest.mark.parametrize("over", [{"trials": 2}, {"trials": 1, "n_stages": 64}], ids=["D", "64 stages"])
+def test_a_run_of_short_trials_does_not_import_scipy_signal(over):
+    """scipy.signal (and the scipy.stats it brings) is seconds of a cold start: experiment D does without it,
+    and so does an array of 64 stages (128 000 samples a trial: one numpy step of all stages at a time)."""
     import subprocess
     import sys
     code = ("import sys\nfrom mems_ilc_ros.core.params import load_experiment\n"
             "from mems_ilc_ros.core.runner import run_core\nfrom mems_ilc_ros.paper import config_dir\n"
-            "run_core(load_experiment(config_dir() + '/paper_d_sine4hz_kf_beta.yaml', {'trials': 2}))\n"
+            f"run_core(load_experiment(config_dir() + '/paper_d_sine4hz_kf_beta.yaml', {over!r}))\n"
             "print(sorted(m for m in ('scipy.signal', 'scipy.stats') if m in sys.modules))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr

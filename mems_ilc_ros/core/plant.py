@@ -101,6 +101,9 @@ def clip_input(u, v_max=V_MAX_DEFAULT):
 # scipy.signal (with scipy.stats, 0.5-2.5 s of a cold start); beyond it, or once scipy.signal is
 # loaded anyway, lfilter
 LOOP_SAMPLES = 100_000
+# Many stages of trials up to VECTOR_STEPS steps: one numpy step over all stages at a time (a few us a
+# step: 6 ms for 256 stages of a 2-s trial), with the same operations, so still lfilter's numbers
+VECTOR_STAGES, VECTOR_STEPS = 8, 20_000
 
 
 def simulate_first_order(v, a_d, b_d, x0=0.0):
@@ -112,10 +115,13 @@ def simulate_first_order(v, a_d, b_d, x0=0.0):
     n, k_len = v.shape
     x = np.empty((n, k_len + 1))
     x[:, 0] = x0
-    if n * k_len <= LOOP_SAMPLES and "scipy.signal" not in sys.modules:
-        _first_order_loop(x, v, np.broadcast_to(np.asarray(a_d, dtype=float), (n,)),
-                          np.broadcast_to(np.asarray(b_d, dtype=float), (n,)))
-        return x
+    if "scipy.signal" not in sys.modules:
+        loop = (_first_order_loop if n * k_len <= LOOP_SAMPLES
+                else _first_order_steps if n >= VECTOR_STAGES and k_len <= VECTOR_STEPS else None)
+        if loop is not None:
+            loop(x, v, np.broadcast_to(np.asarray(a_d, dtype=float), (n,)),
+                 np.broadcast_to(np.asarray(b_d, dtype=float), (n,)))
+            return x
     from scipy.signal import lfilter
 
     if np.ndim(a_d) == 0 and np.ndim(b_d) == 0:  # one model for every stage: one filter call
@@ -139,6 +145,19 @@ def _first_order_loop(x, v, a, b):
             y = ai * y + c
             append(y)
         x[i, 1:] = out
+
+
+def _first_order_steps(x, v, a, b):
+    """As _first_order_loop, one step of every stage at a time (for many stages): the same numbers."""
+    bv = (v * b[:, None]).T.copy()  # (K, n): one contiguous row a step
+    a = np.ascontiguousarray(a, dtype=float)
+    y = x[:, 0].astype(float)
+    out = np.empty_like(bv)
+    for k in range(bv.shape[0]):
+        np.multiply(a, y, out=y)
+        np.add(y, bv[k], out=y)
+        out[k] = y
+    x[:, 1:] = out.T
 
 
 @dataclass
