@@ -30,6 +30,7 @@ from .wire import summary_from_metrics
 from .node_common import EXECUTORS, PARENT_PID_ENV, make_executor
 
 DISCOVERY_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
+PEERS_ENV = "ROS_STATIC_PEERS"
 
 PACKAGE = "mems_ilc_ros"
 
@@ -315,7 +316,8 @@ class GraphRun:
     trials at any time, so a run that ends early still has its record.
 
     Started nodes discover only on localhost (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless
-    network=True (SUBNET). In processes mode each node runs in a session of its own, so a
+    network=True (SUBNET), or static_peers names addresses (ROS_STATIC_PEERS, with LOCALHOST: the peers
+    are asked by unicast, no multicast needed). In processes mode each node runs in a session of its own, so a
     terminal's Ctrl-C reaches only this process, which then stops the nodes in order; a node also
     ends when this process dies (node_common.run_node).
     """
@@ -329,7 +331,7 @@ class GraphRun:
     def __init__(self, params: dict, processes: bool = False, progress=None, domain_id=None,
                  run_dir: str | None = None, startup_timeout_s: float | None = None, record: bool | None = None,
                  on_spin=None, network: bool = False, live_port: int | None = None, executor: str = EXECUTORS[0],
-                 wrap=None):
+                 wrap=None, static_peers=None):
         if executor not in EXECUTORS:
             raise ValueError(f"executor {executor!r}: one of {', '.join(EXECUTORS)}")
         self.executor_kind = executor  # what the driver and the in-process nodes spin on (make_executor)
@@ -342,7 +344,9 @@ class GraphRun:
         self.domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0")) if domain_id is None else int(domain_id)
         self.run_dir, self.tmp = run_dir, None
         self.startup_timeout_s = self.STARTUP_TIMEOUT_S if startup_timeout_s is None else startup_timeout_s
-        self.discovery = "SUBNET" if network else "LOCALHOST"
+        self.static_peers = ";".join(static_peers or ())
+        self.discovery = "SUBNET" if network and not self.static_peers else "LOCALHOST"
+        self._discovery_env = {DISCOVERY_ENV: self.discovery, PEERS_ENV: self.static_peers}
         self.ctx = self.executor = self.driver = self.handle = None
         self.nodes, self.children, self.killed = [], {}, set()
         self.stop = _StopFlag()
@@ -351,7 +355,7 @@ class GraphRun:
         self.problems = []
         self.settle_s = 0.0  # spun once connected (every endpoint matched), before ilc/start
         self._closed = False
-        self._env_before = None
+        self._env_before = {}
         self.live_port = live_port  # serve the run to Foxglove on ws://127.0.0.1:live_port (live.py)
 
     # ---- start-up
@@ -386,8 +390,8 @@ class GraphRun:
         """Files, rclpy, the nodes; returns once the graph is connected (GraphError names what is not)."""
         self.t_launch = time.monotonic()
         self._prepare_files()
-        self._env_before = os.environ.get(DISCOVERY_ENV)
-        os.environ[DISCOVERY_ENV] = self.discovery  # read by rcl at init, here and in every child
+        self._env_before = {k: os.environ.get(k) for k in self._discovery_env}
+        os.environ.update(self._discovery_env)  # read by rcl at init, here and in every child
         self.ctx = Context()
         # no rclpy signal handlers: Ctrl-C / SIGTERM set a flag read between callbacks, and the
         # graph stays up while the recorder writes what is in flight and closes the bag
@@ -428,8 +432,8 @@ class GraphRun:
     def _launch(self, name, mode="w"):
         log = open(self._log(name), mode)
         argv = self.launch[name].argv if self.wrap is None else self.wrap(name, self.launch[name].argv)
-        env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain_id), **{DISCOVERY_ENV: self.discovery,
-                                                                     PARENT_PID_ENV: str(os.getpid())})
+        env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain_id), **self._discovery_env,
+                   **{PARENT_PID_ENV: str(os.getpid())})
         env.setdefault("OPENBLAS_NUM_THREADS", "1")  # as mems-ilc itself (cli.py): one BLAS thread a node
         try:
             # the command line the package's launch file gives this node (launch_file.py reads it)
@@ -685,10 +689,11 @@ class GraphRun:
             log.close()
 
     def _restore_env(self):
-        if self._env_before is None:
-            os.environ.pop(DISCOVERY_ENV, None)
-        else:
-            os.environ[DISCOVERY_ENV] = self._env_before
+        for k, v in self._env_before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
     def _check_bag(self):
         """A finished bag: rosbags' AnyReader opens it, and it holds the metrics of every trial."""

@@ -9,7 +9,8 @@ The nodes are started from the package's launch file as in `--processes` runs (g
 graph_processes), each inside its host's network namespace; the driver (mems-ilc's own node) runs in
 a process of its own started on its host, which starts the nodes. Every process gets the
 run's ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET (discovery by multicast on the hosts'
-subnet: no peer list to keep) and FASTDDS_BUILTIN_TRANSPORTS=UDPv4, so that all data cross the links
+subnet: no peer list to keep; or, with discovery="static", LOCALHOST and ROS_STATIC_PEERS naming every
+host: unicast discovery where the network carries no multicast) and FASTDDS_BUILTIN_TRANSPORTS=UDPv4, so that all data cross the links
 (no shared memory between processes on one machine), and FASTRTPS_DEFAULT_PROFILES_FILE names
 RUN_DIR/fastdds_profiles.xml: reliable writers' heartbeats every 0.1 s instead of 3 s, so that a
 message lost on the network is sent again within a fraction of a second. stage_node's /clock gives
@@ -36,6 +37,7 @@ PROFILES_XML = """<?xml version="1.0" encoding="UTF-8"?>
   </data_writer>
 </profiles>
 """
+DISCOVERY = ("subnet", "static")
 THREE_HOSTS = {"a": (DRIVER, "stage_node", "ilc_node"), "b": ("camera_node",),
                "c": ("estimator_node", "trial_recorder")}
 
@@ -74,27 +76,34 @@ def network_env(profiles_file: str) -> dict:
 
 
 def run_on_hosts(params: dict, net, layout: dict, run_dir: str, record: bool | None = None, hook=None,
-                 domain_id=None, startup_timeout_s: float = 60.0, timeout_s: float = 3600.0) -> dict:
+                 domain_id=None, startup_timeout_s: float = 60.0, timeout_s: float = 3600.0,
+                 discovery: str = "subnet") -> dict:
     """Every trial through the graph with the nodes on layout's hosts of net (a netns.TestNet).
 
     The driver runs in a process of its own started on its host (a process whose DDS first ran on
     another host does not reach the hosts: Fast DDS keeps what it found at its first use), so an
     on_spin hook is named, not passed: hook = {"kind": "cut", ...} (HOOKS). Returns the summary as
     run_graph's, with 'hosts' (the layout), 'placement' (the nodes found running in each host's
-    namespace after the first trial) and 'hook' (what the hook reported). GraphError if it failed."""
+    namespace after the first trial) and 'hook' (what the hook reported). GraphError if it failed.
+
+    discovery: "subnet" (multicast on the hosts' subnet) or "static" (ROS_STATIC_PEERS: every host's
+    address, with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST: unicast only, for networks without multicast)."""
     import json
     import subprocess
     import sys
 
     from .graph import GraphError
 
+    if discovery not in DISCOVERY:
+        raise ValueError(f"discovery {discovery!r}: one of {', '.join(DISCOVERY)}")
     rec = bool(params["trial_recorder"]["record"] if record is None else record)
     where = host_of(layout, rec)
     os.makedirs(run_dir, exist_ok=True)
     spec = {"params": params, "layout": {h: list(n) for h, n in layout.items()}, "tag": net.tag,
             "hosts": list(net.hosts), "run_dir": os.path.abspath(run_dir), "record": rec, "hook": hook,
             "domain_id": int(os.environ.get("ROS_DOMAIN_ID", "0")) if domain_id is None else int(domain_id),
-            "startup_timeout_s": startup_timeout_s}
+            "startup_timeout_s": startup_timeout_s,
+            "static_peers": [net.address(h) for h in net.hosts] if discovery == "static" else []}
     spec_path = os.path.join(run_dir, "hosts_run.json")
     with open(spec_path, "w") as fh:
         json.dump(spec, fh)
@@ -169,7 +178,7 @@ def _driver_main(spec_path: str, result_path: str) -> int:
     run = GraphRun(spec["params"], processes=True, domain_id=spec["domain_id"], run_dir=spec["run_dir"],
                    startup_timeout_s=spec["startup_timeout_s"], record=spec["record"],
                    on_spin=_hook(spec, net, report), network=True,
-                   wrap=lambda name, argv: net.command(where[name], argv))
+                   wrap=lambda name, argv: net.command(where[name], argv), static_peers=spec.get("static_peers"))
     try:
         result["summary"] = run.run()
     except BaseException as exc:  # noqa: BLE001 - reported to the caller in one line

@@ -7,7 +7,8 @@
 
 The layout: a switch namespace holds a bridge; each host is a namespace of its own with one veth
 pair, its end `eth0` (address 10.77.0.N/24, loopback up, a multicast route 224.0.0.0/4 for DDS
-discovery), the other end on the bridge. Every link is made inside the namespaces (`ip link add ...
+discovery; with multicast=False none, and no multicast group can be joined there), the other end on
+the bridge. Every link is made inside the namespaces (`ip link add ...
 netns`), so nothing is added to, or sent through, the machine's own interfaces; the subnet has no
 route out. A host made `impaired` has its switch-side end off the bridge: a forwarder process
 (forward() below, in the switch namespace) copies the frames between it and a second veth pair
@@ -142,7 +143,7 @@ class TestNet:
     __test__ = False  # not a pytest test class
 
     def __init__(self, hosts=("a", "b", "c"), impaired=(), loss=0.0, delay_s=0.0, jitter_s=0.0,
-                 forward_limit_s: float = 600.0, seed: int = 0):
+                 forward_limit_s: float = 600.0, seed: int = 0, multicast: bool = True):
         for h in hosts:
             if not re.fullmatch(r"[a-z][a-z0-9]{0,5}", h):
                 raise ValueError(f"host name {h!r}: 1-6 lower-case letters or digits, a letter first")
@@ -152,6 +153,7 @@ class TestNet:
         if unknown:
             raise ValueError(f"impaired host(s) {', '.join(sorted(unknown))} are not among {', '.join(hosts)}")
         self.hosts = tuple(hosts)
+        self.multicast = bool(multicast)  # False: the hosts neither route nor receive multicast (static peers)
         self.impaired = tuple(impaired)
         self.impairment = {"loss": float(loss), "delay_s": float(delay_s), "jitter_s": float(jitter_s),
                            "limit_s": float(forward_limit_s), "seed": int(seed)}
@@ -224,7 +226,10 @@ class TestNet:
         ip("link", "add", "eth0", "netns", ns, "type", "veth", "peer", "name", port, "netns", self.switch)
         ip("-n", ns, "addr", "add", f"{self.address(host)}/24", "dev", "eth0")
         ip("-n", ns, "link", "set", "eth0", "up")
-        ip("-n", ns, "route", "add", MULTICAST, "dev", "eth0")
+        if self.multicast:
+            ip("-n", ns, "route", "add", MULTICAST, "dev", "eth0")
+        else:  # no group can be joined, so no multicast is received (a socket may send it without a route)
+            ip("netns", "exec", ns, "sysctl", "-q", "-w", "net.ipv4.igmp_max_memberships=0")
         if host in self.impaired:  # off the bridge: the forwarder joins it through f-HOST <-> g-HOST
             ip("link", "add", f"f-{host}", "netns", self.switch, "type", "veth", "peer", "name", f"g-{host}",
                "netns", self.switch)

@@ -4,7 +4,7 @@ import pytest
 from conftest import small_params
 from test_graph import assert_same
 from mems_ilc_ros import netns
-from mems_ilc_ros.graph import run_graph
+from mems_ilc_ros.graph import GraphError, run_graph
 from mems_ilc_ros.multihost import THREE_HOSTS, LayoutError, host_of, run_on_hosts
 
 WHY = netns.unavailable_reason()
@@ -36,6 +36,29 @@ def test_experiment_d_over_three_hosts_equals_one_process(tmp_path):
     assert spread["hosts"]["b"] == ["camera_node"]
     assert_same(one, spread, tol=1e-9)
     assert (tmp_path / "hosts" / "bag").is_dir()
+
+
+@needs_netns
+def test_static_peers_connect_three_hosts_without_multicast(tmp_path):
+    """ROS_STATIC_PEERS (every host's address) with LOCALHOST discovery, on hosts that receive no multicast:
+    multicast discovery finds nothing there, unicast discovery alone carries experiment D over three hosts,
+    to the one-process figures."""
+    p = small_params(mode="estimator", trials=2, seed=1)
+    one = run_graph(p, run_dir=str(tmp_path / "one"))
+    with netns.TestNet(tuple(THREE_HOSTS), multicast=False) as net:
+        for host in net.hosts:  # no multicast route, and no group can be joined
+            assert "224.0.0.0/4" not in netns.ip("-n", net.ns(host), "route", "show").stdout
+            got = netns.ip("netns", "exec", net.ns(host), "sysctl", "-n", "net.ipv4.igmp_max_memberships").stdout
+            assert got.strip() == "0"
+        with pytest.raises(GraphError, match="graph not connected after 8 s"):
+            run_on_hosts(p, net, THREE_HOSTS, run_dir=str(tmp_path / "multicast"), startup_timeout_s=8.0)
+        spread = run_on_hosts(p, net, THREE_HOSTS, run_dir=str(tmp_path / "hosts"), discovery="static")
+    assert net.exists() == []
+    assert spread["placement"] == {"a": ["ilc_node", "stage_node"], "b": ["camera_node"],
+                                   "c": ["estimator_node", "trial_recorder"]}
+    assert_same(one, spread, tol=1e-9)
+    with pytest.raises(ValueError, match="discovery 'dns': one of subnet, static"):
+        run_on_hosts(p, net, THREE_HOSTS, run_dir=str(tmp_path / "x"), discovery="dns")
 
 
 def test_a_repeat_names_the_node_whose_data_did_not_come():
