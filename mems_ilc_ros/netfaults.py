@@ -51,10 +51,11 @@ def run_lossy(params: dict, out: str, loss=0.05, delay_s=0.020, jitter_s=0.005, 
             "bag": bag_trials(os.path.join(out, "bag"))}
 
 
-def cut_hook(net, report: dict, host: str, after_trial: int, cut_s: float):
+def cut_hook(net, report: dict, host: str, after_trial: int, cut_s: float, at: str = "playing"):
     """An on_spin hook (run in the driver's process): once trial 1 is done, ilc_node's wait_timeout_s
     lowered to CUT_WAIT_S (trial 1 keeps the default: a stage that has just started waits for its
-    readers first); host's link down while the stage plays trial after_trial + 1, up cut_s later.
+    readers first); host's link down once the stage plays trial after_trial + 1 (at="playing") or has
+    played it (at="done"), up cut_s later.
     report gets the events and the ILC's repeats naming a missing node (ilc/status value `missing`)."""
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
@@ -81,9 +82,11 @@ def cut_hook(net, report: dict, host: str, after_trial: int, cut_s: float):
         d = handle.driver
         if state["sub"] is None:
             state["sub"] = wire.subscribe(d, "ilc/status", on_status)
-        message, values = d.stage_state
-        if not events and lowered(d) and len(d.records) >= after_trial and message == "playing" \
-                and values.get("trial") == str(after_trial + 1):
+        _message, values = d.stage_state
+        trial, stage = str(after_trial + 1), values.get("state")
+        now_at = (stage == "playing" and values.get("trial") == trial if at == "playing"
+                  else stage == "idle" and values.get("last_trial") == trial)
+        if not events and lowered(d) and len(d.records) >= after_trial and now_at:
             net.cut(host)
             events.append(("cut", host, after_trial + 1, time.monotonic()))
         elif len(events) == 1 and time.monotonic() - events[0][3] >= cut_s:
@@ -105,13 +108,14 @@ def cut_params(params: dict) -> dict:
     return p
 
 
-def run_cut(params: dict, out: str, host: str, cut_s: float = 5.0, after_trial: int = 1) -> dict:
-    """Experiment D on THREE_HOSTS, host's link cut for cut_s during trial after_trial + 1 (see cut_params)."""
+def run_cut(params: dict, out: str, host: str, cut_s: float = 5.0, after_trial: int = 1, at: str = "playing") -> dict:
+    """Experiment D on THREE_HOSTS, host's link cut for cut_s from the start of trial after_trial + 1
+    (at="playing") or from its end (at="done": the trial's data are then still to come), see cut_params."""
     _fresh(out)
     t0 = time.monotonic()
     with netns.TestNet(tuple(THREE_HOSTS)) as net:
         summary = run_on_hosts(cut_params(params), net, THREE_HOSTS, run_dir=out,
-                               hook={"kind": "cut", "host": host, "after_trial": after_trial, "cut_s": cut_s})
+                               hook={"kind": "cut", "host": host, "after_trial": after_trial, "cut_s": cut_s, "at": at})
     rep = summary["hook"]
     return {"summary": summary, "events": [e[:3] for e in rep.get("events", [])],
             "missing": [tuple(m) for m in rep.get("missing", [])], "cut_s": rep.get("cut_s"),

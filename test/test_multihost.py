@@ -99,3 +99,18 @@ def test_host_b_cut_for_5_s_mid_run_replays_the_trial_and_loses_none(tmp_path):
     assert [t["trial"] for t in trials] == [1, 2, 3, 4]   # no trial lost
     assert trials[1]["attempts"] >= 2                     # the cut trial was played again
     assert once_in_bag(r) and sorted(r["bag"]) == [1, 2, 3, 4]  # the bag holds each trial once
+
+
+@needs_netns
+def test_host_c_cut_for_5_s_after_a_trial_replays_it_and_loses_none(tmp_path):
+    """Host c (estimator and recorder) cut as a trial ends: its estimate cannot come within the ILC's wait,
+    the ILC names estimator_node, plays the trial again once the link is back, and the late data of
+    the abandoned attempt change nothing."""
+    from mems_ilc_ros.netfaults import once_in_bag, run_cut
+    p = small_params(mode="estimator", trials=4, seed=4)
+    r = run_cut(p, str(tmp_path / "cut"), "c", cut_s=5.0, after_trial=1, at="done")
+    assert [e[0] for e in r["events"]] == ["cut", "restored"] and r["events"][0][2] == 2 and r["cut_s"] >= 5.0
+    assert (2, "estimator_node") in r["missing"]
+    trials = r["summary"]["trials"]
+    assert [t["trial"] for t in trials] == [1, 2, 3, 4] and trials[1]["attempts"] >= 2
+    assert once_in_bag(r) and sorted(r["bag"]) == [1, 2, 3, 4]
