@@ -113,6 +113,21 @@ def test_divergence_guard_stops_learning_and_replays_the_best_input():
     assert learner2.frozen == "beta left its bounds"
 
 
+def test_the_divergence_guard_ignores_growth_at_the_cameras_noise_floor():
+    """A converged stage's measured RMS is the camera's noise: 0.15 -> 0.35 um over 3 trials is noise (one
+    device of 256 showed it and stopped learning), the same growth above divergence_floor_um is not."""
+    p = small_params()["ilc_node"]
+    p.update(mode="measurement")
+    assert p["divergence_floor_um"] == 1.0
+    for scale, stops in ((1.0, False), (10.0, True)):
+        learner = Learner.from_params(p)
+        r = learner.reference[:, learner.rates.frame_steps]
+        u = np.full((1, learner.rates.steps), 4.0)
+        for e in (0.2, 0.15, 0.2, 0.28, 0.35):
+            learner.step(u, r - scale * e, None)
+        assert bool(learner.frozen) is stops, (scale, learner.frozen)
+
+
 def test_fault_injection_run_loses_nothing_and_applies_nothing_unsafe(tmp_path):
     """Lost and occluded frames, jitter, a malformed burst and ilc_node SIGKILLed and resumed, in one run."""
     from mems_ilc_ros.faults import run_faults

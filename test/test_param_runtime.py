@@ -60,7 +60,7 @@ def ilc_effect(node):
     ln = node.cycle.learner
     return {**node.p, **_rates(ln.rates), "gamma": ln.gamma, "mode": ln.mode, "first_input": ln.first,
             "v_max_v": ln.v_max, "min_good_frames": ln.min_good_frames, "divergence_trials": ln.divergence_trials,
-            "divergence_factor": ln.divergence_factor, "ilc_law": ln.law, "q_cutoff_hz": ln.q_cutoff_hz,
+            "divergence_factor": ln.divergence_factor, "divergence_floor_um": ln.divergence_floor_um, "ilc_law": ln.law, "q_cutoff_hz": ln.q_cutoff_hz,
             "norm_lambda": ln.norm_lambda, "norm_input_weights": ln.norm_weights, "n_stages": ln.reference.shape[0]}
 
 

@@ -57,6 +57,7 @@ class Learner:
     norm_lambda: float = 0.01
     norm_weights: str = "column"
     model: model_mod.Model = model_mod.PAPER  # eq. 1-2: inverse map, convergence bound, norm-optimal's T
+    divergence_floor_um: float = 1.0  # the guard acts only on a stage whose measured RMS is above this
     # the divergence guard works per stage: a stage that diverges stops learning and replays its
     # best input, the others go on (an array's stages are separate devices)
     frozen_stages: list = field(default_factory=list)   # per stage: why its learning stopped, "" while it goes on
@@ -110,7 +111,8 @@ class Learner:
             warn("warning: " + bound.text())
         learner = cls(rates, r, p["gamma"], p["mode"], p["first_input"], p["v_max_v"], bound,
                       p["min_good_frames"], p["divergence_trials"], p["divergence_factor"], p["ilc_law"],
-                      p["q_cutoff_hz"], p["norm_lambda"], p["norm_input_weights"], model)
+                      p["q_cutoff_hz"], p["norm_lambda"], p["norm_input_weights"], model,
+                      divergence_floor_um=p["divergence_floor_um"])
         if learner.law == "norm_optimal":
             warn(ilc_mod.norm_optimal_report(*learner._model(), learner.norm_lambda, learner.norm_weights))
         return learner
@@ -179,6 +181,8 @@ class Learner:
             past = [m[i] for m in self.measured[-(n + 1):]]  # all the guard looks at
             if clamped[i]:
                 self.frozen_stages[i] = "beta left its bounds"
+            elif rms[i] <= self.divergence_floor_um:
+                continue  # at the camera's noise floor: growth there is noise, not divergence
             elif (n and len(past) > n and all(past[-j] > past[-j - 1] for j in range(1, n + 1))
                   and rms[i] > self.divergence_factor * past[-n - 1]):
                 self.frozen_stages[i] = (f"measured RMS grew for {n} trials in a row, "

@@ -241,6 +241,9 @@ ILC = [
        "(0: never)", min=0, max=1000),
     _p("divergence_factor", 2.0, "... and grew by this factor over those trials (noise alone does not stop "
        "learning)", min=1.0, max=100.0),
+    _p("divergence_floor_um", 1.0, "... and is above this measured RMS: below it the growth is the camera's noise "
+       "(0.22 um jitter and pixel noise), which a stage at its floor shows 3 trials in a row now and then",
+       min=0.0, max=1e6),
     _p("wait_timeout_s", 10.0, "wall time to wait for a trial's data before declaring what is missing",
        positive=True),
     _p("commands_need_tag", False, "ilc/start and ilc/reset only as a tagged ilc/command message of the run (mems-ilc "
