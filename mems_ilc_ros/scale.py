@@ -117,7 +117,7 @@ def array_rows(out, seed, trials, say):
     return rows
 
 
-NOISE_SEEDS = (0, 1, 2)
+NOISE_SEEDS = (0, 1, 2, 3, 4)
 
 
 def noise_rows(trials, say, n=256, cams=4, seeds=NOISE_SEEDS):
@@ -192,7 +192,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mems_ilc_ros.scale", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="runs/scale")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--trials-256", type=int, default=3, help="trials of the 256-device runs")
+    ap.add_argument("--trials-256", type=int, default=3, help="trials of the 256-device speed runs")
+    ap.add_argument("--trials-noise", type=int, default=15,
+                    help="trials of the noise-on comparison (core runner, 5 seeds: about 6 min with 15)")
     ns = ap.parse_args(argv)
     os.makedirs(ns.out, exist_ok=True)
     t0 = time.monotonic()
@@ -202,12 +204,12 @@ def main(argv=None) -> int:
 
     rows, ref, spread = d_rows(ns.out, ns.seed, say)
     rows += array_rows(ns.out, ns.seed, ns.trials_256, say)
-    noise = noise_rows(ns.trials_256, say)
+    noise = noise_rows(ns.trials_noise, say)
     faults = fault_rows(ns.out, ns.seed, ref, spread, say)
     text = (table(rows, ("layout (hosts, processes, cameras, devices)", "real-time factor", "messages a second",
                          "figures equal to one process", "trials lost"))
             + f"\n\nNoise on: 256 devices on 4 cameras against one camera, seeds {', '.join(map(str, NOISE_SEEDS))}, "
-            f"{ns.trials_256} trials (within the noise: the largest difference over the seeds at most the "
+            f"{ns.trials_noise} trials (within the noise: the largest difference over the seeds at most the "
             "seed-to-seed std of the one-camera run):\n\n"
             + table(noise, ("figure", "devices within the noise", "largest difference against the noise",
                             "median difference / median noise"))
