@@ -339,6 +339,12 @@ def bench_graph_arrays(sizes=SIZES, big=(256, 4096)):
         goal = {64: _goal(sim_s / wall >= 5, ">= 5x at 64"), big[0] if big else None: _goal(sim_s / wall >= 1, ">= 1x")}
         rows.append((f"{label}: graph in one process, 3 trials of D", wall, "s",
                      f"RTF {sim_s / wall:.1f}x " + goal.get(n, "")))
+    if 64 in sizes:  # the whole experiment: trial 2, whose tips are far from trial 1's, is 1 of 14 learnt trials
+        params = load_experiment(path, {"seed": 0, "n_stages": 64})
+        sim_s = params["ilc_node"]["trials"] * params["ilc_node"]["duration_s"]
+        wall = run_graph(params, record=False)["wall_s"]["trials"]
+        rows.append((f" 64 devices: graph in one process, D's {params['ilc_node']['trials']} trials", wall, "s",
+                     f"RTF {sim_s / wall:.1f}x " + _goal(sim_s / wall >= 5, ">= 5x at 64")))
     return rows
 
 
