@@ -342,9 +342,12 @@ def bench_graph_arrays(sizes=SIZES, big=(256, 4096)):
     if 64 in sizes:  # the whole experiment: trial 2, whose tips are far from trial 1's, is 1 of 14 learnt trials
         params = load_experiment(path, {"seed": 0, "n_stages": 64})
         sim_s = params["ilc_node"]["trials"] * params["ilc_node"]["duration_s"]
-        wall = run_graph(params, record=False)["wall_s"]["trials"]
-        rows.append((f" 64 devices: graph in one process, D's {params['ilc_node']['trials']} trials", wall, "s",
-                     f"RTF {sim_s / wall:.1f}x " + _goal(sim_s / wall >= 5, ">= 5x at 64")))
+        label = f" 64 devices: graph in one process, D's {params['ilc_node']['trials']} trials"
+        try:
+            wall = run_graph(params, record=False)["wall_s"]["trials"]
+        except Exception as exc:  # noqa: BLE001 - the row says why; the rows above stand
+            return rows + [(f"{label} failed: {exc}"[:84], 0.0, "", "")]
+        rows.append((label, wall, "s", f"RTF {sim_s / wall:.1f}x " + _goal(sim_s / wall >= 5, ">= 5x at 64")))
     return rows
 
 

@@ -316,8 +316,9 @@ class GraphRun:
     trials at any time, so a run that ends early still has its record.
 
     Started nodes discover only on localhost (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless
-    network=True (SUBNET), or static_peers names addresses (ROS_STATIC_PEERS, with LOCALHOST: the peers
-    are asked by unicast, no multicast needed). In processes mode each node runs in a session of its own, so a
+    network=True (SUBNET; a ROS_STATIC_PEERS of the environment is kept), or static_peers names addresses
+    (a list or 'a;b'; ROS_STATIC_PEERS with LOCALHOST: the peers are asked by unicast, no multicast needed).
+    Without network, ROS_STATIC_PEERS is cleared. In processes mode each node runs in a session of its own, so a
     terminal's Ctrl-C reaches only this process, which then stops the nodes in order; a node also
     ends when this process dies (node_common.run_node).
     """
@@ -344,9 +345,13 @@ class GraphRun:
         self.domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0")) if domain_id is None else int(domain_id)
         self.run_dir, self.tmp = run_dir, None
         self.startup_timeout_s = self.STARTUP_TIMEOUT_S if startup_timeout_s is None else startup_timeout_s
-        self.static_peers = ";".join(static_peers or ())
+        if isinstance(static_peers, str):
+            static_peers = static_peers.split(";")
+        self.static_peers = ";".join(p.strip() for p in (static_peers or ()) if p.strip())
         self.discovery = "SUBNET" if network and not self.static_peers else "LOCALHOST"
-        self._discovery_env = {DISCOVERY_ENV: self.discovery, PEERS_ENV: self.static_peers}
+        self._discovery_env = {DISCOVERY_ENV: self.discovery}
+        if self.static_peers or not network:  # a run on this machine alone reaches no peer the shell names
+            self._discovery_env[PEERS_ENV] = self.static_peers
         self.ctx = self.executor = self.driver = self.handle = None
         self.nodes, self.children, self.killed = [], {}, set()
         self.stop = _StopFlag()

@@ -51,16 +51,20 @@ def run_lossy(params: dict, out: str, loss=0.05, delay_s=0.020, jitter_s=0.005, 
             "bag": bag_trials(os.path.join(out, "bag"))}
 
 
-def cut_hook(net, report: dict, host: str, after_trial: int, cut_s: float, at: str = "playing"):
+def cut_hook(net, report: dict, host: str, after_trial: int, cut_s: float, at: str = "playing",
+             duration_s: float = 0.0):
     """An on_spin hook (run in the driver's process): once trial 1 is done, ilc_node's wait_timeout_s
     lowered to CUT_WAIT_S (trial 1 keeps the default: a stage that has just started waits for its
-    readers first); host's link down once the stage plays trial after_trial + 1 (at="playing") or has
-    played it (at="done"), up cut_s later.
+    readers first); host's link down once the stage plays trial after_trial + 1 (at="playing"), or
+    END_LEAD_S before that trial of duration_s ends at real-time playback (at="end": its end, and
+    so every estimate of it, is then still to come), up cut_s later.
     report gets the events and the ILC's repeats naming a missing node (ilc/status value `missing`)."""
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
+    if at not in CUT_AT:
+        raise ValueError(f"cut at {at!r}: one of {', '.join(CUT_AT)}")
     events, missing = report.setdefault("events", []), report.setdefault("missing", [])
-    state = {"sub": None, "set": None}
+    state = {"sub": None, "set": None, "playing_at": None}
 
     def on_status(msg):
         v = wire.status_values(msg)
@@ -83,9 +87,14 @@ def cut_hook(net, report: dict, host: str, after_trial: int, cut_s: float, at: s
         if state["sub"] is None:
             state["sub"] = wire.subscribe(d, "ilc/status", on_status)
         _message, values = d.stage_state
-        trial, stage = str(after_trial + 1), values.get("state")
-        now_at = (stage == "playing" and values.get("trial") == trial if at == "playing"
-                  else stage == "idle" and values.get("last_trial") == trial)
+        playing = values.get("state") == "playing" and values.get("trial") == str(after_trial + 1)
+        if playing and state["playing_at"] is None:
+            state["playing_at"] = time.monotonic()
+        if at == "playing":
+            now_at = playing
+        else:
+            now_at = state["playing_at"] is not None and \
+                time.monotonic() >= state["playing_at"] + duration_s - END_LEAD_S
         if not events and lowered(d) and len(d.records) >= after_trial and now_at:
             net.cut(host)
             events.append(("cut", host, after_trial + 1, time.monotonic()))
@@ -97,6 +106,8 @@ def cut_hook(net, report: dict, host: str, after_trial: int, cut_s: float, at: s
 
 
 HOOKS = {"cut": cut_hook}
+CUT_AT = ("playing", "end")
+END_LEAD_S = 0.3  # at="end": the link goes down this long before the trial's end
 
 
 def cut_params(params: dict) -> dict:
@@ -110,12 +121,14 @@ def cut_params(params: dict) -> dict:
 
 def run_cut(params: dict, out: str, host: str, cut_s: float = 5.0, after_trial: int = 1, at: str = "playing") -> dict:
     """Experiment D on THREE_HOSTS, host's link cut for cut_s from the start of trial after_trial + 1
-    (at="playing") or from its end (at="done": the trial's data are then still to come), see cut_params."""
+    (at="playing") or from just before its end (at="end": the trial's end and its estimate are still to
+    come), see cut_params and cut_hook."""
     _fresh(out)
     t0 = time.monotonic()
     with netns.TestNet(tuple(THREE_HOSTS)) as net:
         summary = run_on_hosts(cut_params(params), net, THREE_HOSTS, run_dir=out,
-                               hook={"kind": "cut", "host": host, "after_trial": after_trial, "cut_s": cut_s, "at": at})
+                               hook={"kind": "cut", "host": host, "after_trial": after_trial, "cut_s": cut_s, "at": at,
+                                     "duration_s": params["ilc_node"]["duration_s"]})
     rep = summary["hook"]
     return {"summary": summary, "events": [e[:3] for e in rep.get("events", [])],
             "missing": [tuple(m) for m in rep.get("missing", [])], "cut_s": rep.get("cut_s"),

@@ -160,14 +160,14 @@ def fault_rows(out, seed, clean, spread, say):
                  f"(x{cost:.2f})",
                  f"{'same' if diff <= D_TOL else 'DIFFERENT'} ({diff:.1e})", str(_lost(s, p, r["bag"])),
                  "yes" if netfaults.once_in_bag(r) else "NO"))
-    for host, at in (("b", "playing"), ("c", "playing"), ("c", "done")):
+    for host, at in (("b", "playing"), ("c", "playing"), ("c", "end")):
         say(f"D, three hosts, host {host}'s link cut for 5 s ...")
         r = netfaults.run_cut(p, os.path.join(out, f"f_cut_{host}_{at}"), host, cut_s=5.0, after_trial=3, at=at)
         s = r["summary"]
         cut_trial = r["events"][0][2] if r["events"] else None
         named = sorted({m for t, m in r["missing"] if t == cut_trial})
         att = s["trials"][cut_trial - 1]["attempts"] if cut_trial and len(s["trials"]) >= cut_trial else None
-        when = "in" if at == "playing" else "at the end of"
+        when = "in" if at == "playing" else "at the end of"  # end: 0.3 s before the trial's end
         rows.append((f"host {host}: link down {r['cut_s']:.1f} s {when} trial {cut_trial}",
                      f"ILC reported missing: {', '.join(named) or 'nothing'}; trial {cut_trial} played "
                      f"{att} times; real-time playback",

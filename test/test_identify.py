@@ -135,7 +135,10 @@ def test_the_paper_table_has_device_bs_rows_with_beta():
     assert all(os.path.exists(os.path.join(config_dir(), e.config)) for e in DEVICES)
     runs = {e.key: [{"trials": [], "final": {"rms_100hz_um": 0.3 + i, "rms_estimator_um": 0.05, "beta": 0.9 + i / 10}}
                     for i in range(2)] for e in DEVICES}
+    runs["D"] = [{"trials": [], "final": {"rms_100hz_um": 0.28, "rms_estimator_um": 0.17, "beta": 0.97}}] * 2
     text, _ok = table(runs, [0, 1])
+    head = text.index("| exp | device | model | trial 1's input |")
+    assert "| D | paper's | paper's eq. 1-2 | 0 V | 0.280 | 0.170 | 0.9700 |" in text[head:].splitlines()[2]
     rows = [line for line in text.splitlines() if line.startswith("| B-dev")]
     assert len(rows) == 4 and all("| 0.800 | 0.050 | 0.9500 | 0.300 / 1.300 |" in row for row in rows)
     assert "| B | identified (config/models/device_b.yaml) | 0 V |" in rows[1]

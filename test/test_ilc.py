@@ -67,7 +67,7 @@ def test_model_inverse_first_input_puts_the_model_on_the_reference_after_its_sta
         saturated = np.flatnonzero(u[0] >= 10.0 - 1e-12)
         assert 0 < saturated.size < 10 and saturated.max() < 10  # 25 um from rest: a few steps at v_max
         np.testing.assert_allclose(x[0, saturated.max() + 2:], r[0, saturated.max() + 2:], atol=1e-4)  # h^-1 on a grid
-        assert abs(x[0, saturated.max() + 1] - r[0, saturated.max() + 1]) < 25.0  # catches up from where it is
+        assert x[0, saturated.max() + 1] < r[0, saturated.max() + 1]  # the last step at v_max still falls short
     with pytest.raises(ValueError, match="needs the control period"):
         ilc.first_input(r, "model_inverse", 10.0, "estimator", 100, slow)
 

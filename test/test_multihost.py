@@ -21,6 +21,17 @@ def test_a_layout_places_every_node_once():
         host_of(THREE_HOSTS, record=False)
 
 
+def test_discovery_settings_of_a_run():
+    from mems_ilc_ros.graph import DISCOVERY_ENV, PEERS_ENV, GraphRun
+    p = small_params()
+    env = {k: GraphRun(p, **kw)._discovery_env for k, kw in (
+        ("local", {}), ("subnet", {"network": True}), ("list", {"network": True, "static_peers": ["10.0.0.1", "10.0.0.2"]}),
+        ("text", {"static_peers": "10.0.0.1; 10.0.0.2;"}))}
+    assert env["local"] == {DISCOVERY_ENV: "LOCALHOST", PEERS_ENV: ""}   # this machine only, whatever the shell says
+    assert env["subnet"] == {DISCOVERY_ENV: "SUBNET"}                    # the shell's ROS_STATIC_PEERS, if any, stays
+    assert env["list"] == env["text"] == {DISCOVERY_ENV: "LOCALHOST", PEERS_ENV: "10.0.0.1;10.0.0.2"}
+
+
 @needs_netns
 def test_experiment_d_over_three_hosts_equals_one_process(tmp_path):
     p = small_params(mode="estimator", trials=3, seed=4)
@@ -102,13 +113,13 @@ def test_host_b_cut_for_5_s_mid_run_replays_the_trial_and_loses_none(tmp_path):
 
 
 @needs_netns
-def test_host_c_cut_for_5_s_after_a_trial_replays_it_and_loses_none(tmp_path):
-    """Host c (estimator and recorder) cut as a trial ends: its estimate cannot come within the ILC's wait,
+def test_host_c_cut_for_5_s_as_a_trial_ends_replays_it_and_loses_none(tmp_path):
+    """Host c (estimator and recorder) cut just before a trial ends: its estimate cannot come within the ILC's wait,
     the ILC names estimator_node, plays the trial again once the link is back, and the late data of
     the abandoned attempt change nothing."""
     from mems_ilc_ros.netfaults import once_in_bag, run_cut
     p = small_params(mode="estimator", trials=4, seed=4)
-    r = run_cut(p, str(tmp_path / "cut"), "c", cut_s=5.0, after_trial=1, at="done")
+    r = run_cut(p, str(tmp_path / "cut"), "c", cut_s=5.0, after_trial=1, at="end")
     assert [e[0] for e in r["events"]] == ["cut", "restored"] and r["events"][0][2] == 2 and r["cut_s"] >= 5.0
     assert (2, "estimator_node") in r["missing"]
     trials = r["summary"]["trials"]

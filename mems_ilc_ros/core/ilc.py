@@ -73,7 +73,9 @@ def model_inverse_input(r_um: np.ndarray, v_max: float, dt: float, model: Model 
 def first_input(r_um: np.ndarray, kind: str, v_max: float, mode: str, n_per_frame: int,
                 model: Model = PAPER, dt: float | None = None) -> np.ndarray:
     """Trial-1 input (n, K): zero (the paper), the inverse gain curve of the shifted reference
-    (inverse), or the model's dynamic inverse of eq. 1 from rest (model_inverse; needs dt)."""
+    (inverse; held over each frame in measurement mode), or the model's dynamic inverse of eq. 1 from
+    rest (model_inverse; needs dt): at the control rate in both modes, a feedforward to which the
+    measurement mode's learning adds its corrections frame by frame."""
     r = np.atleast_2d(r_um)
     n, kp1 = r.shape
     steps = kp1 - 1

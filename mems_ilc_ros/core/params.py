@@ -217,7 +217,7 @@ ILC = [
     _p("mode", "estimator", "measurement: learn from 10 Hz frames (A, B); estimator: from the estimate (C, D)",
        choices=("measurement", "estimator")),
     _p("first_input", "zero", "trial 1 input: zero (the paper), inverse (h^-1 of the reference) or "
-       "model_inverse (eq. 1 inverted along the model's own response from rest)",
+       "model_inverse (eq. 1 inverted along the model's own response from rest, at the control rate in either mode)",
        choices=("zero", "inverse", "model_inverse")),
     _p("bound_policy", "error", "when 0 < gamma h'(u) < 2 fails over the reference: error or warn",
        choices=("error", "warn")),
@@ -241,7 +241,7 @@ ILC = [
        "(0: never)", min=0, max=1000),
     _p("divergence_factor", 2.0, "... and grew by this factor over those trials (noise alone does not stop "
        "learning)", min=1.0, max=100.0),
-    _p("divergence_floor_um", 1.0, "... and is above this measured RMS: below it the growth is the camera's noise "
+    _p("divergence_floor_um", 1.0, "the guard (growth, swings) acts only above this measured RMS: below it they are the camera's noise "
        "(0.22 um jitter and pixel noise), which a stage at its floor shows 3 trials in a row now and then",
        min=0.0, max=1e6),
     _p("wait_timeout_s", 10.0, "wall time to wait for a trial's data before declaring what is missing",
