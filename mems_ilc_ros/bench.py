@@ -43,6 +43,17 @@ def _best(fn, repeat=5, number=1, clock=time.perf_counter):
     return min(times)
 
 
+def _best_side_by_side(fns: dict, repeat=5, number=1) -> dict:
+    """_best of each of fns, timed in turns (one round of every fn, then the next round), so that a
+    machine that speeds up or slows down during the bench moves every figure alike and their ratios
+    stay fair."""
+    best = {k: float("inf") for k in fns}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            best[k] = min(best[k], _best(fn, repeat=1, number=number))
+    return best
+
+
 def _goal(ok: bool, text: str) -> str:
     return f"[goal {text}: {'met' if ok else 'NOT met'}]"
 
@@ -57,17 +68,13 @@ def bench_arrays(sizes=SIZES):
     from .core.rng import stream
     from .core.vision import Camera, CameraParams, Renderer
 
-    rows, render, render_old, match_near, match_full = [], {}, {}, {}, {}
+    rows, fns = [], {}
     worst = 0.0
     for n in sizes:
         cam = Camera(from_schema(CameraParams), n, seed=0)
-        r = cam.renderer
         rng = np.random.default_rng(n)
         expo = rng.uniform(0.0, 70.0, (n, 1)) + np.linspace(0.0, 0.3, 5)[None, :]
-        render[n] = _best(lambda: r.render(expo, stream(0, "bench")), repeat=15, number=3)
-
         one_by_one = Renderer(cam.params, cam.rest_px, batched=False)
-        render_old[n] = _best(lambda: one_by_one.render(expo, stream(0, "bench")), repeat=9, number=2)
         frames = [cam.frame(expo + rng.uniform(-2, 2, (n, 1)), 1, f) for f in range(3)]
         full = [cam.matcher.match(f) for f in frames]
         preds = [np.stack([m.x_um + rng.uniform(-4, 4, n), m.y_um + rng.uniform(-1, 1, n)], 1) for m in full]
@@ -75,8 +82,15 @@ def bench_arrays(sizes=SIZES):
         for a, b in zip(full, near):
             ok = a.accepted & b.accepted
             worst = max(worst, float(np.max(np.abs(a.x_um[ok] - b.x_um[ok]), initial=0.0)))
-        match_full[n] = _best(lambda: cam.matcher.match(frames[0]), repeat=9, number=2)
-        match_near[n] = _best(lambda: cam.matcher.match(frames[0], preds[0]), repeat=15, number=3)
+        fns[n] = {"render": lambda r=cam.renderer, e=expo: r.render(e, stream(0, "bench")),
+                  "render_old": lambda r=one_by_one, e=expo: r.render(e, stream(0, "bench")),
+                  "full": lambda m=cam.matcher, f=frames[0]: m.match(f),
+                  "near": lambda m=cam.matcher, f=frames[0], p=preds[0]: m.match(f, p)}
+    # every size and kind in turns: the linearity ratios compare figures taken side by side
+    t = _best_side_by_side({(n, k): fn for n in sizes for k, fn in fns[n].items()}, repeat=15, number=2)
+    render, render_old = ({n: t[(n, k)] for n in sizes} for k in ("render", "render_old"))
+    match_full, match_near = ({n: t[(n, k)] for n in sizes} for k in ("full", "near"))
+    for n in sizes:
         rows.append((f"{n:3d} devices: rendering a noisy frame, all devices at once", render[n] * 1e3, "ms",
                      f"device by device {render_old[n] * 1e3:.2f} ms: {render_old[n] / render[n]:.1f}x faster "
                      + (_goal(render[n] <= 5e-3, "<= 5 ms at 64") if n == 64 else "")))
