@@ -358,7 +358,6 @@ class GraphRun:
         self.t_launch = self.t_start = None
         self.cold_start_s = None  # process start to ilc/start
         self.problems = []
-        self.settle_s = 0.0  # spun once connected (every endpoint matched), before ilc/start
         self._closed = False
         self._env_before = {}
         self.live_port = live_port  # serve the run to Foxglove on ws://127.0.0.1:live_port (live.py)
@@ -479,11 +478,7 @@ class GraphRun:
                                              + "; ".join(missing))
                     break
             if time.monotonic() > deadline:
-                what = missing
-                raise GraphError(f"graph not connected after {self.startup_timeout_s:.0f} s: " + "; ".join(what))
-        settle = time.monotonic() + self.settle_s
-        while time.monotonic() < settle:
-            self.executor.spin_once(timeout_sec=0.02)
+                raise GraphError(f"graph not connected after {self.startup_timeout_s:.0f} s: " + "; ".join(missing))
 
     # ---- an on_spin hook's tools (processes mode)
     def kill(self, name):
