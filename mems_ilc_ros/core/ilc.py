@@ -58,8 +58,7 @@ def model_inverse_input(r_um: np.ndarray, v_max: float, dt: float, model: Model 
     r = np.atleast_2d(np.asarray(r_um, dtype=float))
     n, kp1 = r.shape
     a_d, b_d = model.discretize(dt)
-    grid = np.linspace(model.branch_start_v, min(v_max, model.monotonic_limit_v()), 4001)  # as h^-1 of the model
-    h_grid = model.static_map(grid)
+    h_grid, grid = model.inverse_table(v_max)  # h^-1 as inverse_static_map's, made once
     s_lo, s_hi = max(float(h_grid[0]), 0.0), float(h_grid[-1])
     u = np.empty((n, kp1 - 1))
     x = np.full(n, float(x0_um))

@@ -116,10 +116,14 @@ class Model:
         real = real[real > self.branch_start_v + 1e-6]
         return float(real.min()) if real.size else math.inf
 
+    def inverse_table(self, v_max):
+        """(h(u), u) on 4001 points of the increasing branch [branch_start_v, v_max]: h^-1 by interpolation."""
+        grid = np.linspace(self.branch_start_v, v_max, 4001)
+        return self.static_map(grid), grid
+
     def inverse_static_map(self, x_um, v_max):
         """u with h(u) = x on the increasing branch [branch_start_v, v_max]; clipped to that branch."""
-        grid = np.linspace(self.branch_start_v, v_max, 4001)
-        return np.interp(np.asarray(x_um, dtype=float), self.static_map(grid), grid)
+        return np.interp(np.asarray(x_um, dtype=float), *self.inverse_table(v_max))
 
     def discretize(self, dt, beta=1.0):
         """Exact zero-order-hold discretization of eq. 1 (eq. 3): A_d = e^{-p dt}, B_d = (1 - A_d) beta."""
