@@ -72,24 +72,28 @@ def compare(params: dict, seeds, run=run_core) -> dict:
     return out
 
 
-def agreement_table(cmp: dict, field: str = "rms_100hz_um", labels=("in the array", "alone")) -> tuple[str, bool]:
-    """Markdown: per device, the figure in the array and alone (mean and std over the seeds), the
-    largest |array - alone| over the seeds, and the noise: the seed-to-seed std of the device run
-    alone. They agree within the noise when the largest difference is below that std. labels: the
-    two runs' names in the table (cmp["array"]'s, cmp["single"]'s)."""
+def agreement(cmp: dict, field: str = "rms_100hz_um") -> dict:
+    """The rule of "within the noise", per device: the largest |array - single| over the seeds (worst)
+    against the noise, the seed-to-seed std of the single run; the figures a, s are (seeds, n)."""
     a = np.array([[d[field] for d in row] for row in cmp["array"]])    # (seeds, n)
     s = np.array([[d[field] for d in row] for row in cmp["single"]])
     if len(cmp["seeds"]) < 2:
         raise ValueError("the noise (std over seeds) needs 2 or more seeds")
+    worst, noise = np.abs(a - s).max(axis=0), s.std(axis=0, ddof=1)
+    return {"a": a, "s": s, "worst": worst, "noise": noise, "within": worst <= noise}
+
+
+def agreement_table(cmp: dict, field: str = "rms_100hz_um", labels=("in the array", "alone")) -> tuple[str, bool]:
+    """Markdown: per device, the figure in the array and alone (mean and std over the seeds), the
+    largest |array - alone| over the seeds, and the noise: the seed-to-seed std of the device run
+    alone. They agree within the noise when the largest difference is below that std (agreement).
+    labels: the two runs' names in the table (cmp["array"]'s, cmp["single"]'s)."""
+    g = agreement(cmp, field)
+    a, s = g["a"], g["s"]
     lines = [f"| device | {labels[0]}: mean +- std (um) | {labels[1]}: mean +- std (um) | largest difference (um) | "
              f"noise: std over seeds, {labels[1]} (um) | within the noise |", "|---|---|---|---|---|---|"]
-    ok = True
     for i in range(cmp["n"]):
-        worst = float(np.abs(a[:, i] - s[:, i]).max())
-        noise = float(s[:, i].std(ddof=1))
-        within = worst <= noise
-        ok &= within
         lines.append(f"| {i} | {a[:, i].mean():.3f} +- {a[:, i].std(ddof=1):.3f} | "
-                     f"{s[:, i].mean():.3f} +- {noise:.3f} | {worst:.4f} | {noise:.3f} | "
-                     f"{'yes' if within else 'NO'} |")
-    return "\n".join(lines), ok
+                     f"{s[:, i].mean():.3f} +- {g['noise'][i]:.3f} | {g['worst'][i]:.4f} | {g['noise'][i]:.3f} | "
+                     f"{'yes' if g['within'][i] else 'NO'} |")
+    return "\n".join(lines), bool(g["within"].all())

@@ -20,7 +20,7 @@ import sys
 import time
 
 from . import cameras, netfaults, netns
-from .arrays import noise_off, with_shared
+from .arrays import agreement, noise_off, with_shared
 from .core.params import load_experiment
 from .graph import run_graph
 from .multihost import THREE_HOSTS, run_on_hosts
@@ -132,12 +132,10 @@ def noise_rows(trials, say, n=256, cams=4, seeds=NOISE_SEEDS):
     cmp = cameras.compare(p, cams, seeds)
     rows = []
     for field, label in (("rms_100hz_um", "final total RMS"), ("rms_estimator_um", "final estimator RMS")):
-        a = np.array([[d[field] for d in row] for row in cmp["array"]])
-        one = np.array([[d[field] for d in row] for row in cmp["single"]])
-        worst = np.abs(a - one).max(axis=0)
-        noise = one.std(axis=0, ddof=1)
+        g = agreement(cmp, field)
+        worst, noise = g["worst"], g["noise"]
         i = int(np.argmax(worst / noise))
-        rows.append((label, f"{int(np.sum(worst <= noise))} of {n}",
+        rows.append((label, f"{int(np.sum(g['within']))} of {n}",
                      f"{worst[i]:.4f} um (device {i}; its noise {noise[i]:.4f} um)",
                      f"{np.median(worst):.4f} um / {np.median(noise):.4f} um"))
     return rows
