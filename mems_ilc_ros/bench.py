@@ -337,31 +337,26 @@ def bench_graph_arrays(sizes=SIZES, big=(256, 4096)):
 
     path = _d_path()
     rows = []
-    for n in tuple(sizes) + ((big[0],) if big else ()):
-        params = load_experiment(path, {"seed": 0, "n_stages": n, "trials": 3})
+    # (devices, trials): 3 trials of every size; and 64 over D's own trials too, where trial 2 (whose tips
+    # are far from trial 1's) is 1 of 14 learnt trials, not 1 of 2
+    runs = [(n, 3) for n in sizes] + ([(big[0], 3)] if big else []) + ([(64, None)] if 64 in sizes else [])
+    for n, trials in runs:
+        params = load_experiment(path, {"seed": 0, "n_stages": n, **({"trials": trials} if trials else {})})
         label = f"{n:3d} devices"
         if n not in sizes:
             params["camera_node"]["height_px"] = big[1]
             params["ilc_node"]["wait_timeout_s"] = 60.0  # a trial of 2 s may take longer than the default wait
             label += f", 1280x{big[1]} frame"
-        sim_s = 3 * params["ilc_node"]["duration_s"]
+        played = params["ilc_node"]["trials"]
+        sim_s = played * params["ilc_node"]["duration_s"]
         try:
             wall = run_graph(params, record=False)["wall_s"]["trials"]
         except Exception as exc:  # noqa: BLE001 - the row says why; the other sizes still run
             rows.append((f"{label}: graph in one process failed: {exc}"[:84], 0.0, "", ""))
             continue
         goal = {64: _goal(sim_s / wall >= 5, ">= 5x at 64"), big[0] if big else None: _goal(sim_s / wall >= 1, ">= 1x")}
-        rows.append((f"{label}: graph in one process, 3 trials of D", wall, "s",
-                     f"RTF {sim_s / wall:.1f}x " + goal.get(n, "")))
-    if 64 in sizes:  # the whole experiment: trial 2, whose tips are far from trial 1's, is 1 of 14 learnt trials
-        params = load_experiment(path, {"seed": 0, "n_stages": 64})
-        sim_s = params["ilc_node"]["trials"] * params["ilc_node"]["duration_s"]
-        label = f" 64 devices: graph in one process, D's {params['ilc_node']['trials']} trials"
-        try:
-            wall = run_graph(params, record=False)["wall_s"]["trials"]
-        except Exception as exc:  # noqa: BLE001 - the row says why; the rows above stand
-            return rows + [(f"{label} failed: {exc}"[:84], 0.0, "", "")]
-        rows.append((label, wall, "s", f"RTF {sim_s / wall:.1f}x " + _goal(sim_s / wall >= 5, ">= 5x at 64")))
+        what = f"{played} trials of D" if trials else f"D's {played} trials"
+        rows.append((f"{label}: graph in one process, {what}", wall, "s", f"RTF {sim_s / wall:.1f}x " + goal.get(n, "")))
     return rows
 
 
