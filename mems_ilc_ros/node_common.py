@@ -286,7 +286,7 @@ def _safe_stop(node):
     return 0
 
 
-FLUSH_S = 0.5  # at most this long, in all, a stopping node waits for its readers to acknowledge what it sent
+FLUSH_S = 0.5  # at most this long, in all (its safe stop's wait included), a stopping node waits for acks
 
 
 def wait_acked(pubs, timeout_s: float):
@@ -317,7 +317,8 @@ def run_node(node_cls, args=None) -> int:
 
     The node's own handlers take the signals (not rclpy's), so after a signal the context is still
     up: node.safe_stop() (if the node has one) runs first and can still publish, what it sent is
-    acknowledged by its readers (at most FLUSH_S), then the node is destroyed (the recorder closes
+    acknowledged by its readers (at most FLUSH_S from the stop, safe_stop's own wait included), then
+    the node is destroyed (the recorder closes
     its bag). A node started by mems-ilc (MEMS_ILC_PARENT_PID in its
     environment) also ends this way when mems-ilc dies, even by SIGKILL: PR_SET_PDEATHSIG sends it
     SIGTERM, and a watch of os.getppid() every PARENT_WATCH_S covers systems without prctl.
@@ -343,8 +344,9 @@ def run_node(node_cls, args=None) -> int:
         code = 2
     finally:
         if node is not None:
+            end = time.monotonic() + FLUSH_S  # one budget: the safe stop's own wait (the stage's 0 V) counts
             code = _safe_stop(node) or code
-            _flush(node)
+            _flush(node, max(0.0, end - time.monotonic()))
             node.destroy_node()
         rclpy.try_shutdown()
     return code
