@@ -113,11 +113,17 @@ class JazzyWriter(Writer):
         self.metapath.write_text(_with_distro(self.metapath.read_text()))
 
 
+# libyaml's safe loader and dumper where PyYAML has them: the same text, about 7x faster (a bag's close
+# parses and writes its metadata twice, 0.3 s in pure Python, in the time a stopping recorder has)
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+_YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+
+
 def _with_distro(text: str) -> str:
     """metadata.yaml's text (whole, or its rosbag2_bagfile_information block) with ros_distro set."""
-    doc = yaml.safe_load(text)
+    doc = yaml.load(text, Loader=_YAML_LOADER)
     (doc.get("rosbag2_bagfile_information") or doc)["ros_distro"] = ROS_DISTRO
-    return yaml.safe_dump(doc, sort_keys=False)
+    return yaml.dump(doc, Dumper=_YAML_DUMPER, sort_keys=False)
 
 
 class TrialRecorder(ExperimentNode):
