@@ -98,11 +98,13 @@ class CameraNode(ExperimentNode):
             self.get_logger().error(f"bad exposure message: {exc}")
             return
         attempt = int(meta.get("attempt", 1))
-        img, match = self.camera.measure(x_um, trial, frame, attempt)
+        # 1.3 MB a frame: published only if read, and only then rendered beyond the rows the matcher reads
+        publish = self.p["publish_images"] and self.pub_image.get_subscription_count() > 0
+        img, match = self.camera.measure(x_um, trial, frame, attempt, full_frame=publish)
         if img is None:
             self.get_logger().warn(f"trial {trial} frame {frame}: frame lost (drop_rate {self.p['drop_rate']})")
             return
-        if self.p["publish_images"] and self.pub_image.get_subscription_count() > 0:  # 1.3 MB a frame: only if read
+        if publish:
             self.pub_image.publish(wire.image_msg(img, t_ns))
         self._publish({"run": meta["run"], "trial": trial, "attempt": attempt, "frame": frame}, t_ns, match)
 

@@ -236,3 +236,45 @@ def test_a_lost_or_rejected_frame_leaves_no_prediction_behind():
     _, m2 = cam.measure(np.full((1, 3), 30.5), 2, 4)  # the run before has no frame 4: this run's frame 3
     assert m2.near[0] and m2.accepted[0]
     assert cam.memory.previous[3][0, 0] != cam.memory.previous[3][0, 0]  # NaN kept as "no position"
+
+
+@pytest.mark.parametrize("width", [1280, 1001])
+def test_background_of_some_rows_is_the_whole_frames_there_and_leaves_the_stream_alike(width):
+    from mems_ilc_ros.core.vision import _background_rows, _random_bits
+    lut = np.arange(256, dtype=np.uint8)[::-1].copy()
+    for rows in ([(0, 77)], [(3, 9), (8, 20)], [(5, 6), (6, 7), (40, 50)], [(70, 90), (0, 1)]):
+        a, b = stream(1, "t"), stream(1, "t")
+        full = lut[_random_bits(a, 77 * width, np.uint8).reshape(77, width)]
+        part = _background_rows(b, 77, width, rows, lut)
+        inside = np.zeros(77, bool)
+        for r0, r1 in rows:
+            inside[r0:r1] = True
+        assert (part[inside] == full[inside]).all() and not part[~inside].any()
+        assert a.standard_normal(3).tolist() == b.standard_normal(3).tolist()  # the stream goes on alike
+
+
+@pytest.mark.parametrize("n", [1, 5])
+def test_a_camera_rendering_only_the_rows_it_matches_in_measures_the_same(n):
+    whole, rows = _camera(n, occlusion_rate=0.1, drop_rate=0.1), _camera(n, occlusion_rate=0.1, drop_rate=0.1)
+    start = np.random.default_rng(n).uniform(0.0, 60.0, (n, 1))
+    seen = {"near": 0, "full": 0, "lost": 0}
+    for trial in (1, 2):
+        for f in range(25):   # far moves between frames; trial 2 near trial 1's positions
+            expo = start + 6.0 * np.sin(f + np.arange(n)[:, None]) + 0.2 * trial + np.linspace(0.0, 0.3, 4)
+            if f == 7:
+                expo[0] += 400.0   # out of view: rejected
+            a, ma = whole.measure(expo, trial, f)
+            b, mb = rows.measure(expo, trial, f, full_frame=False)
+            if ma is None:
+                assert mb is None
+                seen["lost"] += 1
+                continue
+            for k in ("x_um", "y_um", "score", "accepted", "near"):
+                assert np.array_equal(getattr(ma, k), getattr(mb, k), equal_nan=k in ("x_um", "y_um"))
+            assert ma.reasons == mb.reasons
+            seen["near"] += int(ma.near.sum())
+            seen["full"] += int((~ma.near).sum())
+            for r0, r1 in rows.matcher.rows_read(a.shape):
+                assert (a[r0:r1] == b[r0:r1]).all()
+            assert b.mean() < a.mean()   # the rest was not rendered
+    assert min(seen.values()) > 0   # both ways of matching, and lost frames, were met

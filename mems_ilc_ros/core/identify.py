@@ -356,7 +356,7 @@ class _Device:
         frames = self.chain.test_frames(len(test.u))
         y = np.full(len(frames), np.nan)
         for i, f in enumerate(frames):
-            _, m = self.cam.measure(self.sim.exposure(truth, test.trial, int(f)), test.trial, int(f))
+            _, m = self.cam.measure(self.sim.exposure(truth, test.trial, int(f)), test.trial, int(f), full_frame=False)
             if m is not None and m.accepted[0]:
                 y[i] = m.x_um[0]
         return Record(test, self.chain.frame_times(frames), y)

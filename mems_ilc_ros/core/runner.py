@@ -76,7 +76,8 @@ class _CoreGraph:
         n_frames = len(rates.frame_steps)
         y = np.full((self.ip["n_stages"], n_frames), np.nan)
         for f in range(n_frames):
-            _, m = self.cam.measure(self.sim.exposure(truth, key.trial, f, key.attempt), key.trial, f, key.attempt)
+            _, m = self.cam.measure(self.sim.exposure(truth, key.trial, f, key.attempt), key.trial, f, key.attempt,
+                                    full_frame=False)
             if m is not None:
                 y[:, f] = np.where(m.accepted, m.x_um, np.nan)
                 self.feed(tc.Frame(self.now, key, f, y[:, f].copy(), m.score))

@@ -149,6 +149,39 @@ def _random_bits(rng, count: int, dtype) -> np.ndarray:
     return rng.bit_generator.random_raw(words).view(dtype)[:count]
 
 
+def _background_rows(rng, height: int, width: int, rows, lut) -> np.ndarray:
+    """The background of a (height, width) frame in the row spans rows only, 0 elsewhere: the bytes that
+    _random_bits(rng, height * width) would give there, with rng left where that call leaves it."""
+    frame = np.zeros((height, width), np.uint8)
+    flat = frame.reshape(-1)
+    bits, done = rng.bit_generator, 0      # 64-bit words of the stream used so far
+    for b0, b1 in _word_spans(rows, height, width):
+        w0, w1 = b0 // 8, -(-b1 // 8)
+        if w0 > done:
+            bits.advance(w0 - done)
+        flat[b0:b1] = bits.random_raw(w1 - w0).view(np.uint8)[b0 - 8 * w0:b1 - 8 * w0]
+        cv2.LUT(flat[b0:b1], lut, dst=flat[b0:b1])
+        done = w1
+    total = -(-height * width // 8)
+    if total > done:
+        bits.advance(total - done)
+    return frame
+
+
+def _word_spans(rows, height: int, width: int) -> list:
+    """Row spans as byte spans of the frame, sorted, and merged where they share a 64-bit word."""
+    spans = sorted((max(int(r0), 0) * width, min(int(r1), height) * width) for r0, r1 in rows)
+    out = []
+    for b0, b1 in spans:
+        if b1 <= b0:
+            continue
+        if out and b0 // 8 < -(-out[-1][1] // 8):
+            out[-1][1] = max(out[-1][1], b1)
+        else:
+            out.append([b0, b1])
+    return out
+
+
 def _background_lut(level: float, sigma: float) -> np.ndarray:
     """256 quantiles (i + 0.5) / 256 of round(level + sigma z), z standard normal, clipped to 0..255.
 
@@ -221,10 +254,13 @@ class Renderer:
         fx_hole = _box_profile(c, (xs + hole[0]) / upp, (xs + hole[1]) / upp, s).mean(axis=0)
         return np.outer(fy_paddle, fx_paddle) - np.outer(fy_hole, fx_hole)
 
-    def render(self, exposure_um, rng: np.random.Generator | None = None, noise: bool = True):
+    def render(self, exposure_um, rng: np.random.Generator | None = None, noise: bool = True, rows=None):
         """One frame. exposure_um: (n, M) tip positions over the exposure (um from rest).
 
         With noise, a scene jitter (common to all devices), shot and read noise are drawn from rng.
+        rows: optional spans [(r0, r1)] of frame rows whose background is wanted (a matcher's windows);
+        the background elsewhere is left 0, the devices are drawn in full, and every pixel that is drawn
+        is the same, bit for bit, as in the whole frame: the random stream is advanced past the rest.
         Returns (frame uint8 (H, W), jitter_um (2,)).
         """
         p = self.params
@@ -239,9 +275,13 @@ class Renderer:
         boxes = self._boxes(exposure_um, jitter)
         if noise:
             # background: one byte per pixel through the quantile table of its (integer) grey level
-            frame = _random_bits(rng, p.height_px * p.width_px, np.uint8).reshape(p.height_px, p.width_px)
             sigma = np.sqrt(p.read_noise_dn ** 2 + p.shot_noise_gain * p.background_dn)
-            cv2.LUT(frame, _background_lut(p.background_dn, sigma), dst=frame)
+            lut = _background_lut(p.background_dn, sigma)
+            if rows is None:
+                frame = _random_bits(rng, p.height_px * p.width_px, np.uint8).reshape(p.height_px, p.width_px)
+                cv2.LUT(frame, lut, dst=frame)
+            else:
+                frame = _background_rows(rng, p.height_px, p.width_px, rows, lut)
         else:
             frame = np.full((p.height_px, p.width_px), np.uint8(np.clip(np.rint(p.background_dn), 0, 255)))
         if len(boxes) == 0:
@@ -526,7 +566,7 @@ class Matcher:
         self._half = (int(np.ceil(self.near_radius_um / upp)) + 2, int(np.ceil(self.near_radius_y_um / upp)) + 2)
         self._near = _near_search(self.template, 2 * self._half[0] + 1, 2 * self._half[1] + 1)
         self._wide = None
-        self._windows = {}
+        self._windows, self._rows = {}, {}
 
     def _use_cut(self):
         """The cut template; its top-left pixel is the origin, and rest_px says where it sits at rest."""
@@ -565,6 +605,15 @@ class Matcher:
                             np.maximum(ly0, 0), np.minimum(ly1, shape[0] - th)], axis=1)
             self._windows[shape] = win
         return win
+
+    def rows_read(self, shape) -> list:
+        """Row spans [(r0, r1)] of a frame of this shape that match reads: each device's full window
+        (the windows near a prediction lie inside it)."""
+        spans = self._rows.get(shape)
+        if spans is None:
+            th = self.template.shape[0]
+            spans = self._rows[shape] = [(y0, y1 + th) for y0, y1 in self.full_windows(shape)[:, 2:4].tolist()]
+        return spans
 
     def match(self, frame: np.ndarray, predicted_um=None) -> MatchResult:
         """Find every device in frame. predicted_um: optional (n,) x or (n, 2) x, y positions (um from rest,
@@ -701,9 +750,10 @@ class Camera:
         # a repeated trial (attempt > 1) sees new noise and new faults
         return (trial, frame_index) if attempt == 1 else (trial, frame_index, attempt)
 
-    def frame(self, exposure_um, trial: int, frame_index: int, attempt: int = 1):
+    def frame(self, exposure_um, trial: int, frame_index: int, attempt: int = 1, rows=None):
+        """The frame; rows: only these row spans' background (Renderer.render), the rest 0."""
         rng = stream(self.seed, "camera", *self._key(trial, frame_index, attempt))
-        img = self.renderer.render(exposure_um, rng, noise=self.render_noise)[0]
+        img = self.renderer.render(exposure_um, rng, noise=self.render_noise, rows=rows)[0]
         if self.occluded(trial, frame_index, attempt):
             self._occlude(img, np.atleast_2d(exposure_um), rng)
         return img
@@ -729,16 +779,20 @@ class Camera:
             patch = p.background_dn + 4.0 * rng.standard_normal((r1 - r0, c1 - c0))
             img[r0:r1, c0:c1] = np.clip(np.rint(patch), 0, 255).astype(np.uint8)
 
-    def measure(self, exposure_um, trial: int, frame_index: int, attempt: int = 1, predicted_um=None):
+    def measure(self, exposure_um, trial: int, frame_index: int, attempt: int = 1, predicted_um=None,
+                full_frame: bool = True):
         """Render and match one frame. Returns (frame, MatchResult), or (None, None) for a lost frame.
 
         predicted_um: (n,) or (n, 2) positions to search near first; by default (predict) the camera's
         memory of the run before this (trial, attempt) at the same frame, else of this run's last frame.
+        full_frame False: only the rows the matcher reads get their background (the returned frame is 0
+        elsewhere); the match is the same, bit for bit.
         """
         self.memory.begin(trial, attempt)
         if self.dropped(trial, frame_index, attempt):
             return None, None
-        img = self.frame(exposure_um, trial, frame_index, attempt)
+        rows = None if full_frame else self.matcher.rows_read((self.params.height_px, self.params.width_px))
+        img = self.frame(exposure_um, trial, frame_index, attempt, rows=rows)
         if predicted_um is None and self.predict:
             predicted_um = self.memory.prediction(frame_index)
         match = self.matcher.match(img, predicted_um)
