@@ -744,6 +744,7 @@ class Camera:
             rest = self.rest_px - self.rest_px[0] + self.template.rest_px(self.params.um_per_px)
             self.matcher = Matcher(self.params, rest, cut=self.template)
         self.memory = PositionMemory(self.n_stages)
+        self._last_faults = (None, None)
 
     @staticmethod
     def _key(trial, frame_index, attempt):
@@ -759,7 +760,10 @@ class Camera:
         return img
 
     def _faults(self, trial, frame_index, attempt):
-        return stream(self.seed, "camera-faults", *self._key(trial, frame_index, attempt)).random(2)
+        key = (self.seed,) + self._key(trial, frame_index, attempt)
+        if self._last_faults[0] != key:   # dropped() and occluded() of one frame draw the same stream
+            self._last_faults = (key, stream(self.seed, "camera-faults", *key[1:]).random(2))
+        return self._last_faults[1]
 
     def dropped(self, trial: int, frame_index: int, attempt: int = 1) -> bool:
         return bool(self._faults(trial, frame_index, attempt)[0] < self.params.drop_rate)
