@@ -699,8 +699,11 @@ class GraphRun:
         """A finished bag: rosbags' AnyReader opens it, and it holds the metrics of every trial."""
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
+
+        from .bag_yaml import libyaml_in_rosbags
         try:
-            with AnyReader([Path(self.bag_path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+            with libyaml_in_rosbags(), \
+                    AnyReader([Path(self.bag_path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
                 conns = [c for c in reader.connections if c.topic.endswith("ilc/metrics")]
                 metrics = sum(c.msgcount for c in conns)
                 # decoded only when the bag may hold a trial the driver lacks

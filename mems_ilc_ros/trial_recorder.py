@@ -20,6 +20,7 @@ import os
 import shutil
 import time
 import uuid
+from contextlib import nullcontext
 from io import BytesIO
 
 import yaml
@@ -31,7 +32,8 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.storage_mcap import Channel as McapChannel, write_channel, write_string
 from rosbags.typesys import Stores, get_typestore
 
-from . import diagnostics, wire
+from . import bag_yaml, diagnostics, wire
+from .bag_yaml import libyaml_in_rosbags
 from .node_common import ExperimentNode, run_node
 from .recording import TrialLedger, read_unfinished, unfinished_bag
 from .wire import format_keys
@@ -85,7 +87,17 @@ def rihs01_text(type_hash) -> str:
 class JazzyWriter(Writer):
     """rosbags' Writer with the metadata rosbag2 on Jazzy writes: ros_distro in metadata.yaml and in the
     MCAP file's rosbag2 metadata record, and topic_type_hash beside offered_qos_profiles in each MCAP
-    channel's metadata (rosbags 0.11.9 writes the hash only into metadata.yaml)."""
+    channel's metadata (rosbags 0.11.9 writes the hash only into metadata.yaml). Its YAML is libyaml's
+    (bag_yaml): the same text."""
+
+    fast_yaml = True
+
+    def _yaml(self):
+        return libyaml_in_rosbags() if self.fast_yaml else nullcontext()
+
+    def add_connection(self, *args, **kwargs):
+        with self._yaml():
+            return super().add_connection(*args, **kwargs)
 
     def open(self):
         super().open()
@@ -109,21 +121,17 @@ class JazzyWriter(Writer):
         storage.close = close_with_distro
 
     def close(self):
-        super().close()
+        with self._yaml():
+            super().close()
         self.metapath.write_text(_with_distro(self.metapath.read_text()))
 
 
-# libyaml's safe loader and dumper where PyYAML has them: the same text, about 7x faster (a bag's close
-# parses and writes its metadata twice, 0.3 s in pure Python, in the time a stopping recorder has)
-_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
-_YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
-
-
 def _with_distro(text: str) -> str:
-    """metadata.yaml's text (whole, or its rosbag2_bagfile_information block) with ros_distro set."""
-    doc = yaml.load(text, Loader=_YAML_LOADER)
+    """metadata.yaml's text (whole, or its rosbag2_bagfile_information block) with ros_distro set
+    (libyaml: a bag's close parses and writes its metadata twice, in the time a stopping recorder has)."""
+    doc = yaml.load(text, Loader=bag_yaml.LOADER)
     (doc.get("rosbag2_bagfile_information") or doc)["ros_distro"] = ROS_DISTRO
-    return yaml.dump(doc, Dumper=_YAML_DUMPER, sort_keys=False)
+    return yaml.dump(doc, Dumper=bag_yaml.DUMPER, sort_keys=False)
 
 
 class TrialRecorder(ExperimentNode):

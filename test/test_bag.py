@@ -144,3 +144,37 @@ def test_the_interlock_counts_in_the_summary_equal_the_bags(recorded):
     assert summary["trials"]
     for t in summary["trials"]:
         assert t["interlock_clipped"] == done[(t["trial"], t["attempts"])]
+
+
+def test_the_recorders_libyaml_writes_the_same_bag_as_ruamel(tmp_path):
+    """JazzyWriter with rosbags' YAML on libyaml (bag_yaml) against rosbags' own ruamel.yaml: the same files,
+    byte for byte, with every topic's QoS; and the same metadata read back."""
+    from rosbags.rosbag2 import Reader, StoragePlugin
+    from rosbags.typesys import Stores, get_typestore
+    from mems_ilc_ros import wire
+    from mems_ilc_ros.bag_yaml import libyaml_in_rosbags
+    from mems_ilc_ros.trial_recorder import JazzyWriter, bag_qos
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    files = {}
+    for fast in (True, False):
+        root = tmp_path / str(fast)
+        root.mkdir()
+        w = JazzyWriter(root / "bag", version=9, storage_plugin=StoragePlugin.MCAP)
+        w.fast_yaml = fast
+        w.open()
+        for i, (name, topic) in enumerate(sorted(wire.TOPICS.items())):
+            msgtype = topic.type.__module__.split(".")[0] + "/msg/" + topic.type.__name__
+            conn = w.add_connection("/" + name, msgtype, typestore=store,
+                                    offered_qos_profiles=[bag_qos(topic.qos)] * (1 + i % 2))
+            w.write(conn, 1_000_000_000 + i, bytes([i]) * 16)
+        w.close()
+        files[fast] = {p.name: p.read_bytes() for p in (root / "bag").iterdir()}
+    assert files[True].keys() == files[False].keys() and len(files[True]) == 2
+    for name in files[True]:
+        assert files[True][name] == files[False][name], name
+    metas = []
+    for ctx in (libyaml_in_rosbags, __import__("contextlib").nullcontext):
+        with ctx(), Reader(tmp_path / "True" / "bag") as r:
+            metas.append([(c.topic, c.msgtype, c.digest, c.ext.offered_qos_profiles) for c in r.connections])
+    assert metas[0] == metas[1] and len(metas[0]) == len(wire.TOPICS)
