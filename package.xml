@@ -34,6 +34,7 @@
   <exec_depend>python3-matplotlib</exec_depend>     <!-- report -->
   <exec_depend>python3-psutil</exec_depend>         <!-- soak: memory of the run -->
   <exec_depend>python3-rosbags-pip</exec_depend>    <!-- trial_recorder, report -->
+  <exec_depend>python3-ruamel.yaml</exec_depend>    <!-- bag_yaml: the YAML errors rosbags catches -->
   <exec_depend>python3-filterpy-pip</exec_depend>   <!-- bench: the filterpy baseline -->
   <!-- recording.py reads bags with mcap; rosdep has no key for mcap alone, and the pip package of
        mcap-ros2-support requires it (the tests use mcap_ros2 too) -->

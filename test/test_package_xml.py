@@ -22,6 +22,7 @@ KEYS = {
     "ament_index_python": "ament_index_python", "lifecycle_msgs": "lifecycle_msgs",
     "numpy": "python3-numpy", "scipy": "python3-scipy", "cv2": "python3-opencv", "yaml": "python3-yaml",
     "matplotlib": "python3-matplotlib", "psutil": "python3-psutil", "rosbags": "python3-rosbags-pip",
+    "ruamel": "python3-ruamel.yaml",
     "filterpy": "python3-filterpy-pip", "mcap": "mcap-ros2-support", "mcap_ros2": "mcap-ros2-support",
     "pytest": "python3-pytest", "catkin_pkg": "python3-catkin-pkg", "websockets": "python3-websockets",
 }
