@@ -158,3 +158,21 @@ def test_affine_beta_recovers_a_voltage_dependent_gain_error():
     assert err(res) < 0.5 * err(scalar)
     again = Estimator(p).run(u, y, res.beta, res.beta_slope, res.acc)  # carried to the next trial
     assert again.acc[0][0, 0, 0] > res.acc[0][0, 0, 0]
+
+
+@pytest.mark.parametrize("n", [1, 2, 21, 300, 1024])
+def test_the_frame_recursions_inverse_is_a_triangular_solves_bit_for_bit(n):
+    """FrameRecursion.inverse forms the products as substitution does: LAPACK's solve of L X = I, exactly."""
+    from scipy.linalg import solve_triangular
+    from mems_ilc_ros.core.estimator import FrameRecursion
+    rng = np.random.default_rng(n)
+    for backward in (False, True):
+        for c in (rng.uniform(0.05, 0.999, n), rng.uniform(-1.2, 1.2, n)):
+            L = np.eye(n)
+            if backward:
+                L[np.arange(n - 1), np.arange(1, n)] = -c[:-1]
+            else:
+                L[np.arange(1, n), np.arange(n - 1)] = -c[1:]
+            expect = solve_triangular(L, np.eye(n), lower=not backward)
+            got = FrameRecursion.inverse(c, backward)
+            assert np.array_equal(got, expect) and got.flags["F_CONTIGUOUS"] == expect.flags["F_CONTIGUOUS"]

@@ -137,12 +137,13 @@ def test_the_short_recursion_gives_lfilters_numbers_bit_for_bit():
 @pytest.mark.parametrize("over", [{"trials": 2}, {"trials": 1, "n_stages": 64}], ids=["D", "64 stages"])
 def test_a_run_of_short_trials_does_not_import_scipy_signal(over):
     """scipy.signal (and the scipy.stats it brings) is seconds of a cold start: experiment D does without it,
-    and so does an array of 64 stages (128 000 samples a trial: one numpy step of all stages at a time)."""
+    and so does an array of 64 stages (128 000 samples a trial: one numpy step of all stages at a time);
+    nor does the estimator import scipy.linalg (tens of ms inside trial 1) for its frame recursions."""
     import subprocess
     import sys
     code = ("import sys\nfrom mems_ilc_ros.core.params import load_experiment\n"
             "from mems_ilc_ros.core.runner import run_core\nfrom mems_ilc_ros.paper import config_dir\n"
             f"run_core(load_experiment(config_dir() + '/paper_d_sine4hz_kf_beta.yaml', {over!r}))\n"
-            "print(sorted(m for m in ('scipy.signal', 'scipy.stats') if m in sys.modules))\n")
+            "print(sorted(m for m in ('scipy.signal', 'scipy.stats', 'scipy.linalg') if m in sys.modules))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr

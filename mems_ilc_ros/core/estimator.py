@@ -98,14 +98,22 @@ class FrameRecursion:
         self.coef = np.asarray(coef, dtype=float)
         self.inv = None
         if 0 < self.n <= self.DENSE_MAX:
-            L = np.eye(self.n)
-            if self.n > 1:
-                if backward:
-                    L[np.arange(self.n - 1), np.arange(1, self.n)] = -self.coef[:-1]
-                else:
-                    L[np.arange(1, self.n), np.arange(self.n - 1)] = -self.coef[1:]
-            from scipy.linalg import solve_triangular
-            self.inv = solve_triangular(L, np.eye(self.n), lower=not backward)
+            self.inv = self.inverse(self.coef, backward)
+
+    @staticmethod
+    def inverse(coef: np.ndarray, backward: bool) -> np.ndarray:
+        """L^-1 of the unit bidiagonal L: forward, column j is 1, c_{j+1}, c_{j+1} c_{j+2}, ... from the
+        diagonal down; backward, c_{j-1}, c_{j-1} c_{j-2}, ... up. The products are formed in the order
+        substitution forms them, so the matrix is the same, bit for bit, as a triangular solve of L X = I;
+        and in the solve's (Fortran) order, which decides how BLAS forms the products with it."""
+        n = len(coef)
+        inv = np.eye(n, order="F")
+        for j in range(n):
+            if not backward:
+                inv[j + 1:, j] = np.cumprod(coef[j + 1:])
+            elif j:
+                inv[j - 1::-1, j] = np.cumprod(coef[j - 1::-1])
+        return inv
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """b: (g, n) -> x: (g, n)."""
