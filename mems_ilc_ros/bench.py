@@ -280,12 +280,16 @@ def bench_experiment_d(processes: bool):
 
 def bench_whole_process(repeat=3):
     """`mems-ilc run` of D from the command line to its exit, core and graph (recording), in turn; and
-    the graph's cold start: the process's start to ilc/start, imports included."""
+    the graph's cold start: the process's start to ilc/start, imports included. The package's bytecode
+    is compiled first, as an installed package has it (pip and colcon compile it): an editable checkout
+    run with PYTHONDONTWRITEBYTECODE would compile every module's source in every process."""
+    import compileall
     import json
     import subprocess
     import sys
     import tempfile
 
+    compileall.compile_dir(os.path.dirname(os.path.abspath(__file__)), quiet=1)
     walls, cold = {"core": [], "graph": [], "blas": []}, []
     with tempfile.TemporaryDirectory(prefix="mems_ilc_bench_") as tmp:
         for i in range(repeat):
@@ -306,8 +310,8 @@ def bench_whole_process(repeat=3):
             ("mems-ilc run D, whole process, graph recording the bag", t_graph, "s",
              f"graph/core {t_graph / t_core:.2f} {_goal(t_graph / t_core <= 1.5, '<= 1.5')}; best of {repeat}")]
     if all(c is not None for c in cold):
-        rows.append(("mems-ilc run D, graph: process start to ilc/start (cold start)", min(cold), "s",
-                     f"worst {max(cold):.2f} s {_goal(min(cold) < 1.0, '< 1 s')}"))
+        rows.append(("mems-ilc run D, graph: process start to ilc/start (cold start, bytecode compiled)", min(cold),
+                     "s", f"worst {max(cold):.2f} s {_goal(min(cold) < 1.0, '< 1 s')}"))
     return rows
 
 
