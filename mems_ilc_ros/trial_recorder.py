@@ -50,6 +50,9 @@ LEDGER_TOPICS = ("camera/measurement", "stage/ground_truth", "stage/applied_volt
                  "estimator/beta", "ilc/metrics")
 ANNOUNCE_AFTER = LEDGER_TOPICS  # every publisher of what a trial needs in the bag, matched
 KILLED = ".killed"  # an unfinished bag moved aside while its messages are taken over
+# without a feedforward that says the graph is matched (a run started by a client other than mems-ilc),
+# the announcement waits this long after the publishers appear, for the writers to match the readers
+ANNOUNCE_WAIT_S = 0.5
 INCOMPLETE_AFTER_S = 1.0  # a trial still short of messages this long after its metrics is reported incomplete
 
 
@@ -249,6 +252,8 @@ class TrialRecorder(ExperimentNode):
         def write(data: bytes):
             if self._writer is None:
                 return
+            if not self._announced and rel == "ilc/feedforward" and self._says_matched(data, cls):
+                self._announce()
             if self._file(conn, name, rel, cls, data, self.get_clock().now().nanoseconds) and rel in LEDGER_TOPICS:
                 self._confirm()
         return write
@@ -279,9 +284,8 @@ class TrialRecorder(ExperimentNode):
         if not self._announced:
             waited = now - self._started
             matched = all(self.count_publishers(t) > 0 for t in ANNOUNCE_AFTER)
-            if (matched and waited > 0.5) or waited > 5.0:
-                self._announced = True
-                self._publish_status("recording", [])
+            if (matched and waited > ANNOUNCE_WAIT_S) or waited > 5.0:
+                self._announce()
             return
         # a trial whose messages did not all reach the recorder (say, sent before it was matched)
         # never becomes complete: say so, and ilc_node plays it again
@@ -299,6 +303,20 @@ class TrialRecorder(ExperimentNode):
                                        f"bag: {missing}")
         if late:
             self._publish_status("incomplete", [], incomplete=late)
+
+    def _announce(self):
+        self._announced = True
+        self._publish_status("recording", [])
+
+    def _says_matched(self, data: bytes, cls) -> bool:
+        """A feedforward that says, tagged, that the run's driver saw every writer and reader of the graph
+        matched (this recorder's included) before it started the run (meta matched=1, as stage_node reads
+        it): from that trial on the recorder gets every message, with no ANNOUNCE_WAIT_S of its own."""
+        try:
+            meta, _u = wire.parse_series(deserialize_message(data, cls), key=self.key)
+        except (wire.AuthFailure, wire.WireError):
+            return False
+        return meta.get("matched") == "1"
 
     def _publish_status(self, message, keys, incomplete=()):
         self.pub_status.publish(wire.status_msg("trial_recorder", wire.WARN if incomplete else wire.OK, message, {

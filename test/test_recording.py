@@ -181,3 +181,39 @@ def test_the_recorder_reports_a_trial_whose_messages_never_all_arrived(tmp_path)
         ex.shutdown()
         rec.destroy_node()
         rclpy.try_shutdown(context=ctx)
+
+
+def test_a_feedforward_that_says_the_graph_is_matched_starts_the_recording_at_once(tmp_path, monkeypatch):
+    """The recorder announces itself (trial_recorder/status 'recording', which ilc_node needs before it
+    commits a trial) at a tagged feedforward with matched=1, the driver's word that every writer and reader
+    of the graph has matched; not at one without it, nor at one whose tag is forged."""
+    from rclpy.serialization import serialize_message
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from conftest import RosHarness, small_params
+    from mems_ilc_ros import trial_recorder
+    from mems_ilc_ros.trial_recorder import TrialRecorder
+
+    monkeypatch.setattr(trial_recorder, "ANNOUNCE_WAIT_S", 60.0)  # no announcement by the clock in this test
+    p = small_params()
+    p["trial_recorder"]["bag_path"] = str(tmp_path / "bag")
+    ros = RosHarness(tmp_path, p)
+    try:
+        rec = ros.add(TrialRecorder(context=ros.context))
+        got = []
+        ros.node("watch").create_subscription(DiagnosticStatus, "trial_recorder/status", got.append, wire.STATUS_QOS)
+        name = rec.resolve_topic_name("ilc/feedforward")
+        _conn, rel, cls = rec._conns[name]
+        feed = rec._writer_for(None, name, rel, cls)
+        meta = {"run": 1, "trial": 1, "attempt": 1, "t0_ns": 0, "rate_hz": 1000.0, "start": 0}
+        u = np.full((1, 10), 4.0)
+        for m in (wire.series_msg(meta, u, key=ros.key),                               # says nothing
+                  wire.series_msg(dict(meta, matched=1), u, key=b"x" * len(ros.key))):  # forged
+            feed(serialize_message(m))
+            ros.spin_until(lambda: False, 0.3)
+            assert not rec._announced and not any(g.message == "recording" for g in got)
+        feed(serialize_message(wire.series_msg(dict(meta, matched=1), u, key=ros.key)))
+        assert ros.spin_until(lambda: any(g.message == "recording" for g in got), 5.0)
+        assert rec.counts[name] == 3   # and every one of them is in the bag
+    finally:
+        ros.close()
