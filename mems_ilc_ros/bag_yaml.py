@@ -1,14 +1,18 @@
-"""rosbags' YAML on libyaml: the text ruamel.yaml's safe dumper gives, about 10x faster.
+"""rosbags' YAML on libyaml, about 10x faster than its ruamel.yaml.
 
 rosbags makes a new ruamel.yaml ``YAML(typ='safe')`` for every connection a writer adds (the QoS
 profiles of a channel, about 2 ms each: a recorder adds 18 inside its first trial) and for the
 metadata it writes at close and reads at open. Within :func:`libyaml_in_rosbags` it gets
 :class:`LibYAML` instead: PyYAML's libyaml loader and dumper with ruamel's safe defaults (sorted
-keys). The recorder's bags come out byte for byte the same (tested).
+keys). For what rosbags writes and reads here (ASCII names, integers, booleans, type hashes) that is
+ruamel's text and ruamel's documents, and the recorder's bags come out byte for byte the same
+(tested). It is not ruamel in general: floats, non-ASCII text and YAML 1.1 words such as ``yes`` are
+written or read otherwise, so it stays confined to rosbags' own calls.
 """
 from __future__ import annotations
 
 import importlib
+import threading
 from contextlib import contextmanager
 
 import yaml
@@ -40,15 +44,26 @@ class LibYAML:
         stream.write(yaml.dump(data, Dumper=DUMPER, sort_keys=True, default_flow_style=self.default_flow_style))
 
 
+_LOCK = threading.Lock()
+_IN_USE = {"depth": 0, "before": None}
+
+
 @contextmanager
 def libyaml_in_rosbags():
-    """rosbags' readers and writers use LibYAML inside this block (one thread: the block's own calls)."""
+    """rosbags' readers and writers use LibYAML while any such block runs (nested, or in several threads:
+    ruamel's YAML comes back when the last one ends)."""
     mods = [importlib.import_module(m) for m in _MODULES]
-    before = [m.YAML for m in mods]
-    for m in mods:
-        m.YAML = LibYAML
+    with _LOCK:
+        if _IN_USE["depth"] == 0:
+            _IN_USE["before"] = [m.YAML for m in mods]
+            for m in mods:
+                m.YAML = LibYAML
+        _IN_USE["depth"] += 1
     try:
         yield
     finally:
-        for m, b in zip(mods, before):
-            m.YAML = b
+        with _LOCK:
+            _IN_USE["depth"] -= 1
+            if _IN_USE["depth"] == 0:
+                for m, b in zip(mods, _IN_USE["before"]):
+                    m.YAML = b

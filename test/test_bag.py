@@ -178,3 +178,26 @@ def test_the_recorders_libyaml_writes_the_same_bag_as_ruamel(tmp_path):
         with ctx(), Reader(tmp_path / "True" / "bag") as r:
             metas.append([(c.topic, c.msgtype, c.digest, c.ext.offered_qos_profiles) for c in r.connections])
     assert metas[0] == metas[1] and len(metas[0]) == len(wire.TOPICS)
+
+
+def test_rosbags_gets_its_own_yaml_back_after_nested_and_overlapping_blocks():
+    import threading
+    import rosbags.rosbag2.writer as writer_mod
+    from mems_ilc_ros.bag_yaml import LibYAML, libyaml_in_rosbags
+    ruamel = writer_mod.YAML
+    inside, leave = threading.Event(), threading.Event()
+
+    def other_thread():
+        with libyaml_in_rosbags():
+            inside.set()
+            leave.wait(5)
+    t = threading.Thread(target=other_thread)
+    t.start()
+    inside.wait(5)
+    with pytest.raises(KeyError), libyaml_in_rosbags(), libyaml_in_rosbags():
+        assert writer_mod.YAML is LibYAML
+        raise KeyError
+    assert writer_mod.YAML is LibYAML   # the other thread's block still runs
+    leave.set()
+    t.join(5)
+    assert writer_mod.YAML is ruamel

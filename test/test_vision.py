@@ -278,3 +278,15 @@ def test_a_camera_rendering_only_the_rows_it_matches_in_measures_the_same(n):
                 assert (a[r0:r1] == b[r0:r1]).all()
             assert b.mean() < a.mean()   # the rest was not rendered
     assert min(seen.values()) > 0   # both ways of matching, and lost frames, were met
+
+
+def test_a_generator_holding_back_half_a_word_gets_the_whole_frame_and_goes_on_alike():
+    """advance() would drop the 32-bit draw PCG64 holds back: the camera then renders the whole background."""
+    cam = _camera(1)
+    rows = cam.matcher.rows_read((cam.params.height_px, cam.params.width_px))
+    a, b = stream(2, "t"), stream(2, "t")
+    a.random(dtype=np.float32), b.random(dtype=np.float32)   # one 32-bit half of a word used, the other held
+    fa = cam.renderer.render(np.full((1, 3), 20.0), a)[0]
+    fb = cam.renderer.render(np.full((1, 3), 20.0), b, rows=rows)[0]
+    assert np.array_equal(fa, fb)
+    assert a.integers(0, 2 ** 32, 4, dtype=np.uint32).tolist() == b.integers(0, 2 ** 32, 4, dtype=np.uint32).tolist()

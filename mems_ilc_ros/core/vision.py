@@ -151,7 +151,8 @@ def _random_bits(rng, count: int, dtype) -> np.ndarray:
 
 def _background_rows(rng, height: int, width: int, rows, lut) -> np.ndarray:
     """The background of a (height, width) frame in the row spans rows only, 0 elsewhere: the bytes that
-    _random_bits(rng, height * width) would give there, with rng left where that call leaves it."""
+    _random_bits(rng, height * width) would give there, with rng left where that call leaves it (for a
+    generator that holds back no 32-bit half of a word, which Renderer.render checks)."""
     frame = np.zeros((height, width), np.uint8)
     flat = frame.reshape(-1)
     bits, done = rng.bit_generator, 0      # 64-bit words of the stream used so far
@@ -277,7 +278,8 @@ class Renderer:
             # background: one byte per pixel through the quantile table of its (integer) grey level
             sigma = np.sqrt(p.read_noise_dn ** 2 + p.shot_noise_gain * p.background_dn)
             lut = _background_lut(p.background_dn, sigma)
-            if rows is None:
+            # advance() drops a 32-bit draw the generator holds back: then the whole frame, to leave rng alike
+            if rows is None or rng.bit_generator.state.get("has_uint32"):
                 frame = _random_bits(rng, p.height_px * p.width_px, np.uint8).reshape(p.height_px, p.width_px)
                 cv2.LUT(frame, lut, dst=frame)
             else:
