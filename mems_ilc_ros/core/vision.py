@@ -110,14 +110,13 @@ def _box_profiles_grid(first_col, rest, boxes_px, sigma_px, width):
     if width + 1 <= span:
         psi = _psi(z)
     else:
-        psi = np.maximum(z, 0.0, out=z)
         k0 = np.floor(e - _ERF_SATURATED_Z * s - edges[:, :1, None]).astype(np.int64) - 1
         k0 = np.clip(k0, 0, width + 1 - span)[..., None] + np.arange(span)   # (m, edges, M, span)
-        near = ((first_col[:, None, None, None] + k0) - rest[:, None, None, None]) - 0.5
-        near -= e[..., None]
-        near /= s
         k0 += (np.arange(m * n_edges * n_samples) * (width + 1)).reshape(m, n_edges, n_samples, 1)
-        psi.reshape(-1)[k0.reshape(-1)] = _psi_exact(near).reshape(-1)
+        k0 = k0.reshape(-1)
+        near = z.reshape(-1)[k0]          # the z within 9 sigma of each edge
+        psi = np.maximum(z, 0.0, out=z)
+        psi.reshape(-1)[k0] = _psi_exact(near)
     pa, pb = psi[:, 0::2], psi[:, 1::2]
     out = pa[..., 1:] - pa[..., :-1]
     out -= pb[..., 1:]
@@ -328,7 +327,7 @@ class Renderer:
                 c = c + np.sqrt(read2 + gain * np.maximum(c, 0)) * _normal_noise(rng, c.shape)
             frame[r0:r1, c0:c1] = cv2.convertScaleAbs(np.maximum(c, 0.0))
 
-    def _render_batched(self, frame, exposure_um, jitter, boxes, rng, group=16):
+    def _render_batched(self, frame, exposure_um, jitter, boxes, rng, group=32):
         """The same pixels, bit for bit, as _render_one_by_one for boxes that do not overlap: the profiles
         of every device in one evaluation, the patches in groups of devices padded to the largest box."""
         p = self.params
