@@ -82,17 +82,20 @@ def bench_arrays(sizes=SIZES):
         for a, b in zip(full, near):
             ok = a.accepted & b.accepted
             worst = max(worst, float(np.max(np.abs(a.x_um[ok] - b.x_um[ok]), initial=0.0)))
+        band = cam.matcher.rows_read((cam.params.height_px, cam.params.width_px))
         fns[n] = {"render": lambda r=cam.renderer, e=expo: r.render(e, stream(0, "bench")),
+                  "render_band": lambda r=cam.renderer, e=expo, b=band: r.render(e, stream(0, "bench"), rows=b),
                   "render_old": lambda r=one_by_one, e=expo: r.render(e, stream(0, "bench")),
                   "full": lambda m=cam.matcher, f=frames[0]: m.match(f),
                   "near": lambda m=cam.matcher, f=frames[0], p=preds[0]: m.match(f, p)}
     # every size and kind in turns: the linearity ratios compare figures taken side by side
     t = _best_side_by_side({(n, k): fn for n in sizes for k, fn in fns[n].items()}, repeat=15, number=2)
-    render, render_old = ({n: t[(n, k)] for n in sizes} for k in ("render", "render_old"))
+    render, render_old, band = ({n: t[(n, k)] for n in sizes} for k in ("render", "render_old", "render_band"))
     match_full, match_near = ({n: t[(n, k)] for n in sizes} for k in ("full", "near"))
     for n in sizes:
         rows.append((f"{n:3d} devices: rendering a noisy frame, all devices at once", render[n] * 1e3, "ms",
-                     f"device by device {render_old[n] * 1e3:.2f} ms: {render_old[n] / render[n]:.1f}x faster "
+                     f"device by device {render_old[n] * 1e3:.2f} ms: {render_old[n] / render[n]:.1f}x faster; "
+                     f"the matcher's rows only {band[n] * 1e3:.2f} ms "
                      + (_goal(render[n] <= 5e-3, "<= 5 ms at 64") if n == 64 else "")))
         rows.append((f"{n:3d} devices: matching near the prediction", match_near[n] * 1e3, "ms",
                      f"full window {match_full[n] * 1e3:.2f} ms: {match_full[n] / match_near[n]:.1f}x faster "
