@@ -92,6 +92,16 @@ def _box_profile(centres_px, a_px, b_px, sigma_px):
         (hi - a_px) / s) - _psi((lo - a_px) / s) - _psi((hi - b_px) / s) + _psi((lo - b_px) / s))
 
 
+def _box_profiles(centres_px, boxes, sigma_px) -> list:
+    """[_box_profile(centres_px, a, b, sigma_px) for a, b in boxes] for scalar edges, bit for bit, with the
+    antiderivative of every box evaluated in one call."""
+    lo = centres_px - 0.5
+    hi = centres_px + 0.5
+    s = sigma_px
+    p = _psi(np.stack([t for a, b in boxes for t in ((hi - a) / s, (lo - a) / s, (hi - b) / s, (lo - b) / s)]))
+    return [s * (p[i] - p[i + 1] - p[i + 2] + p[i + 3]) for i in range(0, 4 * len(boxes), 4)]
+
+
 def _box_profiles_grid(first_col, rest, boxes_px, sigma_px, width):
     """_box_profile of the columns first_col + k - rest (k = 0..width-1), for many devices, samples and boxes.
 
@@ -339,12 +349,16 @@ class Renderer:
         y_um = jitter[1]
         # rows relative to the rest position: the same for every device unless a box is cut by the frame
         if self._integer_rest:
-            offsets, which = np.unique(r0 - ry, return_inverse=True)
+            d = r0 - ry
+            # np.unique's (offsets, inverse), without its sort where every box has the same offset
+            offsets, which = (d[:1], np.zeros(len(d), np.int64)) if (d == d[0]).all() else \
+                np.unique(d, return_inverse=True)
             rows = offsets[:, None] + np.arange(h)
         else:
             rows, which = (r0[:, None] + np.arange(h)) - ry[:, None], np.arange(len(dev))
-        fy_paddle = _box_profile(rows, (y_um + paddle[2]) / upp, (y_um + paddle[3]) / upp, s)[which]
-        fy_hole = _box_profile(rows, (y_um + hole[2]) / upp, (y_um + hole[3]) / upp, s)[which]
+        y_boxes = [((y_um + paddle[2]) / upp, (y_um + paddle[3]) / upp),
+                   ((y_um + hole[2]) / upp, (y_um + hole[3]) / upp)]
+        fy_paddle, fy_hole = (f[which] for f in _box_profiles(rows, y_boxes, s))
         xs = exposure_um[dev] + jitter[0]          # (m, M)
 
         def fx_of(g0, g1):  # (g1 - g0, 2 boxes, w): the x profiles, paddle and hole, exposure-averaged
@@ -412,6 +426,8 @@ def _mean_over_samples(a, axis):
 
 def _overlapping(boxes) -> bool:
     """Whether any two boxes (device, r0, r1, c0, c1) share a pixel."""
+    if len(boxes) < 2:
+        return False
     _, r0, r1, c0, c1 = boxes.T
     ov = ((r0[:, None] < r1[None, :]) & (r0[None, :] < r1[:, None])
           & (c0[:, None] < c1[None, :]) & (c0[None, :] < c1[:, None]))
