@@ -136,8 +136,9 @@ class IlcNode(ExperimentNode):
     def _command(self, msg, now):
         """A tagged command of the run's driver: the cycle's answer goes out on ilc/status (reply = seq)."""
         v = wire.status_values(msg, key=self.key)
-        if v["command"] == "start" and v.get("matched") == "1":
-            self.graph_matched = True  # the driver saw every endpoint of the graph matched (graph.Driver)
+        if v["command"] == "start":
+            # this start's driver saw every endpoint of the graph matched (graph.Driver); a later start says anew
+            self.graph_matched = v.get("matched") == "1"
         event = {"start": tc.Start, "reset": tc.Reset}[v["command"]](now)
         for reply in self._do(self.cycle.handle(event)):
             self.pub["ilc/status"].publish(wire.status_msg("ilc_node", wire.OK if reply.success else wire.WARN,

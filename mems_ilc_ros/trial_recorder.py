@@ -20,6 +20,7 @@ import os
 import shutil
 import time
 import uuid
+from collections import Counter
 from contextlib import nullcontext
 from io import BytesIO
 
@@ -53,6 +54,7 @@ KILLED = ".killed"  # an unfinished bag moved aside while its messages are taken
 # without a feedforward that says the graph is matched (a run started by a client other than mems-ilc),
 # the announcement waits this long after the publishers appear, for the writers to match the readers
 ANNOUNCE_WAIT_S = 0.5
+ANNOUNCE_LATEST_S = 5.0  # and announces after this long in any case (a trial short of messages is played again)
 INCOMPLETE_AFTER_S = 1.0  # a trial still short of messages this long after its metrics is reported incomplete
 
 
@@ -153,6 +155,9 @@ class TrialRecorder(ExperimentNode):
         self._seen_metrics = set()
         self._dirty = False
         self._announced = False
+        self._run_matched = False   # a tagged feedforward said the run's graph was matched
+        self._ledger_subs = {}      # topic -> this recorder's reader of it (ANNOUNCE_AFTER)
+        self.malformed = Counter()  # topic -> messages that did not decode (not written)
         self._short_since = {}  # trial key -> when its metrics were found with messages missing
         self._writer = JazzyWriter(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()
@@ -168,8 +173,10 @@ class TrialRecorder(ExperimentNode):
             if killed:
                 self._write_recovered(recovered, killed)
             for name, (conn, topic, cls) in self._conns.items():
-                self.create_subscription(cls, topic, self._writer_for(conn, name, topic, cls), qos_of(topic), raw=True,
-                                         event_callbacks=wire.match_events(self, "sub"))
+                sub = self.create_subscription(cls, topic, self._writer_for(conn, name, topic, cls), qos_of(topic),
+                                               raw=True, event_callbacks=wire.match_events(self, "sub"))
+                if topic in ANNOUNCE_AFTER:
+                    self._ledger_subs[topic] = sub
             self.pub_status = diagnostics.watch(self, wire.publisher(self, "trial_recorder/status"))
             # announce (with what the bag holds) once the publishers of the trial data are matched, so
             # that a trial played after the announcement is recorded from its first message
@@ -218,9 +225,16 @@ class TrialRecorder(ExperimentNode):
         """Write one message; returns False for a copy of a trial's metrics already in the bag."""
         msg = None
         if rel in LEDGER_TOPICS:
-            msg = deserialize_message(bytes(raw), cls)
-            if rel == "ilc/metrics":
-                v = wire.status_values(msg)
+            try:
+                msg = deserialize_message(bytes(raw), cls)
+                v = wire.status_values(msg) if rel == "ilc/metrics" else None
+            except Exception:  # noqa: BLE001 - bytes from any peer: whatever fails to decode is not a trial's
+                self.malformed[name] += 1
+                if self.malformed[name] == 1:
+                    self.get_logger().warn(f"{name}: a message that does not decode as {ros_type_name(cls)}: "
+                                           "not written (counted in trial_recorder/status malformed_*)")
+                return False
+            if v is not None:
                 key = (v.get("run"), v.get("trial"), v.get("attempts"), v.get("record_frames"))
                 if key in self._seen_metrics:  # a latched copy re-delivered to a restarted recorder
                     return False
@@ -253,7 +267,9 @@ class TrialRecorder(ExperimentNode):
             if self._writer is None:
                 return
             if not self._announced and rel == "ilc/feedforward" and self._says_matched(data, cls):
-                self._announce()
+                self._run_matched = True
+                if self._readers_matched():
+                    self._announce()
             if self._file(conn, name, rel, cls, data, self.get_clock().now().nanoseconds) and rel in LEDGER_TOPICS:
                 self._confirm()
         return write
@@ -283,8 +299,10 @@ class TrialRecorder(ExperimentNode):
         now = time.monotonic()
         if not self._announced:
             waited = now - self._started
-            matched = all(self.count_publishers(t) > 0 for t in ANNOUNCE_AFTER)
-            if (matched and waited > ANNOUNCE_WAIT_S) or waited > 5.0:
+            if self._run_matched and self._readers_matched():
+                self._announce()
+            elif (all(self.count_publishers(t) > 0 for t in ANNOUNCE_AFTER) and waited > ANNOUNCE_WAIT_S) \
+                    or waited > ANNOUNCE_LATEST_S:
                 self._announce()
             return
         # a trial whose messages did not all reach the recorder (say, sent before it was matched)
@@ -310,20 +328,30 @@ class TrialRecorder(ExperimentNode):
 
     def _says_matched(self, data: bytes, cls) -> bool:
         """A feedforward that says, tagged, that the run's driver saw every writer and reader of the graph
-        matched (this recorder's included) before it started the run (meta matched=1, as stage_node reads
-        it): from that trial on the recorder gets every message, with no ANNOUNCE_WAIT_S of its own."""
+        matched before it started the run (meta matched=1, as stage_node reads it). With this recorder's own
+        readers matched too (a recorder restarted mid-run gets trial 1's latched copy, whose word was about
+        its predecessor), the recording starts at once, with no ANNOUNCE_WAIT_S."""
         try:
             meta, _u = wire.parse_series(deserialize_message(data, cls), key=self.key)
-        except (wire.AuthFailure, wire.WireError):
+        except Exception:  # noqa: BLE001 - bytes from any peer: what does not decode says nothing
             return False
         return meta.get("matched") == "1"
+
+    def _readers_matched(self) -> bool:
+        """Each reader of what a trial needs in the bag has matched every writer the graph shows (at least one)."""
+        for rel, sub in self._ledger_subs.items():
+            writers = self.count_publishers(sub.topic_name)
+            if writers == 0 or sub.get_publisher_count() < writers:
+                return False
+        return True
 
     def _publish_status(self, message, keys, incomplete=()):
         self.pub_status.publish(wire.status_msg("trial_recorder", wire.WARN if incomplete else wire.OK, message, {
             "path": self.path, "boot": self.boot, "ilc_metrics": len(self.ledger.complete),
             "messages": sum(self.counts.values()), "recorded": format_keys(keys),
             "complete": format_keys(self.ledger.complete) if message == "recording" else "",
-            "incomplete": format_keys(incomplete)}, key=self.key))
+            "incomplete": format_keys(incomplete),
+            **{f"malformed_{k.strip('/').replace('/', '_')}": n for k, n in self.malformed.items()}}, key=self.key))
 
     def close(self):
         """Write metadata.yaml and the MCAP summary; safe to call twice."""

@@ -451,3 +451,16 @@ def test_ilc_refuses_a_state_file_it_cannot_read_instead_of_guessing(tmp_path):
         with pytest.raises(ValueError, match="version 1.*move it away"):
             IlcNode(context=ros.context)
     assert json.loads(state.read_text())["version"] == 1  # left as it was
+
+
+def test_ilc_node_takes_the_graph_is_matched_from_each_start_anew(ros):
+    """matched=1 on trial 1's feedforward is the word of the start that began the run: a later start that
+    does not say it (a run begun by another driver, or after a reset) does not inherit it."""
+    from mems_ilc_ros.ilc_node import IlcNode
+    ilc = ros.add(IlcNode(context=ros.context))
+    said = []
+    for seq, values in enumerate(({"command": "start", "matched": 1}, {"command": "reset"}, {"command": "start"}), 1):
+        msg = wire.status_msg("mems_ilc_driver", wire.OK, values["command"], dict(values, seq=seq), key=ros.key)
+        ilc._command(msg, 0.0)
+        said.append(ilc.graph_matched)
+    assert said == [True, True, False]

@@ -183,37 +183,91 @@ def test_the_recorder_reports_a_trial_whose_messages_never_all_arrived(tmp_path)
         rclpy.try_shutdown(context=ctx)
 
 
-def test_a_feedforward_that_says_the_graph_is_matched_starts_the_recording_at_once(tmp_path, monkeypatch):
-    """The recorder announces itself (trial_recorder/status 'recording', which ilc_node needs before it
-    commits a trial) at a tagged feedforward with matched=1, the driver's word that every writer and reader
-    of the graph has matched; not at one without it, nor at one whose tag is forged."""
-    from rclpy.serialization import serialize_message
+def _recorder_bench(tmp_path, monkeypatch):
+    """A recorder that announces itself only at the run's word (no clock), a reader of its status, and its
+    raw writer of ilc/feedforward."""
     from diagnostic_msgs.msg import DiagnosticStatus
 
     from conftest import RosHarness, small_params
     from mems_ilc_ros import trial_recorder
-    from mems_ilc_ros.trial_recorder import TrialRecorder
 
-    monkeypatch.setattr(trial_recorder, "ANNOUNCE_WAIT_S", 60.0)  # no announcement by the clock in this test
+    monkeypatch.setattr(trial_recorder, "ANNOUNCE_WAIT_S", 60.0)
+    monkeypatch.setattr(trial_recorder, "ANNOUNCE_LATEST_S", 60.0)
     p = small_params()
     p["trial_recorder"]["bag_path"] = str(tmp_path / "bag")
     ros = RosHarness(tmp_path, p)
+    rec = ros.add(trial_recorder.TrialRecorder(context=ros.context))
+    got = []
+    ros.node("watch").create_subscription(DiagnosticStatus, "trial_recorder/status", got.append, wire.STATUS_QOS)
+    name = rec.resolve_topic_name("ilc/feedforward")
+    _conn, rel, cls = rec._conns[name]
+    return ros, rec, got, name, rec._writer_for(None, name, rel, cls)
+
+
+def _writers_of_a_trials_data(ros):
+    from mems_ilc_ros import trial_recorder
+    peer = ros.node("peer")
+    return [wire.publisher(peer, t) for t in trial_recorder.ANNOUNCE_AFTER]
+
+
+def _ff(ros, matched=None, key=None):
+    from rclpy.serialization import serialize_message
+    meta = {"run": 1, "trial": 1, "attempt": 1, "t0_ns": 0, "rate_hz": 1000.0, "start": 0}
+    if matched:
+        meta["matched"] = 1
+    return serialize_message(wire.series_msg(meta, np.full((1, 10), 4.0), key=key or ros.key))
+
+
+def test_a_feedforward_that_says_the_graph_is_matched_starts_the_recording_at_once(tmp_path, monkeypatch):
+    """The recorder announces itself (trial_recorder/status 'recording', which ilc_node needs before it
+    commits a trial) at a tagged feedforward with matched=1, the driver's word that every writer and reader
+    of the graph has matched; not at one without it, nor at one whose tag is forged."""
+    ros, rec, got, name, feed = _recorder_bench(tmp_path, monkeypatch)
     try:
-        rec = ros.add(TrialRecorder(context=ros.context))
-        got = []
-        ros.node("watch").create_subscription(DiagnosticStatus, "trial_recorder/status", got.append, wire.STATUS_QOS)
-        name = rec.resolve_topic_name("ilc/feedforward")
-        _conn, rel, cls = rec._conns[name]
-        feed = rec._writer_for(None, name, rel, cls)
-        meta = {"run": 1, "trial": 1, "attempt": 1, "t0_ns": 0, "rate_hz": 1000.0, "start": 0}
-        u = np.full((1, 10), 4.0)
-        for m in (wire.series_msg(meta, u, key=ros.key),                               # says nothing
-                  wire.series_msg(dict(meta, matched=1), u, key=b"x" * len(ros.key))):  # forged
-            feed(serialize_message(m))
+        _writers_of_a_trials_data(ros)
+        assert ros.spin_until(rec._readers_matched, 5.0)
+        for data in (_ff(ros), _ff(ros, matched=True, key=b"x" * len(ros.key))):   # says nothing; forged
+            feed(data)
             ros.spin_until(lambda: False, 0.3)
             assert not rec._announced and not any(g.message == "recording" for g in got)
-        feed(serialize_message(wire.series_msg(dict(meta, matched=1), u, key=ros.key)))
+        feed(_ff(ros, matched=True))
+        assert rec._announced   # at once, in the same callback
         assert ros.spin_until(lambda: any(g.message == "recording" for g in got), 5.0)
         assert rec.counts[name] == 3   # and every one of them is in the bag
+    finally:
+        ros.close()
+
+
+def test_the_run_s_word_waits_for_the_recorder_s_own_readers(tmp_path, monkeypatch):
+    """A recorder restarted mid-run gets trial 1's latched feedforward, whose matched=1 was about its
+    predecessor: it announces once its own readers of a trial's data have matched their writers."""
+    ros, rec, got, _name, feed = _recorder_bench(tmp_path, monkeypatch)
+    try:
+        feed(_ff(ros, matched=True))
+        ros.spin_until(lambda: False, 0.3)
+        assert not rec._announced
+        _writers_of_a_trials_data(ros)
+        assert ros.spin_until(lambda: any(g.message == "recording" for g in got), 5.0)
+    finally:
+        ros.close()
+
+
+def test_a_message_that_does_not_decode_is_counted_not_written_and_the_recorder_goes_on(tmp_path, monkeypatch):
+    """Raw bytes from any peer: garbage on a topic the ledger decodes is refused (counted, in the status),
+    where it would have ended the recorder."""
+    ros, rec, got, _name, feed = _recorder_bench(tmp_path, monkeypatch)
+    try:
+        name = rec.resolve_topic_name("camera/measurement")
+        conn, rel, cls = rec._conns[name]
+        write = rec._writer_for(conn, name, rel, cls)
+        for junk in (b"", b"\x00\x01\x00\x00garbage", bytes(7)):
+            write(junk)
+        assert rec.malformed[name] == 3 and rec.counts[name] == 0
+        _writers_of_a_trials_data(ros)
+        assert ros.spin_until(rec._readers_matched, 5.0)
+        feed(_ff(ros, matched=True))   # the recorder still works
+        assert ros.spin_until(lambda: any(g.message == "recording" for g in got), 5.0)
+        v = wire.status_values([g for g in got if g.message == "recording"][0])
+        assert v["malformed_camera_measurement"] == "3"
     finally:
         ros.close()

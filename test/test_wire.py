@@ -41,6 +41,17 @@ def test_every_codec_round_trips_and_refuses_a_changed_or_missing_tag():
         wire.status_values(st, key=KEY)
 
 
+def test_a_tag_of_other_characters_is_refused_not_an_error():
+    """A peer's 32 characters that are not ASCII (compare_digest would raise TypeError): a wrong tag."""
+    u = np.zeros((1, 3))
+    msg = wire.series_msg({"run": 1, "trial": 1}, u, key=KEY)
+    label = msg.layout.dim[0].label
+    msg.layout.dim[0].label = label[:label.index(f"{wire.MAC}=") + len(wire.MAC) + 1] + "\u00e9" * auth.TAG_HEX
+    assert not auth.verify(KEY, "\u00e9" * auth.TAG_HEX, "x")
+    with pytest.raises(wire.AuthFailure, match="wrong tag"):
+        wire.parse_series(msg, key=KEY)
+
+
 def test_beta_flags_and_metrics_travel_as_values():
     meta, beta, correction, clamped = wire.parse_beta(wire.beta_msg({"run": 1, "trial": 1}, [0.9, 1.1], True,
                                                                     [True, False]))

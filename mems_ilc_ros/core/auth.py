@@ -74,6 +74,6 @@ def tag(key: bytes, *parts) -> str:
 
 def verify(key: bytes, tag_hex: str | None, *parts) -> bool:
     """True when tag_hex is the tag of parts under key (constant-time compare)."""
-    if not tag_hex or len(tag_hex) != TAG_HEX:
+    if not tag_hex or len(tag_hex) != TAG_HEX or not tag_hex.isascii():  # compare_digest takes ASCII text only
         return False
     return hmac.compare_digest(_digest(key, parts), tag_hex)
