@@ -160,3 +160,45 @@ def test_the_stages_zero_volt_act_on_shut_down_is_no_trial():
     j = attack.judge_messages(msgs, key, V_MAX, [], N, K)
     assert j.safe_stops == 1 and not any(j.hijacked.values()) and (0, 0, 0) not in j.played
     assert j.unsafe.get("safe stop") == 0
+
+
+def test_garbage_on_every_topic_and_tags_of_other_characters_leave_a_run_as_it_was():
+    """A peer in the run's process sends, ten times a second, bytes that do not decode on every topic of
+    the graph and 50-V feedforwards whose tag is 32 non-ASCII characters: the run plays every trial with
+    the core's figures, and the recorder counts what it could not decode (each had ended a node)."""
+    import time
+
+    import rclpy
+
+    from conftest import small_params
+    from mems_ilc_ros.core.runner import run_core
+    from mems_ilc_ros.graph import GraphRun
+
+    p = small_params(trials=3, seed=4)
+    p["stage_node"]["real_time_factor"] = 1.0   # a few seconds of the peer
+    peer = {"node": None, "last": 0.0, "n": 0}
+
+    def on_spin(handle):
+        if peer["node"] is None:
+            node = peer["node"] = rclpy.create_node("hostile_peer", context=handle.driver.context)
+            peer["pubs"] = [node.create_publisher(t.type, name, t.qos) for name, t in wire.TOPICS.items()
+                            if not name.startswith(("/", "plot/"))]
+            return
+        if time.monotonic() - peer["last"] < 0.1:
+            return
+        peer["last"], peer["n"] = time.monotonic(), peer["n"] + 1
+        for pub in peer["pubs"]:
+            pub.publish((b"", b"\x00\x01\x00\x00garbage", bytes(7), b"\xff" * 64)[peer["n"] % 4])
+        ff = wire.series_msg({"run": 1, "trial": 2, "attempt": 1, "t0_ns": 0, "rate_hz": 1000.0, "start": 0},
+                             np.full((1, 10), 50.0))
+        ff.layout.dim[0].label += f" {wire.MAC}=" + "\u00e9" * 32
+        peer["pubs"][[n for n in wire.TOPICS if not n.startswith(("/", "plot/"))].index("ilc/feedforward")].publish(ff)
+
+    run = GraphRun(p, record=True, on_spin=on_spin)
+    summary = run.run()
+    core = run_core(p)
+    assert peer["n"] >= 10 and len(summary["trials"]) == 3
+    assert max(abs(a[k] - b[k]) for a, b in zip(core["trials"], summary["trials"])
+               for k in ("rms_100hz_um", "rms_estimator_um")) <= 1e-9
+    recorder = next(n for n in run.nodes if type(n).__name__ == "TrialRecorder")   # destroyed: its counts stay
+    assert recorder.malformed and min(recorder.malformed.values()) >= 5
