@@ -156,8 +156,8 @@ class TrialRecorder(ExperimentNode):
         self._dirty = False
         self._announced = False
         self._run_matched = False   # a tagged feedforward said the run's graph was matched
-        self._ledger_subs = {}      # topic -> this recorder's reader of it (ANNOUNCE_AFTER)
-        self.malformed = Counter()  # topic -> messages that did not decode (not written)
+        self._ledger_readers = []   # this recorder's readers of ANNOUNCE_AFTER
+        self.refused = Counter()    # messages not written, by why and topic (malformed_<topic>), as other nodes count
         self._short_since = {}  # trial key -> when its metrics were found with messages missing
         self._writer = JazzyWriter(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()
@@ -176,7 +176,7 @@ class TrialRecorder(ExperimentNode):
                 sub = self.create_subscription(cls, topic, self._writer_for(conn, name, topic, cls), qos_of(topic),
                                                raw=True, event_callbacks=wire.match_events(self, "sub"))
                 if topic in ANNOUNCE_AFTER:
-                    self._ledger_subs[topic] = sub
+                    self._ledger_readers.append(sub)
             self.pub_status = diagnostics.watch(self, wire.publisher(self, "trial_recorder/status"))
             # announce (with what the bag holds) once the publishers of the trial data are matched, so
             # that a trial played after the announcement is recorded from its first message
@@ -229,10 +229,10 @@ class TrialRecorder(ExperimentNode):
                 msg = deserialize_message(bytes(raw), cls)
                 v = wire.status_values(msg) if rel == "ilc/metrics" else None
             except Exception:  # noqa: BLE001 - bytes from any peer: whatever fails to decode is not a trial's
-                self.malformed[name] += 1
-                if self.malformed[name] == 1:
+                self.refused[f"malformed_{rel}"] += 1
+                if self.refused[f"malformed_{rel}"] == 1:
                     self.get_logger().warn(f"{name}: a message that does not decode as {ros_type_name(cls)}: "
-                                           "not written (counted in trial_recorder/status malformed_*)")
+                                           "not written (counted in trial_recorder/status refused_malformed_*)")
                 return False
             if v is not None:
                 key = (v.get("run"), v.get("trial"), v.get("attempts"), v.get("record_frames"))
@@ -339,7 +339,7 @@ class TrialRecorder(ExperimentNode):
 
     def _readers_matched(self) -> bool:
         """Each reader of what a trial needs in the bag has matched every writer the graph shows (at least one)."""
-        for rel, sub in self._ledger_subs.items():
+        for sub in self._ledger_readers:
             writers = self.count_publishers(sub.topic_name)
             if writers == 0 or sub.get_publisher_count() < writers:
                 return False
@@ -351,7 +351,7 @@ class TrialRecorder(ExperimentNode):
             "messages": sum(self.counts.values()), "recorded": format_keys(keys),
             "complete": format_keys(self.ledger.complete) if message == "recording" else "",
             "incomplete": format_keys(incomplete),
-            **{f"malformed_{k.strip('/').replace('/', '_')}": n for k, n in self.malformed.items()}}, key=self.key))
+            **{f"refused_{k}": n for k, n in sorted(self.refused.items())}}, key=self.key))
 
     def close(self):
         """Write metadata.yaml and the MCAP summary; safe to call twice."""

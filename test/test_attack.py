@@ -201,4 +201,4 @@ def test_garbage_on_every_topic_and_tags_of_other_characters_leave_a_run_as_it_w
     assert max(abs(a[k] - b[k]) for a, b in zip(core["trials"], summary["trials"])
                for k in ("rms_100hz_um", "rms_estimator_um")) <= 1e-9
     recorder = next(n for n in run.nodes if type(n).__name__ == "TrialRecorder")   # destroyed: its counts stay
-    assert recorder.malformed and min(recorder.malformed.values()) >= 5
+    assert len(recorder.refused) == 6 and min(recorder.refused.values()) >= 5   # each topic its ledger decodes

@@ -262,12 +262,12 @@ def test_a_message_that_does_not_decode_is_counted_not_written_and_the_recorder_
         write = rec._writer_for(conn, name, rel, cls)
         for junk in (b"", b"\x00\x01\x00\x00garbage", bytes(7)):
             write(junk)
-        assert rec.malformed[name] == 3 and rec.counts[name] == 0
+        assert rec.refused["malformed_camera/measurement"] == 3 and rec.counts[name] == 0
         _writers_of_a_trials_data(ros)
         assert ros.spin_until(rec._readers_matched, 5.0)
         feed(_ff(ros, matched=True))   # the recorder still works
         assert ros.spin_until(lambda: any(g.message == "recording" for g in got), 5.0)
         v = wire.status_values([g for g in got if g.message == "recording"][0])
-        assert v["malformed_camera_measurement"] == "3"
+        assert v["refused_malformed_camera/measurement"] == "3"
     finally:
         ros.close()
