@@ -85,16 +85,12 @@ def _psi(z):
 
 def _box_profile(centres_px, a_px, b_px, sigma_px):
     """Box [a, b] blurred by a Gaussian and integrated over each unit pixel: values in [0, 1]."""
-    lo = centres_px - 0.5
-    hi = centres_px + 0.5
-    s = sigma_px
-    return s * (_psi(
-        (hi - a_px) / s) - _psi((lo - a_px) / s) - _psi((hi - b_px) / s) + _psi((lo - b_px) / s))
+    return _box_profiles(centres_px, [(a_px, b_px)], sigma_px)[0]
 
 
 def _box_profiles(centres_px, boxes, sigma_px) -> list:
-    """[_box_profile(centres_px, a, b, sigma_px) for a, b in boxes] for scalar edges, bit for bit, with the
-    antiderivative of every box evaluated in one call."""
+    """_box_profile of each box [a, b] of boxes (edges that broadcast with centres_px to one shape for all),
+    with the antiderivative of every box evaluated in one call."""
     lo = centres_px - 0.5
     hi = centres_px + 0.5
     s = sigma_px
