@@ -222,27 +222,26 @@ class TrialRecorder(ExperimentNode):
 
     # ---- writing
     def _file(self, conn, name, rel, cls, raw, t_ns):
-        """Write one message; returns False for a copy of a trial's metrics already in the bag."""
-        msg = None
-        if rel in LEDGER_TOPICS:
-            try:
-                msg = deserialize_message(bytes(raw), cls)
-                v = wire.status_values(msg) if rel == "ilc/metrics" else None
-            except Exception:  # noqa: BLE001 - bytes from any peer: whatever fails to decode is not a trial's
-                self.refused[f"malformed_{rel}"] += 1
-                if self.refused[f"malformed_{rel}"] == 1:
-                    self.get_logger().warn(f"{name}: a message that does not decode as {ros_type_name(cls)}: "
-                                           "not written (counted in trial_recorder/status refused_malformed_*)")
+        """Write one message; returns False for bytes that are no message of the topic's type (every reader
+        of the bag would fail on them) and for a copy of a trial's metrics already in the bag."""
+        try:
+            msg = deserialize_message(bytes(raw), cls)
+            v = wire.status_values(msg) if rel == "ilc/metrics" else None
+        except Exception:  # noqa: BLE001 - bytes from any peer: whatever fails to decode is not written
+            self.refused[f"malformed_{rel}"] += 1
+            if self.refused[f"malformed_{rel}"] == 1:
+                self.get_logger().warn(f"{name}: a message that does not decode as {ros_type_name(cls)}: "
+                                       "not written (counted in trial_recorder/status refused_malformed_*)")
+            return False
+        if v is not None:
+            key = (v.get("run"), v.get("trial"), v.get("attempts"), v.get("record_frames"))
+            if key in self._seen_metrics:  # a latched copy re-delivered to a restarted recorder
                 return False
-            if v is not None:
-                key = (v.get("run"), v.get("trial"), v.get("attempts"), v.get("record_frames"))
-                if key in self._seen_metrics:  # a latched copy re-delivered to a restarted recorder
-                    return False
-                self._seen_metrics.add(key)
+            self._seen_metrics.add(key)
         self._writer.write(self._connection(name, rel, cls), t_ns, raw)
         self.counts[name] += 1
         self._dirty = True
-        if msg is not None:
+        if rel in LEDGER_TOPICS:
             self.ledger.add(rel, msg)
         return True
 

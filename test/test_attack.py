@@ -162,10 +162,11 @@ def test_the_stages_zero_volt_act_on_shut_down_is_no_trial():
     assert j.unsafe.get("safe stop") == 0
 
 
-def test_garbage_on_every_topic_and_tags_of_other_characters_leave_a_run_as_it_was():
+def test_garbage_on_every_topic_and_tags_of_other_characters_leave_a_run_as_it_was(tmp_path):
     """A peer in the run's process sends, ten times a second, bytes that do not decode on every topic of
     the graph and 50-V feedforwards whose tag is 32 non-ASCII characters: the run plays every trial with
-    the core's figures, and the recorder counts what it could not decode (each had ended a node)."""
+    the core's figures, and the recorder counts what it could not decode on each topic it records and
+    keeps it out of the bag, which every message of reads back (each had ended a node, or the bag)."""
     import time
 
     import rclpy
@@ -194,11 +195,24 @@ def test_garbage_on_every_topic_and_tags_of_other_characters_leave_a_run_as_it_w
         ff.layout.dim[0].label += f" {wire.MAC}=" + "\u00e9" * 32
         peer["pubs"][[n for n in wire.TOPICS if not n.startswith(("/", "plot/"))].index("ilc/feedforward")].publish(ff)
 
-    run = GraphRun(p, record=True, on_spin=on_spin)
-    summary = run.run()
+    run = GraphRun(p, record=True, on_spin=on_spin, run_dir=str(tmp_path / "run"))
+    try:
+        summary = run.run()
+    finally:
+        if peer["node"] is not None:   # its latched samples would reach the next graph on this domain
+            peer["node"].destroy_node()
     core = run_core(p)
     assert peer["n"] >= 10 and len(summary["trials"]) == 3
     assert max(abs(a[k] - b[k]) for a, b in zip(core["trials"], summary["trials"])
                for k in ("rms_100hz_um", "rms_estimator_um")) <= 1e-9
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+    from mems_ilc_ros import trial_recorder
+
     recorder = next(n for n in run.nodes if type(n).__name__ == "TrialRecorder")   # destroyed: its counts stay
-    assert len(recorder.refused) == 6 and min(recorder.refused.values()) >= 5   # each topic its ledger decodes
+    sent_to = {name for name in wire.TOPICS if not name.startswith(("/", "plot/"))}
+    assert set(recorder.refused) == {f"malformed_{t}" for t, _cls, _qos in trial_recorder.TOPICS if t in sent_to}
+    assert min(recorder.refused.values()) >= 5
+    with AnyReader([tmp_path / "run" / "bag"], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        decoded = sum(1 for c, _t, raw in reader.messages() if reader.deserialize(raw, c.msgtype) is not None)
+    assert decoded == sum(recorder.counts.values()) > 0
