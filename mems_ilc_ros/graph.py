@@ -27,7 +27,7 @@ from . import launch_file, wire
 from .core.auth import create_key_file, load_key
 from .core.params import GRAPH_NODES, NODES
 from .wire import summary_from_metrics
-from .node_common import EXECUTORS, PARENT_PID_ENV, make_executor
+from .node_common import EXECUTORS, PARENT_PID_ENV, SliceSpinner, make_executor
 
 DISCOVERY_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 PEERS_ENV = "ROS_STATIC_PEERS"
@@ -272,6 +272,9 @@ class Driver(Node):
 
 LONG_TRIAL_S = 30.0      # trials at least this long report their progress while they play ...
 PROGRESS_EVERY_S = 5.0   # ... every this many wall seconds
+# the trials spin in slices of this many wall seconds (node_common.SliceSpinner): the driver's checks (a
+# signal, a node gone, a stall, the end, an on_spin hook) run between slices, about this late at most
+PLAY_SLICE_S = 0.005
 
 
 def _progress_printer(driver, progress):
@@ -511,8 +514,12 @@ class GraphRun:
         stall = 3 * self.ip["wait_timeout_s"] + self.ip["duration_s"] + 30.0
         self.driver.last_progress = self._shown = time.monotonic()
         self._shown_at = None
-        while not self.driver.finished():
-            self._step(stall)
+        self._slices = SliceSpinner(self.driver, self.executor, PLAY_SLICE_S)
+        try:
+            while not self.driver.finished():
+                self._step(stall)
+        finally:
+            self._slices.destroy()
         if self.record:  # the bag holds every trial before the graph goes down
             if not self._catch_up(10.0):
                 raise GraphError(f"trial_recorder wrote {self.driver.recorded_metrics} of "
@@ -523,7 +530,7 @@ class GraphRun:
         d = self.driver
         if self.stop.signum:
             raise GraphInterrupted(self.stop.signum, self.summary())
-        self.executor.spin_once(timeout_sec=0.05)
+        self._slices.spin()  # every callback of a slice, then the checks below
         if self.on_spin:
             self.on_spin(self.handle)
         self._check_children()

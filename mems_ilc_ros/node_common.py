@@ -254,6 +254,36 @@ def make_executor(context=None, kind: str = EXECUTORS[0]):
     return SingleThreadedExecutor(context=context)
 
 
+class SliceSpinner:
+    """Spins an executor in slices of about period_s (seconds): every callback that comes ready within a
+    slice in one call into the executor, where spin_once takes one callback per call and a loop around it
+    pays the call, and its own checks, once per message. A steady timer of node ends each slice by
+    completing the slice's Future: rclpy's EventsExecutor (7.1) given only a timeout does not return while
+    callbacks keep coming. Each slice has a new Future, since the executors add a done-callback to it."""
+
+    def __init__(self, node, executor, period_s: float):
+        from rclpy.clock import Clock, ClockType
+        self.node, self.executor, self.period_s = node, executor, period_s
+        self._future = None
+        self._timer = node.create_timer(period_s, self._end, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _end(self):
+        if self._future is not None and not self._future.done():
+            self._future.set_result(True)
+
+    def spin(self):
+        """One slice: returns about period_s later (later by the callback then running)."""
+        from rclpy.task import Future
+        self._future = Future()
+        try:
+            self.executor.spin_until_future_complete(self._future, timeout_sec=2 * self.period_s)
+        finally:
+            self._future = None
+
+    def destroy(self):
+        self.node.destroy_timer(self._timer)
+
+
 def _spin(node, stop: _Stop, parent: int | None):
     """Spin until a signal, rclpy shutdown, or (parent set) the parent process is gone."""
     # a node process spins on SingleThreadedExecutor: on EventsExecutor, trial 1 of a --processes run

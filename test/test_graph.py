@@ -190,3 +190,53 @@ def test_endpoints_still_unmatched_after_the_bound_start_the_run_without_matched
     assert len(summary["trials"]) == 2 and any("unmatched after 0 s" in n or "unmatched after 1 s" in n
                                                for n in run.driver.notes)
     assert summary["wall_s"]["to_first_play"] > 0.25  # the stage's own 0.3 s wait, without matched=1
+
+
+@pytest.mark.parametrize("kind", ["events", "single"])
+def test_a_slice_of_spinning_ends_while_callbacks_keep_coming(kind):
+    """SliceSpinner runs many callbacks in one call and returns after about its period even when the
+    executor is never idle (rclpy's EventsExecutor, given only a timeout, would spin on)."""
+    import threading
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+    from mems_ilc_ros.node_common import SliceSpinner, make_executor
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        node = rclpy.create_node("slice_test", context=ctx)
+        executor = make_executor(ctx, kind)
+        executor.add_node(node)
+        from std_msgs.msg import Empty
+        ticks = []
+        pub = node.create_publisher(Empty, "slice_test", 10)
+
+        def echo(_msg):   # each message sends the next: always something to do
+            ticks.append(time.monotonic())
+            pub.publish(Empty())
+        node.create_subscription(Empty, "slice_test", echo, 10)
+        end = time.monotonic() + 5.0
+        while pub.get_subscription_count() < 1 and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.01)
+        pub.publish(Empty())
+        slices = SliceSpinner(node, executor, 0.02)
+        done = []
+
+        def five():
+            for _ in range(5):
+                slices.spin()
+            done.append(time.monotonic())
+        t0 = time.monotonic()
+        worker = threading.Thread(target=five, daemon=True)
+        worker.start()
+        worker.join(5.0)
+        assert done, "5 slices of 20 ms did not end within 5 s"
+        assert done[0] - t0 < 1.0, f"5 slices of 20 ms took {done[0] - t0:.2f} s"
+        slices.destroy()
+        assert len(ticks) > 10     # many callbacks per call, not one
+        executor.shutdown()
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
