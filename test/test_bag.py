@@ -10,7 +10,7 @@ from collections import Counter
 import pytest
 
 from conftest import small_params
-from mems_ilc_ros.core.rates import Rates
+from mems_ilc_ros.core.rates import Rates, tick_steps
 from mems_ilc_ros.graph import run_graph
 from mems_ilc_ros.bag import read_bag, summary_from_bag
 from mems_ilc_ros.report import report
@@ -29,7 +29,7 @@ def _expected_counts(p):
     ip = p["ilc_node"]
     rates = Rates.from_params(ip)
     trials = ip["trials"]
-    ticks = -(-rates.steps // int(round(p["stage_node"]["tick_s"] * ip["control_rate_hz"])))
+    ticks = -(-rates.steps // tick_steps(dict(p["stage_node"], control_rate_hz=ip["control_rate_hz"]), rates))
     return {"/ilc/feedforward": trials, "/ilc/reference": 1, "/stage/applied_voltage": trials * ticks,
             "/stage/ground_truth": trials * ticks, "/camera/measurement": trials * len(rates.frame_steps),
             "/stage/camera_trigger": trials * len(rates.frame_steps), "/sim/exposure": trials * len(rates.frame_steps),

@@ -16,7 +16,7 @@ import pytest
 
 from conftest import small_params
 from mems_ilc_ros import live
-from mems_ilc_ros.core.rates import Rates
+from mems_ilc_ros.core.rates import Rates, tick_steps
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
@@ -140,7 +140,9 @@ def test_a_foxglove_client_gets_every_channel_and_decodes_it_against_its_schema(
             validate(msg, schema, topic)
             decoded[topic].append(msg)
     rates = Rates.from_params(p["ilc_node"])
-    ticks = -(-rates.steps // int(round(p["stage_node"]["tick_s"] * p["ilc_node"]["control_rate_hz"])))
+    # the live view reads camera/image_raw, so the stage ticks at tick_s (one frame a tick)
+    ticks = -(-rates.steps // tick_steps(dict(p["stage_node"], control_rate_hz=p["ilc_node"]["control_rate_hz"]),
+                                         rates, images=True))
     n_frames = len(rates.frame_steps)
     assert len(decoded["/live/reference"]) == len(decoded["/live/estimate"]) == TRIALS
     assert len(decoded["/live/output"]) == len(decoded["/live/error_100hz"]) == TRIALS * ticks

@@ -54,3 +54,22 @@ def test_bad_csv_is_a_clear_error(tmp_path, body, msg):
 def test_unknown_kind():
     with pytest.raises(ref.ReferenceError, match="unknown reference kind"):
         ref.build(ref.TimeGrid(100.0, 1.0), "square")
+
+
+def test_stage_tick_steps_real_time_fast_short_trials_and_images():
+    from mems_ilc_ros.core.rates import Rates, tick_steps
+
+    def steps(duration_s=2.0, images=False, **stage):
+        p = dict({"control_rate_hz": 1000.0, "tick_s": 0.1, "real_time_factor": 0.0, "fast_tick_s": 0.5}, **stage)
+        rates = Rates.from_params({"control_rate_hz": 1000.0, "duration_s": duration_s, "camera_rate_hz": 10.0,
+                                   "ground_truth_rate_hz": 100.0})
+        return tick_steps(p, rates, images=images)
+
+    assert steps() == 500                              # as fast as it goes: fast_tick_s
+    assert steps(real_time_factor=1.0) == 100          # at real time: tick_s
+    assert steps(images=True) == 100                   # frames published: one frame per tick
+    assert steps(duration_s=0.5) == 250                # at most half the trial
+    assert steps(duration_s=0.1) == 100                # never below tick_s, even for a short trial
+    assert steps(fast_tick_s=0.0) == 100               # 0: tick_s
+    assert steps(tick_s=2.0) == 2000                   # never less than tick_s
+    assert steps(fast_tick_s=0.05) == 100

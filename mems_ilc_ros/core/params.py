@@ -150,6 +150,10 @@ STAGE = [
        choices=("clip", "reject")),
     _p("real_time_factor", 0.0, "sim seconds per wall second; 0 runs as fast as the graph allows", min=0.0),
     _p("tick_s", 0.1, "sim time advanced per tick (one /clock message and one chunk per topic)", positive=True),
+    _p("fast_tick_s", 0.5, "sim time advanced per tick while real_time_factor is 0 (as fast as the graph allows): "
+       "fewer, larger chunks of the same samples; at least tick_s, at most half a trial, and tick_s while "
+       "frames travel on an image topic (camera/image_raw, camera/frames: core/rates.tick_steps); 0: tick_s",
+       min=0.0),
     _p("driver", "sim", "the device behind the stage: a driver of the entry-point group mems_ilc_ros.stage_drivers "
        "(stage_driver.py); sim: the simulated stage", pattern=r"[A-Za-z][A-Za-z0-9_.-]*",
        pattern_text="must start with a letter and hold only letters, digits and _ . - (an entry-point name)"),
@@ -270,7 +274,7 @@ LIVE = {
     "stage_node": {"true_gain", "true_shape_slope_per_v", "true_shape_pivot_v", "true_pole_rad_s",
                    "wear_per_trial", "contact_spread", "stage_gain_spread", "stage_shape_spread_per_v",
                    "stage_wear_spread", "exposure_s", "exposure_samples", "trigger_jitter_s",
-                   "interlock_policy", "real_time_factor", "tick_s"},
+                   "interlock_policy", "real_time_factor", "tick_s", "fast_tick_s"},
     # the camera (renderer and matcher) is rebuilt; the frame size and the image source stay
     "camera_node": {"um_per_px", "blur_sigma_px", "background_dn", "pattern_dn", "shot_noise_gain",
                     "read_noise_dn", "jitter_um", "score_threshold", "travel_min_um", "travel_max_um",

@@ -36,6 +36,23 @@ class Rates:
         return np.arange(0, self.steps + 1, self.n_per_truth)
 
 
+def tick_steps(p: dict, rates: Rates, images: bool = False) -> int:
+    """Control steps one tick of stage_node advances, given its parameters p (and control_rate_hz).
+
+    At real time (real_time_factor > 0): tick_s. As fast as it goes (0): fast_tick_s (0: tick_s), never
+    less than tick_s, and at most half the trial, so that the trial is seen playing between two ticks;
+    but tick_s while frames travel as images (images: a reader of camera/image_raw or camera/frames):
+    a tick's frames would go out in one burst, and a best-effort image queue (sensor data QoS) holds 5. Which samples a trial holds, and when, does
+    not depend on the tick, only how many messages carry them.
+    """
+    rate = p["control_rate_hz"]
+    steps = max(1, int(round(p["tick_s"] * rate)))
+    if p["real_time_factor"] == 0 and p["fast_tick_s"] > 0 and not images:
+        fast = min(max(1, int(round(p["fast_tick_s"] * rate))), -(-rates.steps // 2))
+        steps = max(steps, fast)
+    return steps
+
+
 def frames_to_samples(y_frames: np.ndarray, rates: Rates) -> np.ndarray:
     """Measurements on the control grid (n, K+1): values at the frame steps, NaN elsewhere."""
     y = np.full((y_frames.shape[0], rates.steps + 1), np.nan)
