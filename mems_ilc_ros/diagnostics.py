@@ -3,8 +3,9 @@
 Every node publishes a diagnostic_msgs/DiagnosticArray on /diagnostics (absolute, as
 diagnostic_updater does) with one DiagnosticStatus named 'mems_ilc_ros: <node>' (<ns>/<node> in a
 namespace, whose name is also in hardware_id 'mems_ilc_ros/<ns>'): about once a
-second and at once on each state change (each status the node already publishes on its own
-topic). Its key values are numbers (as text, the way DiagnosticStatus carries them): the trial,
+second, and on each state change (each status the node already publishes on its own topic) at once
+unless one went out less than MIN_GAP_S ago; the latest state then goes out when MIN_GAP_S is over
+(a run as fast as it goes changes state tens of times a second). Its key values are numbers (as text, the way DiagnosticStatus carries them): the trial,
 the figures of the last trial, beta, frames used, and the refused_* counts the node keeps.
 
 The values sent by the 1 s timer and on each match event of an endpoint also hold the node's match
@@ -16,6 +17,7 @@ sensor_msgs/JointState per sample, stamped with the sample's sim time (wire.plot
 """
 from __future__ import annotations
 
+import time
 from collections import Counter, deque
 
 import numpy as np
@@ -24,6 +26,7 @@ from rclpy.clock import Clock, ClockType
 from . import wire
 
 PERIOD_S = 1.0
+MIN_GAP_S = 0.2  # an update publishes at once unless the last message is younger than this
 
 
 class Diagnostics:
@@ -37,8 +40,12 @@ class Diagnostics:
         ns = node.get_namespace().strip("/")
         self.hardware_id = "mems_ilc_ros" + (f"/{ns}" if ns else "")
         self.pub = wire.publisher(node, "/diagnostics")
-        node.create_timer(period_s, self.publish_matched, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        node.create_timer(period_s, self.publish_matched, clock=steady)
         node._on_matched = self.publish_matched  # wire.match_events: an endpoint (un)matched a peer
+        self._last = -float("inf")  # time.monotonic() of the last message
+        self._deferred = node.create_timer(MIN_GAP_S, self._publish_deferred, clock=steady)
+        self._deferred.cancel()
 
     def update(self, level=None, message=None, values=None, publish=True):
         if level is not None:
@@ -48,7 +55,14 @@ class Diagnostics:
         if values:
             self.values.update(values)
         if publish:
-            self.publish()
+            if time.monotonic() - self._last >= MIN_GAP_S:
+                self.publish()
+            elif self._deferred.is_canceled():
+                self._deferred.reset()   # the state as it then is, MIN_GAP_S from now
+
+    def _publish_deferred(self):
+        self._deferred.cancel()
+        self.publish()
 
     def snapshot(self) -> dict:
         values = dict(self.values)
@@ -71,6 +85,7 @@ class Diagnostics:
         values = self.snapshot()
         if matched:
             values.update(wire.match_counts(self.node))
+        self._last = time.monotonic()
         self.pub.publish(wire.diagnostics_msg(name, self.level, self.message, values,
                                               self.node.get_clock().now().nanoseconds, self.hardware_id))
 

@@ -184,3 +184,33 @@ def test_a_node_in_a_namespace_says_so_on_the_one_diagnostics_topic(tmp_path):
     assert list(heard) == ["mems_ilc_ros: lab1/camera_node"]
     level, _message, hw, values = heard["mems_ilc_ros: lab1/camera_node"]
     assert hw == "mems_ilc_ros/lab1" and values["frames"] == 0 and values["refused_total"] == 0
+
+
+def test_diagnostics_of_quick_state_changes_go_out_at_most_every_min_gap_the_latest_last(tmp_path):
+    """A burst of state changes: the first at once, the rest held back, and the latest of them goes out
+    MIN_GAP_S later: nothing is lost, and a fast run does not publish one /diagnostics per status."""
+    import time
+
+    from mems_ilc_ros import diagnostics
+    heard = []
+    with RosHarness(tmp_path) as ros:
+        node = ros.node("diag_source")
+        peer = ros.node("diag_listener")
+        peer.create_subscription(DiagnosticArray, "/diagnostics", lambda m: heard.append(
+            (time.monotonic(), m.status[0].message, {kv.key: kv.value for kv in m.status[0].values})),
+            wire.DIAGNOSTICS_QOS)
+        diag = diagnostics.of(node)
+        assert ros.spin_until(lambda: diag.pub.get_subscription_count() > 0, timeout=10)
+        ros.spin_until(lambda: False, timeout=0.3)
+        heard.clear()
+        t0 = time.monotonic()
+        for i in range(20):
+            diag.update(wire.OK, f"state {i}", {"step": i})
+        ros.spin_until(lambda: len(heard) >= 2, timeout=5)
+        ros.spin_until(lambda: False, timeout=2 * diagnostics.MIN_GAP_S)
+    # the once-a-second beat (it carries the match report) may come in between: not a state change's
+    changes = [h for h in heard if h[1].startswith("state") and wire.MATCH_REPORT not in h[2]]
+    assert [h[1] for h in changes[:2]] == ["state 0", "state 19"], heard
+    assert changes[1][2]["step"] == "19"
+    assert changes[1][0] - t0 >= diagnostics.MIN_GAP_S * 0.9
+    assert len(changes) == 2, heard   # not one per update
