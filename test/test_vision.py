@@ -290,3 +290,28 @@ def test_a_generator_holding_back_half_a_word_gets_the_whole_frame_and_goes_on_a
     fb = cam.renderer.render(np.full((1, 3), 20.0), b, rows=rows)[0]
     assert np.array_equal(fa, fb)
     assert a.integers(0, 2 ** 32, 4, dtype=np.uint32).tolist() == b.integers(0, 2 ** 32, 4, dtype=np.uint32).tolist()
+
+
+@pytest.mark.parametrize("nx, ny, m", [(35, 13, 1), (253, 13, 16), (3, 3, 40), (60, 20, 5)])
+def test_the_batched_ncc_is_opencvs_normed_correlation_window_by_window(nx, ny, m):
+    """_NearSearch.ncc of many windows at once against cv2.matchTemplate (TM_CCOEFF_NORMED) of each: random,
+    flat (a zero denominator: 0) and half-saturated windows."""
+    import cv2
+    from mems_ilc_ros.core.vision import _NearSearch
+    cam = Camera(from_schema(CameraParams), 1, seed=0)
+    tpl = cam.matcher.template
+    ns = _NearSearch(tpl, nx, ny)
+    rng = np.random.default_rng(nx + m)
+    win = rng.integers(0, 256, (m, ns.h, ns.w)).astype(np.uint8)
+    win[0] = 50                                  # flat
+    if m > 2:
+        win[1, :, : ns.w // 2] = 255             # half saturated
+    got = ns.ncc(win)
+    assert got.shape == (m, ny, nx)
+    for j in range(m):
+        want = cv2.matchTemplate(win[j].astype(np.float32), tpl, cv2.TM_CCOEFF_NORMED)
+        want = np.nan_to_num(want, nan=0.0, posinf=0.0, neginf=0.0)
+        if j == 0:
+            assert np.all(got[j] == 0.0)
+        else:
+            np.testing.assert_allclose(got[j], want, atol=2e-5, err_msg=f"window {j}")

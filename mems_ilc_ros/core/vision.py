@@ -11,6 +11,7 @@ from typing import ClassVar
 
 import cv2
 import numpy as np
+from numpy.lib.stride_tricks import as_strided
 from scipy.special import erf
 
 from .rng import stream
@@ -516,22 +517,26 @@ class _NearSearch:
         # exact integer sums (the 64-bit float sum is much slower in OpenCV than the 32-bit integer one)
         sdepth = cv2.CV_32S if m * self.h * self.w * 255 < 2 ** 31 else cv2.CV_64F
         s1, s2 = cv2.integral2(windows.reshape(m * self.h, self.w), sdepth=sdepth, sqdepth=cv2.CV_64F)
-        s1 = s1.astype(np.float64)
-        rows = (np.arange(m) * self.h)[:, None] + np.arange(self.ny)   # top row of every position
-        th, tw, nx = self.th, self.tw, self.nx
+        th, tw, nx, ny = self.th, self.tw, self.nx, self.ny
 
         def box(ii):
-            top, bottom = ii[rows], ii[rows + th]
+            # the rows of every position's top and bottom edge, window by window, as views of ii (window j's
+            # row r: ii[j h + r] and ii[j h + th + r]; th + ny - 1 = h, so the last is ii[m h])
+            r0, c0 = ii.strides
+            top = as_strided(ii, (m, ny, ii.shape[1]), (self.h * r0, r0, c0), writeable=False)
+            bottom = as_strided(ii[th:], (m, ny, ii.shape[1]), (self.h * r0, r0, c0), writeable=False)
             return bottom[..., tw:tw + nx] - bottom[..., :nx] - top[..., tw:tw + nx] + top[..., :nx]
 
-        w1, w2 = box(s1), box(s2)
+        # the 32-bit sums stay exact (every partial sum lies within +-2^31, see sdepth) and so do their 64-bit floats
+        w1, w2 = box(s1).astype(np.float64), box(s2)
         t = np.sqrt(np.maximum(w2 - w1 * w1 / self.count, 0.0)) * self.norm
         num = num.astype(np.float64)
         out = np.zeros_like(num)
-        inside = np.abs(num) < t
-        out[inside] = num[inside] / t[inside]
-        near_one = ~inside & (np.abs(num) < t * 1.125)
-        out[near_one] = np.sign(num[near_one])
+        size = np.abs(num)
+        inside = size < t
+        np.divide(num, t, out=out, where=inside)
+        near_one = ~inside & (size < t * 1.125)
+        np.copyto(out, np.sign(num), where=near_one)
         return out
 
 
