@@ -5,8 +5,9 @@ diagnostic_updater does) with one DiagnosticStatus named 'mems_ilc_ros: <node>' 
 namespace, whose name is also in hardware_id 'mems_ilc_ros/<ns>'): about once a
 second, and on each state change (each status the node already publishes on its own topic) at once
 unless one went out less than MIN_GAP_S ago; the latest state then goes out when MIN_GAP_S is over
-(a run as fast as it goes changes state tens of times a second). Its key values are numbers (as text, the way DiagnosticStatus carries them): the trial,
-the figures of the last trial, beta, frames used, and the refused_* counts the node keeps.
+(a run as fast as it goes changes state tens of times a second). Its key values are numbers (as
+text, the way DiagnosticStatus carries them): the trial, the figures of the last trial, beta, frames
+used, and the refused_* counts the node keeps.
 
 The values sent by the 1 s timer and on each match event of an endpoint also hold the node's match
 report (wire.match_counts): the readers each of its writers has matched, the writers each reader

@@ -391,7 +391,7 @@ class StageNode(ManagedExperimentNode):
         dt_ns = int(round(1e9 / self.p["control_rate_hz"]))
         steps = rates.steps
         k0 = tr["k"]
-        k1 = min(steps, k0 + tick_steps(self.p, rates, images=self._images_read()))
+        k1 = min(steps, k0 + tick_steps(self.p, rates, images_read=self._images_read))
         final = k1 >= steps
         hi = k1 + 1 if final else k1  # the instants [k0, k1), plus k = K at the end
         base = {"run": tr["run"], "trial": tr["trial"], "attempt": tr["attempt"], "t0_ns": tr["t0"]}
@@ -417,10 +417,9 @@ class StageNode(ManagedExperimentNode):
             self._finish(tr, steps)
 
     def _images_read(self) -> bool:
-        """Whether frames travel on an image topic (wire.IMAGE_TOPICS has readers: a camera's frames,
-        the rendered ones); the graph is asked only when the tick depends on it."""
-        return self.p["real_time_factor"] == 0 and self.p["fast_tick_s"] > 0 and \
-            any(self.count_subscribers(t) > 0 for t in wire.IMAGE_TOPICS)
+        """Whether frames travel on an image topic: wire.IMAGE_TOPICS (a camera's frames, the rendered
+        ones) has readers."""
+        return any(self.count_subscribers(t) > 0 for t in wire.IMAGE_TOPICS)
 
     def _publish_truth(self, tr, base, k0, hi, dt_ns):
         """The ground truth at its instants in [k0, hi) (a driver with TRUTH)."""

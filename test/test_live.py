@@ -142,7 +142,7 @@ def test_a_foxglove_client_gets_every_channel_and_decodes_it_against_its_schema(
     rates = Rates.from_params(p["ilc_node"])
     # the live view reads camera/image_raw, so the stage ticks at tick_s (one frame a tick)
     ticks = -(-rates.steps // tick_steps(dict(p["stage_node"], control_rate_hz=p["ilc_node"]["control_rate_hz"]),
-                                         rates, images=True))
+                                         rates, images_read=lambda: True))
     n_frames = len(rates.frame_steps)
     assert len(decoded["/live/reference"]) == len(decoded["/live/estimate"]) == TRIALS
     assert len(decoded["/live/output"]) == len(decoded["/live/error_100hz"]) == TRIALS * ticks

@@ -63,7 +63,7 @@ def test_stage_tick_steps_real_time_fast_short_trials_and_images():
         p = dict({"control_rate_hz": 1000.0, "tick_s": 0.1, "real_time_factor": 0.0, "fast_tick_s": 0.5}, **stage)
         rates = Rates.from_params({"control_rate_hz": 1000.0, "duration_s": duration_s, "camera_rate_hz": 10.0,
                                    "ground_truth_rate_hz": 100.0})
-        return tick_steps(p, rates, images=images)
+        return tick_steps(p, rates, images_read=lambda: images)
 
     assert steps() == 500                              # as fast as it goes: fast_tick_s
     assert steps(real_time_factor=1.0) == 100          # at real time: tick_s
@@ -73,3 +73,8 @@ def test_stage_tick_steps_real_time_fast_short_trials_and_images():
     assert steps(fast_tick_s=0.0) == 100               # 0: tick_s
     assert steps(tick_s=2.0) == 2000                   # never less than tick_s
     assert steps(fast_tick_s=0.05) == 100
+    asked = []
+    p = {"control_rate_hz": 1000.0, "tick_s": 0.1, "real_time_factor": 1.0, "fast_tick_s": 0.5}
+    rates = Rates.from_params({"control_rate_hz": 1000.0, "duration_s": 2.0, "camera_rate_hz": 10.0,
+                               "ground_truth_rate_hz": 100.0})
+    assert tick_steps(p, rates, images_read=lambda: asked.append(1)) == 100 and not asked  # not asked at real time

@@ -36,18 +36,19 @@ class Rates:
         return np.arange(0, self.steps + 1, self.n_per_truth)
 
 
-def tick_steps(p: dict, rates: Rates, images: bool = False) -> int:
+def tick_steps(p: dict, rates: Rates, images_read=lambda: False) -> int:
     """Control steps one tick of stage_node advances, given its parameters p (and control_rate_hz).
 
     At real time (real_time_factor > 0): tick_s. As fast as it goes (0): fast_tick_s (0: tick_s), never
-    less than tick_s, and at most half the trial, so that the trial is seen playing between two ticks;
-    but tick_s while frames travel as images (images: a reader of camera/image_raw or camera/frames):
-    a tick's frames would go out in one burst, and a best-effort image queue (sensor data QoS) holds 5. Which samples a trial holds, and when, does
-    not depend on the tick, only how many messages carry them.
+    less than tick_s and at most half the trial, so that the trial is seen playing between two ticks;
+    but tick_s while frames travel as images (images_read(), asked only here: a reader of
+    camera/image_raw or camera/frames), since a tick's frames go out in one burst and a best-effort
+    image queue (sensor data QoS) holds 5. Which samples a trial holds, and when, does not depend on
+    the tick, only how many messages carry them.
     """
     rate = p["control_rate_hz"]
     steps = max(1, int(round(p["tick_s"] * rate)))
-    if p["real_time_factor"] == 0 and p["fast_tick_s"] > 0 and not images:
+    if p["real_time_factor"] == 0 and p["fast_tick_s"] > 0 and not images_read():
         fast = min(max(1, int(round(p["fast_tick_s"] * rate))), -(-rates.steps // 2))
         steps = max(steps, fast)
     return steps
