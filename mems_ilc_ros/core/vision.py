@@ -11,7 +11,6 @@ from typing import ClassVar
 
 import cv2
 import numpy as np
-from numpy.lib.stride_tricks import as_strided
 from scipy.special import erf
 
 from .rng import stream
@@ -523,8 +522,9 @@ class _NearSearch:
             # the rows of every position's top and bottom edge, window by window, as views of ii (window j's
             # row r: ii[j h + r] and ii[j h + th + r]; th + ny - 1 = h, so the last is ii[m h])
             r0, c0 = ii.strides
-            top = as_strided(ii, (m, ny, ii.shape[1]), (self.h * r0, r0, c0), writeable=False)
-            bottom = as_strided(ii[th:], (m, ny, ii.shape[1]), (self.h * r0, r0, c0), writeable=False)
+            shape, strides = (m, ny, ii.shape[1]), (self.h * r0, r0, c0)
+            top = np.ndarray(shape, ii.dtype, buffer=ii, strides=strides)
+            bottom = np.ndarray(shape, ii.dtype, buffer=ii, offset=th * r0, strides=strides)
             return bottom[..., tw:tw + nx] - bottom[..., :nx] - top[..., tw:tw + nx] + top[..., :nx]
 
         # the 32-bit sums stay exact (every partial sum lies within +-2^31, see sdepth) and so do their 64-bit floats
