@@ -34,6 +34,8 @@ from .core.rates import Rates, tick_steps
 from .core.stage_sim import refusal
 from .node_common import ManagedExperimentNode, run_node, wait_acked
 
+IMAGE_TYPE = "sensor_msgs/msg/Image"
+
 REST_NS = 1_000_000_000  # sim time between trials (the stage rests at 0 V)
 
 
@@ -417,9 +419,11 @@ class StageNode(ManagedExperimentNode):
             self._finish(tr, steps)
 
     def _images_read(self) -> bool:
-        """Whether frames travel on an image topic: wire.IMAGE_TOPICS (a camera's frames, the rendered
-        ones) has readers."""
-        return any(self.count_subscribers(t) > 0 for t in wire.IMAGE_TOPICS)
+        """Whether frames may travel on an image topic: any sensor_msgs/Image topic of the graph has a
+        reader (camera/image_raw, camera_node's image_topic under any name or remap, and any other:
+        then the stage ticks tick_s, which costs time only)."""
+        return any(IMAGE_TYPE in types and self.count_subscribers(name) > 0
+                   for name, types in self.get_topic_names_and_types())
 
     def _publish_truth(self, tr, base, k0, hi, dt_ns):
         """The ground truth at its instants in [k0, hi) (a driver with TRUTH)."""

@@ -124,8 +124,6 @@ def _topics():
 
 
 TOPICS = _topics()
-# the frames' topics, best effort with a queue of 5 (sensor data QoS): rendered and a camera's own
-IMAGE_TOPICS = tuple(name for name, t in TOPICS.items() if t.sub_qos is SENSOR_QOS)
 
 
 def match_events(node, kind: str):

@@ -117,6 +117,28 @@ def test_stage_plays_only_feedforwards_with_the_runs_tag_and_counts_the_rest(ros
     assert last["refused_tag"] == "3" and last["v_max_v"] == repr(float(sp["v_max_v"]))
 
 
+def test_the_stage_ticks_tick_s_while_any_image_topic_has_a_reader_and_refuses_unbounded_ticks(ros):
+    """As fast as it goes the stage's ticks are fast_tick_s long, but tick_s while frames may travel as
+    images: a reader of an image topic of any name (a camera_node's image_topic remapped, a viewer).
+    A tick longer than an hour is refused (a huge one overflowed the step count)."""
+    from mems_ilc_ros.core.rates import tick_steps
+    from mems_ilc_ros.stage_node import StageNode
+    stage = ros.add(StageNode(context=ros.context))
+    p = dict(stage.p, real_time_factor=0.0)
+    ros.spin_until(lambda: False, timeout=0.2)
+    assert not stage._images_read()
+    assert tick_steps(p, stage.rates, stage._images_read) == max(
+        int(round(p["tick_s"] * p["control_rate_hz"])),
+        min(int(round(p["fast_tick_s"] * p["control_rate_hz"])), -(-stage.rates.steps // 2)))
+    ros.node("viewer").create_subscription(Image, "/lab_camera/image", lambda _m: None, wire.SENSOR_QOS)
+    assert ros.spin_until(stage._images_read, timeout=5)
+    assert tick_steps(p, stage.rates, stage._images_read) == int(round(p["tick_s"] * p["control_rate_hz"]))
+    for name in ("fast_tick_s", "tick_s"):
+        result = stage.set_parameters([Parameter(name, value=1e306)])[0]
+        assert not result.successful and "3600" in result.reason, result.reason
+        assert stage.p[name] == p[name]   # the old value stays
+
+
 def test_a_stage_without_a_key_refuses_to_start_unless_told_to(tmp_path):
     from mems_ilc_ros.core.params import ParamError
     from mems_ilc_ros.stage_node import StageNode

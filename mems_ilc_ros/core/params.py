@@ -149,11 +149,11 @@ STAGE = [
     _p("interlock_policy", "clip", "samples outside [0, v_max_v]: clip (and report) or reject the trial",
        choices=("clip", "reject")),
     _p("real_time_factor", 0.0, "sim seconds per wall second; 0 runs as fast as the graph allows", min=0.0),
-    _p("tick_s", 0.1, "sim time advanced per tick (one /clock message and one chunk per topic)", positive=True),
+    _p("tick_s", 0.1, "sim time advanced per tick (one /clock message and one chunk per topic)", positive=True,
+       max=3600.0),
     _p("fast_tick_s", 0.5, "sim time advanced per tick while real_time_factor is 0 (as fast as the graph allows): "
        "fewer, larger chunks of the same samples; at least tick_s, at most half a trial, and tick_s while "
-       "frames travel on an image topic (camera/image_raw, camera/frames: core/rates.tick_steps); 0: tick_s",
-       min=0.0),
+       "an image topic has readers (core/rates.tick_steps); 0: tick_s", min=0.0, max=3600.0),
     _p("driver", "sim", "the device behind the stage: a driver of the entry-point group mems_ilc_ros.stage_drivers "
        "(stage_driver.py); sim: the simulated stage", pattern=r"[A-Za-z][A-Za-z0-9_.-]*",
        pattern_text="must start with a letter and hold only letters, digits and _ . - (an entry-point name)"),
