@@ -124,6 +124,12 @@ class ExperimentNode(Node):
     def params_changed(self):
         """Called after an accepted parameter change (the new values are in self.p)."""
 
+    def destroy_node(self):
+        diag = getattr(self, "_diagnostics", None)
+        if diag is not None:  # a state held back (diagnostics.MIN_GAP_S) goes out before the node does
+            diag.flush()
+        super().destroy_node()
+
 
 class ManagedExperimentNode(LifecycleNodeMixin, ExperimentNode):
     """An ExperimentNode that is also a managed (lifecycle) node: the same parameters, key and on-set
@@ -264,17 +270,23 @@ class SliceSpinner:
     def __init__(self, node, executor, period_s: float):
         from rclpy.clock import Clock, ClockType
         self.node, self.executor, self.period_s = node, executor, period_s
-        self._future = None
+        self._future, self._started = None, 0.0
+        # a free-running timer: resetting it at each slice delayed the other timers of the
+        # EventsExecutor (rclpy 7.1.6) more and more (a stand-in camera's run stalled so)
         self._timer = node.create_timer(period_s, self._end, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _end(self):
-        if self._future is not None and not self._future.done():
+        # a firing queued while nobody spun (the checks between slices took long) would end the next
+        # slice at its start: a slice lasts from half a period to one and a half
+        if self._future is not None and not self._future.done() and \
+                time.monotonic() - self._started >= self.period_s / 2:
             self._future.set_result(True)
 
     def spin(self):
-        """One slice: returns about period_s later (later by the callback then running)."""
+        """One slice: returns half a period to one and a half later (later by the callback then running)."""
         from rclpy.task import Future
         self._future = Future()
+        self._started = time.monotonic()
         try:
             self.executor.spin_until_future_complete(self._future, timeout_sec=2 * self.period_s)
         finally:
