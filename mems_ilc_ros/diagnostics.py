@@ -3,9 +3,10 @@
 Every node publishes a diagnostic_msgs/DiagnosticArray on /diagnostics (absolute, as
 diagnostic_updater does) with one DiagnosticStatus named 'mems_ilc_ros: <node>' (<ns>/<node> in a
 namespace, whose name is also in hardware_id 'mems_ilc_ros/<ns>'): about once a
-second, and on each state change (each status the node already publishes on its own topic) at once
-unless one went out less than MIN_GAP_S ago; the latest state then goes out when MIN_GAP_S is over
-(a run as fast as it goes changes state tens of times a second). Its key values are numbers (as
+second, and on each state change (each status the node already publishes on its own topic): at
+once if its level differs from the last one sent or the last went out MIN_GAP_S ago or more; else
+the state goes out at the next beat of a MIN_GAP_S timer, as it then is (a run as fast as it goes
+changes state tens of times a second), and a node being destroyed sends what it holds back first. Its key values are numbers (as
 text, the way DiagnosticStatus carries them): the trial, the figures of the last trial, beta, frames
 used, and the refused_* counts the node keeps.
 
@@ -27,7 +28,7 @@ from rclpy.clock import Clock, ClockType
 from . import wire
 
 PERIOD_S = 1.0
-MIN_GAP_S = 0.2  # an update publishes at once unless the last message is younger than this
+MIN_GAP_S = 0.2  # an update of the same level publishes at once unless the last message is younger than this
 
 
 class Diagnostics:
@@ -45,8 +46,10 @@ class Diagnostics:
         node.create_timer(period_s, self.publish_matched, clock=steady)
         node._on_matched = self.publish_matched  # wire.match_events: an endpoint (un)matched a peer
         self._last = -float("inf")  # time.monotonic() of the last message
-        self._deferred = node.create_timer(MIN_GAP_S, self._publish_deferred, clock=steady)
-        self._deferred.cancel()
+        self._level_sent = None       # and its level
+        self._held = False            # a state change not sent yet
+        # free-running, not reset per change: resetting timers often delayed the EventsExecutor's others
+        node.create_timer(MIN_GAP_S, self._publish_held, clock=steady)
 
     def update(self, level=None, message=None, values=None, publish=True):
         if level is not None:
@@ -56,14 +59,19 @@ class Diagnostics:
         if values:
             self.values.update(values)
         if publish:
-            if time.monotonic() - self._last >= MIN_GAP_S:
+            # a change of level (a warning, an error, their end) goes out at once, whatever came just before
+            if self.level != self._level_sent or time.monotonic() - self._last >= MIN_GAP_S:
                 self.publish()
-            elif self._deferred.is_canceled():
-                self._deferred.reset()   # the state as it then is, MIN_GAP_S from now
+            else:
+                self._held = True        # the state as it is at the timer's next beat
 
-    def _publish_deferred(self):
-        self._deferred.cancel()
-        self.publish()
+    def _publish_held(self):
+        if self._held:
+            self.publish()
+
+    def flush(self):
+        """Publish a state held back, if any (before the node is destroyed)."""
+        self._publish_held()
 
     def snapshot(self) -> dict:
         values = dict(self.values)
@@ -86,7 +94,7 @@ class Diagnostics:
         values = self.snapshot()
         if matched:
             values.update(wire.match_counts(self.node))
-        self._last = time.monotonic()
+        self._last, self._level_sent, self._held = time.monotonic(), self.level, False
         self.pub.publish(wire.diagnostics_msg(name, self.level, self.message, values,
                                               self.node.get_clock().now().nanoseconds, self.hardware_id))
 

@@ -187,18 +187,20 @@ def test_a_node_in_a_namespace_says_so_on_the_one_diagnostics_topic(tmp_path):
 
 
 def test_diagnostics_of_quick_state_changes_go_out_at_most_every_min_gap_the_latest_last(tmp_path):
-    """A burst of state changes: the first at once, the rest held back, and the latest of them goes out
-    MIN_GAP_S later: nothing is lost, and a fast run does not publish one /diagnostics per status."""
+    """A burst of state changes of one level: the first at once, the rest held back, and the latest of
+    them goes out at the next beat of the MIN_GAP_S timer. A change of level goes out at once, and a node being destroyed sends
+    what it holds back: nothing is lost, and a fast run does not publish one /diagnostics per status."""
     import time
 
     from mems_ilc_ros import diagnostics
+    from mems_ilc_ros.estimator_node import EstimatorNode
     heard = []
     with RosHarness(tmp_path) as ros:
-        node = ros.node("diag_source")
+        node = ros.add(EstimatorNode(context=ros.context))
         peer = ros.node("diag_listener")
         peer.create_subscription(DiagnosticArray, "/diagnostics", lambda m: heard.append(
-            (time.monotonic(), m.status[0].message, {kv.key: kv.value for kv in m.status[0].values})),
-            wire.DIAGNOSTICS_QOS)
+            (time.monotonic(), m.status[0].level[0], m.status[0].message,
+             {kv.key: kv.value for kv in m.status[0].values})), wire.DIAGNOSTICS_QOS)
         diag = diagnostics.of(node)
         assert ros.spin_until(lambda: diag.pub.get_subscription_count() > 0, timeout=10)
         ros.spin_until(lambda: False, timeout=0.3)
@@ -208,9 +210,23 @@ def test_diagnostics_of_quick_state_changes_go_out_at_most_every_min_gap_the_lat
             diag.update(wire.OK, f"state {i}", {"step": i})
         ros.spin_until(lambda: len(heard) >= 2, timeout=5)
         ros.spin_until(lambda: False, timeout=2 * diagnostics.MIN_GAP_S)
-    # the once-a-second beat (it carries the match report) may come in between: not a state change's
-    changes = [h for h in heard if h[1].startswith("state") and wire.MATCH_REPORT not in h[2]]
-    assert [h[1] for h in changes[:2]] == ["state 0", "state 19"], heard
-    assert changes[1][2]["step"] == "19"
-    assert changes[1][0] - t0 >= diagnostics.MIN_GAP_S * 0.9
-    assert len(changes) == 2, heard   # not one per update
+        # the once-a-second beat (it carries the match report) may come in between: not a state change's
+        burst = [h for h in heard if h[2].startswith("state") and wire.MATCH_REPORT not in h[3]]
+        assert [h[2] for h in burst] == ["state 0", "state 19"], heard
+        assert burst[1][3]["step"] == "19" and burst[1][0] - t0 < 2 * diagnostics.MIN_GAP_S
+        heard.clear()
+        diag.update(wire.OK, "calm")
+        t1 = time.monotonic()
+        diag.update(wire.ERROR, "broken")                   # another level: at once, within the gap
+
+        def change(text):  # the state change's own array, not the beat's
+            return [h for h in heard if h[2] == text and wire.MATCH_REPORT not in h[3]]
+        assert ros.spin_until(lambda: change("broken"), timeout=5)
+        assert change("broken")[0][0] - t1 < diagnostics.MIN_GAP_S / 2
+        diag.update(wire.ERROR, "still broken")             # held back ...
+        ros.nodes.remove(node)
+        ros.executor.remove_node(node)
+        node.destroy_node()                                 # ... and sent as the node goes
+        assert ros.spin_until(lambda: any(h[2] == "still broken" for h in heard), timeout=5), heard
+    levels = {h[2]: h[1] for h in heard}
+    assert levels["broken"] == levels["still broken"] == wire.ERROR[0]
