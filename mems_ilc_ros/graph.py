@@ -273,7 +273,8 @@ class Driver(Node):
 LONG_TRIAL_S = 30.0      # trials at least this long report their progress while they play ...
 PROGRESS_EVERY_S = 5.0   # ... every this many wall seconds
 # the trials spin in slices of this many wall seconds (node_common.SliceSpinner): the driver's checks (a
-# signal, a node gone, a stall, the end, an on_spin hook) run between slices, about this late at most
+# signal, a node gone, a stall, the end) run between slices, about this late at most; with an on_spin hook
+# the graph spins a callback at a time
 PLAY_SLICE_S = 0.005
 
 
@@ -530,9 +531,11 @@ class GraphRun:
         d = self.driver
         if self.stop.signum:
             raise GraphInterrupted(self.stop.signum, self.summary())
-        self._slices.spin()  # every callback of a slice, then the checks below
-        if self.on_spin:
+        if self.on_spin:  # a hook (faults, cuts, peers) sees the graph after every callback, as it acts on states
+            self.executor.spin_once(timeout_sec=0.05)   # that last a few ms in a fast run
             self.on_spin(self.handle)
+        else:
+            self._slices.spin()  # every callback of a slice, then the checks below
         self._check_children()
         if d.errors:
             raise GraphError("; ".join(dict.fromkeys(d.errors + d.notes[-3:])))
