@@ -6,9 +6,9 @@ namespace, whose name is also in hardware_id 'mems_ilc_ros/<ns>'): about once a
 second, and on each state change (each status the node already publishes on its own topic): at
 once if its level differs from the last one sent or the last went out MIN_GAP_S ago or more; else
 the state goes out at the next beat of a MIN_GAP_S timer, as it then is (a run as fast as it goes
-changes state tens of times a second), and a node being destroyed sends what it holds back first. Its key values are numbers (as
-text, the way DiagnosticStatus carries them): the trial, the figures of the last trial, beta, frames
-used, and the refused_* counts the node keeps.
+changes state tens of times a second), and a node being destroyed sends what it holds back first.
+Its key values are numbers (as text, the way DiagnosticStatus carries them): the trial, the figures
+of the last trial, beta, frames used, and the refused_* counts the node keeps.
 
 The values sent by the 1 s timer and on each match event of an endpoint also hold the node's match
 report (wire.match_counts): the readers each of its writers has matched, the writers each reader
@@ -49,7 +49,7 @@ class Diagnostics:
         self._level_sent = None       # and its level
         self._held = False            # a state change not sent yet
         # free-running, not reset per change: resetting timers often delayed the EventsExecutor's others
-        node.create_timer(MIN_GAP_S, self._publish_held, clock=steady)
+        node.create_timer(MIN_GAP_S, self.flush, clock=steady)
 
     def update(self, level=None, message=None, values=None, publish=True):
         if level is not None:
@@ -65,13 +65,10 @@ class Diagnostics:
             else:
                 self._held = True        # the state as it is at the timer's next beat
 
-    def _publish_held(self):
+    def flush(self):
+        """Publish a state held back, if any (the timer's beat, and before the node is destroyed)."""
         if self._held:
             self.publish()
-
-    def flush(self):
-        """Publish a state held back, if any (before the node is destroyed)."""
-        self._publish_held()
 
     def snapshot(self) -> dict:
         values = dict(self.values)

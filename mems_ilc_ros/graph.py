@@ -515,12 +515,14 @@ class GraphRun:
         stall = 3 * self.ip["wait_timeout_s"] + self.ip["duration_s"] + 30.0
         self.driver.last_progress = self._shown = time.monotonic()
         self._shown_at = None
-        self._slices = SliceSpinner(self.driver, self.executor, PLAY_SLICE_S)
+        # with an on_spin hook, a callback at a time: a hook acts on states that last a few ms in a fast run
+        self._slices = None if self.on_spin else SliceSpinner(self.driver, self.executor, PLAY_SLICE_S)
         try:
             while not self.driver.finished():
                 self._step(stall)
         finally:
-            self._slices.destroy()
+            if self._slices is not None:
+                self._slices.destroy()
         if self.record:  # the bag holds every trial before the graph goes down
             if not self._catch_up(10.0):
                 raise GraphError(f"trial_recorder wrote {self.driver.recorded_metrics} of "
@@ -531,11 +533,11 @@ class GraphRun:
         d = self.driver
         if self.stop.signum:
             raise GraphInterrupted(self.stop.signum, self.summary())
-        if self.on_spin:  # a hook (faults, cuts, peers) sees the graph after every callback, as it acts on states
-            self.executor.spin_once(timeout_sec=0.05)   # that last a few ms in a fast run
-            self.on_spin(self.handle)
-        else:
+        if self._slices is not None:
             self._slices.spin()  # every callback of a slice, then the checks below
+        else:
+            self.executor.spin_once(timeout_sec=0.05)
+            self.on_spin(self.handle)
         self._check_children()
         if d.errors:
             raise GraphError("; ".join(dict.fromkeys(d.errors + d.notes[-3:])))

@@ -43,8 +43,8 @@ def tick_steps(p: dict, rates: Rates, images_read=lambda: False) -> int:
     less than tick_s and at most half the trial, so that the trial is seen playing between two ticks;
     but tick_s while frames may travel as images (images_read(), asked only here: stage_node asks
     whether any image topic has a reader), since a tick's frames go out in one burst and a
-    best-effort image queue (sensor data QoS) holds 5. Which samples a trial holds, and when, does not depend on
-    the tick, only how many messages carry them.
+    best-effort image queue (sensor data QoS) holds 5. Which samples a trial holds, and when, does
+    not depend on the tick, only how many messages carry them.
     """
     rate = p["control_rate_hz"]
     steps = max(1, int(round(p["tick_s"] * rate)))
