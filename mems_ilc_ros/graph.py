@@ -710,12 +710,12 @@ class GraphRun:
     def _check_bag(self):
         """A finished bag: rosbags' AnyReader opens it, and it holds the metrics of every trial."""
         from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
 
         from .bag_yaml import libyaml_in_rosbags
+        from .trial_recorder import bag_typestore
         try:
             with libyaml_in_rosbags(), \
-                    AnyReader([Path(self.bag_path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+                    AnyReader([Path(self.bag_path)], default_typestore=bag_typestore()) as reader:
                 conns = [c for c in reader.connections if c.topic.endswith("ilc/metrics")]
                 metrics = sum(c.msgcount for c in conns)
                 # decoded only when the bag may hold a trial the driver lacks

@@ -31,9 +31,7 @@ from rclpy.serialization import deserialize_message
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.storage_mcap import Channel as McapChannel, write_channel, write_string
-from rosbags.typesys import Stores, get_typestore
-
-from . import bag_yaml, diagnostics, wire
+from . import bag_types, bag_yaml, diagnostics, wire
 from .bag_yaml import libyaml_in_rosbags
 from .node_common import ExperimentNode, run_node
 from .recording import TrialLedger, read_unfinished, unfinished_bag
@@ -65,6 +63,11 @@ def qos_of(topic):
 def ros_type_name(cls) -> str:
     """'std_msgs/msg/Float64MultiArray' for std_msgs.msg.Float64MultiArray."""
     return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+
+
+def bag_typestore():
+    """The rosbags typestore of every type a recorder may record (bag_types: parsed from their definitions)."""
+    return bag_types.store_of(tuple(sorted({ros_type_name(cls) for _t, cls, _q in TOPICS + (IMAGES,) + PLOTS})))
 
 
 ROS_DISTRO = "jazzy"  # the distribution of the rclpy wheels (ros-jazzy-rclpy), as rosbag2 writes ROS_DISTRO
@@ -162,7 +165,7 @@ class TrialRecorder(ExperimentNode):
         self._writer = JazzyWriter(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()
         try:
-            self._typestore = get_typestore(Stores.ROS2_JAZZY)
+            self._typestore = bag_typestore()
             topics = TOPICS + ((IMAGES,) if self.p["record_images"] else ()) + \
                 (PLOTS if self.p["publish_plot_streams"] else ())
             self._conns, self._bag_conns = {}, {}

@@ -271,3 +271,24 @@ def test_a_message_that_does_not_decode_is_counted_not_written_and_the_recorder_
         assert v["refused_malformed_camera/measurement"] == "3"
     finally:
         ros.close()
+
+
+def test_the_recorder_s_types_parsed_from_their_definitions_are_rosbags_jazzy_types(monkeypatch):
+    """bag_types: each recorded type's message definition and RIHS01 hash as rosbags' ROS2_JAZZY store has
+    them (what the bag's channels carry), and that store where a definition file is not found."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from mems_ilc_ros import bag_types
+    from mems_ilc_ros.trial_recorder import bag_typestore
+
+    small, full = bag_typestore(), get_typestore(Stores.ROS2_JAZZY)
+    recorded = {"sensor_msgs/msg/JointState", "std_msgs/msg/Float64MultiArray", "sensor_msgs/msg/Image",
+                "diagnostic_msgs/msg/DiagnosticStatus", "rosgraph_msgs/msg/Clock"}
+    assert recorded <= set(small.fielddefs)
+    assert len(small.fielddefs) < 30 < len(full.fielddefs)  # the few types, not the distribution's hundreds
+    for t in sorted(small.fielddefs):
+        assert small.generate_msgdef(t, ros_version=2) == full.generate_msgdef(t, ros_version=2), t
+        assert small.hash_rihs01(t) == full.hash_rihs01(t), t
+    monkeypatch.setattr(bag_types, "_prefixes", lambda: [])
+    fallback = bag_types.store_of.__wrapped__(("sensor_msgs/msg/JointState",))
+    assert len(fallback.fielddefs) > 100
