@@ -110,3 +110,19 @@ def test_a_graph_is_matched_only_when_every_writer_and_reader_has_all_its_counte
     reports["camera_node"][R + "camera/measurement"] = 3  # a peer outside the graph adds to the count
     reports["ilc_node"][W + "estimator/estimate"] = 1
     assert wire.unmatched(reports) == []
+
+
+def test_a_tag_is_rfc_2104_hmac_sha256_of_the_length_prefixed_parts():
+    """auth's pre-keyed pads give what the standard library's hmac gives over the same bytes."""
+    import hashlib
+    import hmac as std_hmac
+    from array import array
+
+    rng = np.random.default_rng(3)
+    for key in (bytes(32), rng.bytes(32), rng.bytes(64), rng.bytes(100)):
+        for parts in ((), ("",), ("run=1 trial=2", "3x5", rng.bytes(120)), (array("d", [1.0, 2.5]), b"x", "µ")):
+            text = b"".join(len(p.encode() if isinstance(p, str) else p).to_bytes(8, "little")
+                            + (p.encode() if isinstance(p, str) else bytes(p)) for p in parts)
+            want = std_hmac.new(key, text, hashlib.sha256).hexdigest()[:auth.TAG_HEX]
+            assert auth.tag(key, *parts) == want
+            assert auth.verify(key, want, *parts) and not auth.verify(rng.bytes(32), want, *parts)

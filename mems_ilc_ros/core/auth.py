@@ -15,6 +15,7 @@ import hmac
 import os
 import secrets
 import stat
+from functools import lru_cache
 
 KEY_BYTES = 32
 TAG_HEX = 32  # characters of the tag: 128 bits
@@ -57,14 +58,26 @@ def load_key(path: str) -> bytes:
     return key
 
 
+@lru_cache(maxsize=4)
+def _pads(key: bytes):
+    """SHA-256 states after the key's inner and outer pads (RFC 2104): an HMAC of a message is then two
+    copies and the message, a third of the time hmac.new's set-up takes for one (messages are small)."""
+    block = key.ljust(64, b"\0") if len(key) <= 64 else hashlib.sha256(key).digest().ljust(64, b"\0")
+    return (hashlib.sha256(bytes(b ^ 0x36 for b in block)), hashlib.sha256(bytes(b ^ 0x5C for b in block)))
+
+
 def _digest(key: bytes, parts) -> str:
-    h = hmac.new(key, digestmod=hashlib.sha256)
+    """HMAC-SHA256(key, the parts each after its length) in hex, truncated."""
+    inner, outer = _pads(bytes(key))
+    h = inner.copy()
     for part in parts:
         if isinstance(part, str):
             part = part.encode()
         h.update(len(part).to_bytes(8, "little"))  # length-prefixed: no two part lists hash alike
         h.update(part)
-    return h.hexdigest()[:TAG_HEX]
+    o = outer.copy()
+    o.update(h.digest())
+    return o.hexdigest()[:TAG_HEX]
 
 
 def tag(key: bytes, *parts) -> str:
