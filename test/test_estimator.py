@@ -176,3 +176,27 @@ def test_the_frame_recursions_inverse_is_a_triangular_solves_bit_for_bit(n):
             expect = solve_triangular(L, np.eye(n), lower=not backward)
             got = FrameRecursion.inverse(c, backward)
             assert np.array_equal(got, expect) and got.flags["F_CONTIGUOUS"] == expect.flags["F_CONTIGUOUS"]
+
+
+@pytest.mark.parametrize("update", ["paper", "newton"])
+def test_one_stage_s_beta_passes_on_floats_are_the_array_passes_bit_for_bit(update):
+    """One stage's passes of eq. 21 on Python floats: the same beta, passes, clamp and note, bit for bit, as
+    the array passes; converged, clamped, out of passes, and skipped (g below its guard)."""
+    rng = np.random.default_rng(5)
+    seen = set()
+    for case in range(400):
+        kw = dict(beta_correction=True, beta_update=update, beta_alpha=float(rng.uniform(0.1, 1.5)),
+                  beta_max_passes=int(rng.integers(1, 30)), beta_tol_um=float(10 ** rng.uniform(-9, -1)),
+                  beta_min=float(rng.uniform(0.5, 1.0)), beta_max=float(rng.uniform(1.0, 2.0)))
+        est = Estimator(_params(**kw))
+        a, b, beta = rng.normal(0, 3), rng.normal(2, 1), float(rng.uniform(0.8, 1.2))
+        denom = float(rng.normal(2, 1))
+        active = bool(rng.random() > 0.05)
+        one = est._passes_one(a, b, denom, beta, active, [""])
+        arr = est._passes(np.array([a]), np.array([b]), np.array([denom]), np.array([beta]), np.array([active]), [""])
+        for x, y in zip(one[:2] + one[3:], arr[:2] + arr[3:]):
+            assert x.dtype == y.dtype and np.array_equal(x, y), case
+        assert one[2] == arr[2]
+        seen.add("clamped" if one[3][0] else "passes" if "passes" in one[2][0] else
+                 "skipped" if not one[1][0] else "converged")
+    assert seen == {"clamped", "passes", "converged", "skipped"}

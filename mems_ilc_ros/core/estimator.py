@@ -364,10 +364,8 @@ class Estimator:
         p = self.params
         g_cnt = len(beta)
         notes = [""] * g_cnt
-        passes = np.zeros(g_cnt, int)
-        clamped = np.zeros(g_cnt, bool)
         if len(G.meas) == 0:
-            return beta, passes, ["no measurements: beta kept"] * g_cnt, clamped
+            return beta, np.zeros(g_cnt, int), ["no measurements: beta kept"] * g_cnt, np.zeros(g_cnt, bool)
         meas = G.meas
         y_m = y[:, meas]
         # residual is affine in beta: ybar(beta) = a - b beta (two recursions give a and b)
@@ -384,6 +382,15 @@ class Estimator:
         paper = p.beta_update == "paper"
         # eq. 21 divides by g(u_avg); "newton" divides by the exact slope b of the mean residual
         denom = g_avg if paper else np.where(b != 0, b, np.inf)
+        if g_cnt == 1 and denom[0] != 0:  # one stage: the same operations on Python floats, a tenth of the time
+            return self._passes_one(float(a[0]), float(b[0]), float(denom[0]), float(beta[0]), bool(active[0]), notes)
+        return self._passes(a, b, denom, beta, active, notes)
+
+    def _passes(self, a, b, denom, beta, active, notes):
+        """eq. 21's passes for every stage at once: ybar = a - b beta, beta += alpha ybar / denom."""
+        p = self.params
+        passes = np.zeros(len(beta), int)
+        clamped = np.zeros(len(beta), bool)
         for _ in range(p.beta_max_passes):
             ybar = a - b * beta
             active &= np.abs(ybar) >= p.beta_tol_um
@@ -404,3 +411,26 @@ class Estimator:
                 if not notes[i]:
                     notes[i] = f"beta search hit {p.beta_max_passes} passes, |mean residual| = {abs(ybar[i]):.4g} um"
         return beta, passes, notes, clamped
+
+    def _passes_one(self, a, b, denom, beta, active, notes):
+        """_passes for one stage, in Python floats: the same IEEE operations in the same order, so the same
+        beta, bit for bit (tested against _passes)."""
+        p = self.params
+        passes, clamped = 0, False
+        for _ in range(p.beta_max_passes):
+            ybar = a - b * beta
+            active = active and abs(ybar) >= p.beta_tol_um
+            if not active:
+                break
+            beta = beta + p.beta_alpha * ybar / denom       # eq. 21
+            passes += 1
+            if beta < p.beta_min or beta > p.beta_max:
+                clamped = True
+                notes[0] = f"beta {beta:.4g} left [{p.beta_min}, {p.beta_max}]: clamped, search stopped"
+                beta = min(max(beta, p.beta_min), p.beta_max)
+                break
+        else:
+            ybar = a - b * beta
+            if abs(ybar) >= p.beta_tol_um and not notes[0]:
+                notes[0] = f"beta search hit {p.beta_max_passes} passes, |mean residual| = {abs(ybar):.4g} um"
+        return np.array([beta]), np.array([passes]), notes, np.array([clamped])
