@@ -35,6 +35,7 @@ from .core.stage_sim import refusal
 from .node_common import ManagedExperimentNode, run_node, wait_acked
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
+IMAGES_READ_AGE_S = 0.1  # _images_read asks the graph at most this often (wall s)
 
 REST_NS = 1_000_000_000  # sim time between trials (the stage rests at 0 V)
 
@@ -89,6 +90,7 @@ class StageNode(ManagedExperimentNode):
         self._fault = ""            # why the last transition failed
         self._ready = False         # active, and the readers' wait is over
         self._seen_readers = None
+        self._images_read_at = None  # (time.monotonic(), whether an image topic had a reader then)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._timer = self.create_timer(self.tick_period_s(), self._tick, clock=steady)
         self._timer.cancel()
@@ -421,9 +423,15 @@ class StageNode(ManagedExperimentNode):
     def _images_read(self) -> bool:
         """Whether frames may travel on an image topic: any sensor_msgs/Image topic of the graph has a
         reader (camera/image_raw, camera_node's image_topic under any name or remap, and any other:
-        then the stage ticks tick_s, which costs time only)."""
-        return any(IMAGE_TYPE in types and self.count_subscribers(name) > 0
-                   for name, types in self.get_topic_names_and_types())
+        then the stage ticks tick_s, which costs time only). The graph is asked at most every
+        IMAGES_READ_AGE_S of wall time (a fast trial ticks every few ms): a reader that appears counts
+        from the tick after that."""
+        now = time.monotonic()
+        if self._images_read_at is None or now - self._images_read_at[0] >= IMAGES_READ_AGE_S:
+            read = any(IMAGE_TYPE in types and self.count_subscribers(name) > 0
+                       for name, types in self.get_topic_names_and_types())
+            self._images_read_at = (now, read)
+        return self._images_read_at[1]
 
     def _publish_truth(self, tr, base, k0, hi, dt_ns):
         """The ground truth at its instants in [k0, hi) (a driver with TRUTH)."""

@@ -1,5 +1,6 @@
 """Each node alone, against a small test node that plays its peers (in-process executors)."""
 import os
+import time
 
 import numpy as np
 import pytest
@@ -133,6 +134,12 @@ def test_the_stage_ticks_tick_s_while_any_image_topic_has_a_reader_and_refuses_u
     ros.node("viewer").create_subscription(Image, "/lab_camera/image", lambda _m: None, wire.SENSOR_QOS)
     assert ros.spin_until(stage._images_read, timeout=5)
     assert tick_steps(p, stage.rates, stage._images_read) == int(round(p["tick_s"] * p["control_rate_hz"]))
+    asked, ask = [], stage.get_topic_names_and_types
+    stage.get_topic_names_and_types = lambda: asked.append(1) or ask()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 0.25:   # ticks of a fast trial: the graph is asked every 0.1 s at most
+        assert stage._images_read()
+    assert 2 <= len(asked) <= 3
     for name in ("fast_tick_s", "tick_s"):
         result = stage.set_parameters([Parameter(name, value=1e306)])[0]
         assert not result.successful and "3600" in result.reason, result.reason
