@@ -347,6 +347,7 @@ class StageNode(ManagedExperimentNode):
             self._status(wire.WARN, "interlock clipped the feedforward", "playing", dict(rep, run=run, trial=trial))
         t0 = trial_t0_ns(trial, self.p["duration_s"])
         self._trial = dict(key, clip=clip, t0=t0, k=0)
+        self._images_read_at = None  # a trial's first tick asks the graph afresh (a viewer attached between trials)
         self._played.add((run, trial, attempt))
         self._last = (run, trial, attempt)
         self._status(wire.OK, "playing", "playing", key)
@@ -424,8 +425,8 @@ class StageNode(ManagedExperimentNode):
         """Whether frames may travel on an image topic: any sensor_msgs/Image topic of the graph has a
         reader (camera/image_raw, camera_node's image_topic under any name or remap, and any other:
         then the stage ticks tick_s, which costs time only). The graph is asked at most every
-        IMAGES_READ_AGE_S of wall time (a fast trial ticks every few ms): a reader that appears counts
-        from the tick after that."""
+        IMAGES_READ_AGE_S of wall time within a trial (a fast trial ticks every few ms) and afresh at
+        each trial's first tick: a reader that appears counts from the tick after that."""
         now = time.monotonic()
         if self._images_read_at is None or now - self._images_read_at[0] >= IMAGES_READ_AGE_S:
             read = any(IMAGE_TYPE in types and self.count_subscribers(name) > 0

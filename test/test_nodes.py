@@ -136,10 +136,15 @@ def test_the_stage_ticks_tick_s_while_any_image_topic_has_a_reader_and_refuses_u
     assert tick_steps(p, stage.rates, stage._images_read) == int(round(p["tick_s"] * p["control_rate_hz"]))
     asked, ask = [], stage.get_topic_names_and_types
     stage.get_topic_names_and_types = lambda: asked.append(1) or ask()
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 0.25:   # ticks of a fast trial: the graph is asked every 0.1 s at most
+    stage._images_read_at, calls, t0 = None, 0, time.monotonic()
+    while time.monotonic() - t0 < 0.05:   # ticks of a fast trial: the graph is asked every 0.1 s at most
         assert stage._images_read()
-    assert 2 <= len(asked) <= 3
+        calls += 1
+    assert len(asked) == 1 and calls > 10
+    time.sleep(0.11)
+    assert stage._images_read() and len(asked) == 2
+    assert stage._start_trial(1, 1, 1, np.zeros((1, stage.rates.steps)))  # a trial's first tick asks afresh
+    assert stage._images_read() and len(asked) == 3
     for name in ("fast_tick_s", "tick_s"):
         result = stage.set_parameters([Parameter(name, value=1e306)])[0]
         assert not result.successful and "3600" in result.reason, result.reason
