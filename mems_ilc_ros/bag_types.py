@@ -5,8 +5,8 @@ hundreds of dataclasses: about 0.1 s, once in the recorder's start (before trial
 when the run reads its bag back. The recorder needs only the types it records: parsed from the
 ``share/<package>/msg/<Type>.msg`` files that came with the message packages (the definitions the
 publishers use), with the types they nest, they give the same message definitions and RIHS01 hashes
-as the ROS2_JAZZY store (tested), in a few ms a type. Where a definition file is not found, the
-ROS2_JAZZY store is used.
+as the ROS2_JAZZY store (tested), in a few ms a type. Where a definition file is not found or does
+not parse, the ROS2_JAZZY store is used.
 """
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ def _nested(fielddef) -> list:
 @lru_cache(maxsize=8)
 def store_of(msgtypes: tuple) -> Typestore:
     """A typestore holding msgtypes ('pkg/msg/Name') and every type they nest; the ROS2_JAZZY store when
-    a definition file is missing. One per process and tuple of types: a Typestore is only read here."""
+    a definition file is missing or does not parse. One per process and tuple of types: a Typestore is only read here."""
     store = get_typestore(Stores.EMPTY)
     todo = list(msgtypes)
     while todo:
@@ -54,8 +54,9 @@ def store_of(msgtypes: tuple) -> Typestore:
         if name in store.fielddefs:
             continue
         text = _definition(name)
-        if text is None:
+        try:
+            store.register(get_types_from_msg(text, name))
+        except Exception:  # noqa: BLE001 - no file (text None) or one rosbags cannot parse: its own store
             return get_typestore(Stores.ROS2_JAZZY)
-        store.register(get_types_from_msg(text, name))
         todo += [t for _field, fd in store.fielddefs[name][1] for t in _nested(fd) if t not in store.fielddefs]
     return store

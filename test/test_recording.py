@@ -289,6 +289,9 @@ def test_the_recorder_s_types_parsed_from_their_definitions_are_rosbags_jazzy_ty
     for t in sorted(small.fielddefs):
         assert small.generate_msgdef(t, ros_version=2) == full.generate_msgdef(t, ros_version=2), t
         assert small.hash_rihs01(t) == full.hash_rihs01(t), t
-    monkeypatch.setattr(bag_types, "_prefixes", lambda: [])
+    monkeypatch.setattr(bag_types, "_prefixes", lambda: [])   # no definition files
+    fallback = bag_types.store_of.__wrapped__(("sensor_msgs/msg/JointState",))
+    assert len(fallback.fielddefs) > 100
+    monkeypatch.setattr(bag_types, "_definition", lambda _t: "uint8[ broken\n")   # one that does not parse
     fallback = bag_types.store_of.__wrapped__(("sensor_msgs/msg/JointState",))
     assert len(fallback.fielddefs) > 100
