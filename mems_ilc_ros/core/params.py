@@ -151,7 +151,7 @@ STAGE = [
     _p("real_time_factor", 0.0, "sim seconds per wall second; 0 runs as fast as the graph allows", min=0.0),
     _p("tick_s", 0.1, "sim time advanced per tick (one /clock message and one chunk per topic)", positive=True,
        max=3600.0),
-    _p("fast_tick_s", 0.5, "sim time advanced per tick while real_time_factor is 0 (as fast as the graph allows): "
+    _p("fast_tick_s", 1.0, "sim time advanced per tick while real_time_factor is 0 (as fast as the graph allows): "
        "fewer, larger chunks of the same samples; at least tick_s, at most half a trial, and tick_s while "
        "an image topic has readers (core/rates.tick_steps); 0: tick_s", min=0.0, max=3600.0),
     _p("driver", "sim", "the device behind the stage: a driver of the entry-point group mems_ilc_ros.stage_drivers "
