@@ -46,7 +46,8 @@ def _nested(fielddef) -> list:
 @lru_cache(maxsize=8)
 def store_of(msgtypes: tuple) -> Typestore:
     """A typestore holding msgtypes ('pkg/msg/Name') and every type they nest; the ROS2_JAZZY store when
-    a definition file is missing or does not parse. One per process and tuple of types: a Typestore is only read here."""
+    a definition file is missing or does not parse. One per process and tuple of types: a Typestore is
+    only read here."""
     store = get_typestore(Stores.EMPTY)
     todo = list(msgtypes)
     while todo:

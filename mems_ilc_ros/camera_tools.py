@@ -11,8 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .core.vision import CutTemplate, VisionError, calibrate_um_per_px, cut_template, gray_frame, locate_px
-
-IMAGE_TYPE = "sensor_msgs/msg/Image"
+from .wire import IMAGE_TYPE
 
 
 def read_png(path: str) -> np.ndarray:

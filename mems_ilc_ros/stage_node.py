@@ -34,7 +34,6 @@ from .core.rates import Rates, tick_steps
 from .core.stage_sim import refusal
 from .node_common import ManagedExperimentNode, run_node, wait_acked
 
-IMAGE_TYPE = "sensor_msgs/msg/Image"
 IMAGES_READ_AGE_S = 0.1  # _images_read asks the graph at most this often (wall s)
 
 REST_NS = 1_000_000_000  # sim time between trials (the stage rests at 0 V)
@@ -429,7 +428,7 @@ class StageNode(ManagedExperimentNode):
         each trial's first tick: a reader that appears counts from the tick after that."""
         now = time.monotonic()
         if self._images_read_at is None or now - self._images_read_at[0] >= IMAGES_READ_AGE_S:
-            read = any(IMAGE_TYPE in types and self.count_subscribers(name) > 0
+            read = any(wire.IMAGE_TYPE in types and self.count_subscribers(name) > 0
                        for name, types in self.get_topic_names_and_types())
             self._images_read_at = (now, read)
         return self._images_read_at[1]

@@ -35,6 +35,7 @@ from .core.trial_cycle import TrialId
 
 UM = 1e-6  # metres per micrometre
 MAC = "mac"  # the key of a message's tag (core/auth.py): the last meta token / key value
+IMAGE_TYPE = "sensor_msgs/msg/Image"  # the ROS type of every image topic (its readers on the graph, a bag's frames)
 
 # A trial's feedforward: a late subscriber still gets the last one.
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
