@@ -243,6 +243,14 @@ class EstimateResult:
     acc: tuple | None = None   # affine: accumulated residual normal equations (N (n,2,2), q (n,2))
 
 
+def _clamped_note(p: EstimatorParams, beta) -> str:
+    return f"beta {beta:.4g} left [{p.beta_min}, {p.beta_max}]: clamped, search stopped"
+
+
+def _passes_note(p: EstimatorParams, ybar) -> str:
+    return f"beta search hit {p.beta_max_passes} passes, |mean residual| = {abs(ybar):.4g} um"
+
+
 class Estimator:
     """Kalman filter + RTS smoother + beta search for n stages at the control rate."""
 
@@ -402,14 +410,14 @@ class Estimator:
             if out.any():
                 clamped |= out & active
                 for i in np.flatnonzero(out & active):
-                    notes[i] = f"beta {beta[i]:.4g} left [{p.beta_min}, {p.beta_max}]: clamped, search stopped"
+                    notes[i] = _clamped_note(p, beta[i])
                 beta = np.clip(beta, p.beta_min, p.beta_max)
                 active &= ~out
         else:
             ybar = a - b * beta
             for i in np.flatnonzero(np.abs(ybar) >= p.beta_tol_um):
                 if not notes[i]:
-                    notes[i] = f"beta search hit {p.beta_max_passes} passes, |mean residual| = {abs(ybar[i]):.4g} um"
+                    notes[i] = _passes_note(p, ybar[i])
         return beta, passes, notes, clamped
 
     def _passes_one(self, a, b, denom, beta, active, notes):
@@ -426,11 +434,11 @@ class Estimator:
             passes += 1
             if beta < p.beta_min or beta > p.beta_max:
                 clamped = True
-                notes[0] = f"beta {beta:.4g} left [{p.beta_min}, {p.beta_max}]: clamped, search stopped"
+                notes[0] = _clamped_note(p, beta)
                 beta = min(max(beta, p.beta_min), p.beta_max)
                 break
         else:
             ybar = a - b * beta
             if abs(ybar) >= p.beta_tol_um and not notes[0]:
-                notes[0] = f"beta search hit {p.beta_max_passes} passes, |mean residual| = {abs(ybar):.4g} um"
+                notes[0] = _passes_note(p, ybar)
         return np.array([beta]), np.array([passes]), notes, np.array([clamped])
