@@ -102,8 +102,8 @@ def run_faults(out: str, seed: int = 0, drop_rate=0.10, occlusion_rate=0.05, jit
     faulty = _resilient(load_experiment(path, {"seed": seed}), run_dir)
     faulty["camera_node"].update(drop_rate=drop_rate, occlusion_rate=occlusion_rate)
     faulty["stage_node"]["trigger_jitter_s"] = jitter_s
-    # the kill falls inside a trial: ticks of tick_s, as at real time (a fast 0.5-s tick plays a trial of a
-    # process-per-node run in a few tens of ms, and the kill hook, run between the driver's slices, missed it)
+    # the kill falls inside a trial: ticks of tick_s, as at real time (with fast_tick_s a process-per-node run
+    # plays a trial in a few tens of ms, and the kill hook once missed it)
     faulty["stage_node"]["fast_tick_s"] = 0.0
     progress("fault-free run of experiment D ...")
     ref = run_graph(clean, run_dir=os.path.join(out, "fault_free"), record=False)

@@ -10,11 +10,13 @@ import traceback
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNodeMixin
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 
 from .core import auth
 from .core.params import ParamError, is_ros_param, node_schema, read_only, read_only_reason, rules_reason
@@ -268,7 +270,6 @@ class SliceSpinner:
     callbacks keep coming. Each slice has a new Future, since the executors add a done-callback to it."""
 
     def __init__(self, node, executor, period_s: float):
-        from rclpy.clock import Clock, ClockType
         self.node, self.executor, self.period_s = node, executor, period_s
         self._future, self._started = None, 0.0
         # a free-running timer: resetting it at each slice delayed the other timers of the
@@ -284,7 +285,6 @@ class SliceSpinner:
 
     def spin(self):
         """One slice: returns half a period to one and a half later (later by the callback then running)."""
-        from rclpy.task import Future
         self._future = Future()
         self._started = time.monotonic()
         try:
