@@ -31,6 +31,7 @@ from rclpy.serialization import deserialize_message
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.storage_mcap import Channel as McapChannel, write_channel, write_string
+
 from . import bag_types, bag_yaml, diagnostics, wire
 from .bag_yaml import libyaml_in_rosbags
 from .node_common import ExperimentNode, run_node
