@@ -81,7 +81,7 @@ class CameraNode(ExperimentNode):
             self.get_logger().warn(f"frame {meta}: rejected: {'; '.join(r for r in match.reasons if r)}")
         await_readers_once(self, ((self.pub_meas, "camera/measurement"),))  # the first one only
         self.pub_meas.publish(wire.measurement_msg(meta, t_ns, np.where(match.accepted, match.x_um, np.nan),
-                                                   match.score, key=self.key))
+                                                   match.score, key=self.key, raw=True))
         self.plots.publish("plot/measurement", [t_ns], np.where(match.accepted, match.x_um, np.nan)[:, None])
 
     def _on_exposure(self, msg):

@@ -118,10 +118,10 @@ class EstimatorNode(ExperimentNode):
         base = {"run": key.run, "trial": key.trial, "attempt": key.attempt, "t0_ns": buf.stage_report.get("t0_ns", 0)}
         await_readers_once(self, ((self.pub_est, "estimator/estimate"), (self.pub_beta, "estimator/beta")))
         self.pub_est.publish(wire.series_msg(dict(base, rate_hz=self.p["control_rate_hz"], start=0),
-                                             res.x_smooth, wire.UM, key=self.key))
+                                             res.x_smooth, wire.UM, key=self.key, raw=True))
         self.plots.series("plot/estimate", int(base["t0_ns"]), self.p["control_rate_hz"], res.x_smooth)
-        self.pub_beta.publish(wire.beta_msg(base, beta, self.trials.correction, res.clamped, key=self.key))
-        self.pub_res.publish(wire.series_msg(base, res.mean_residual[:, None], wire.UM, key=self.key))
+        self.pub_beta.publish(wire.beta_msg(base, beta, self.trials.correction, res.clamped, key=self.key, raw=True))
+        self.pub_res.publish(wire.series_msg(base, res.mean_residual[:, None], wire.UM, key=self.key, raw=True))
         notes = "; ".join(f"stage{i}: {t}" for i, t in enumerate(res.notes) if t)
         level = wire.WARN if notes or buf.frames_received < buf.frames_expected else wire.OK
         self.pub_status.publish(wire.status_msg(

@@ -132,7 +132,7 @@ class IdentifyDriver(Node):
                 "rate_hz": self.chain.control_rate_hz, "start": 0, **test.meta()}
         self.current = (test, TrialBuffer(self.n_stages, self.rates), time.monotonic(), None)
         self.heard = self.current[2]
-        self.pub_ff.publish(wire.series_msg(meta, u, key=self.key))
+        self.pub_ff.publish(wire.series_msg(meta, u, key=self.key, raw=True))
 
     def complete(self, wait_s: float) -> bool:
         """The current test is played and its frames are in (or wait_s has passed since it was done)."""

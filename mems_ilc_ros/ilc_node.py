@@ -172,7 +172,7 @@ class IlcNode(ExperimentNode):
                     meta["matched"] = 1  # stage_node need not wait again for the readers of trial 1
                 if a.beta_prior is not None:  # the estimator restarts from it after a crash
                     meta["beta_prior"] = ",".join(repr(float(b)) for b in a.beta_prior)
-                self.pub["ilc/feedforward"].publish(wire.series_msg(meta, a.u, key=self.key))
+                self.pub["ilc/feedforward"].publish(wire.series_msg(meta, a.u, key=self.key, raw=True))
                 self.plots.trial_reference(a.key, self.cycle.learner.reference, self.p)
             elif isinstance(a, tc.PublishMetrics):
                 self.pub["ilc/metrics"].publish(wire.metrics_msg(a.run, a.summary, a.used, key=self.key))
@@ -202,7 +202,7 @@ class IlcNode(ExperimentNode):
         meta = {"run": a.run, "rate_hz": self.p["control_rate_hz"], "camera_rate_hz": self.p["camera_rate_hz"],
                 "truth_rate_hz": self.p["ground_truth_rate_hz"], "start": 0, "experiment": self.p["experiment"] or "-",
                 "mode": self.cycle.learner.mode}
-        self.pub["ilc/reference"].publish(wire.series_msg(meta, a.reference, wire.UM, key=self.key))
+        self.pub["ilc/reference"].publish(wire.series_msg(meta, a.reference, wire.UM, key=self.key, raw=True))
 
 
 def main(args=None):

@@ -200,7 +200,7 @@ class StageNode(ManagedExperimentNode):
         volts = np.asarray(self.driver.output_zero(), dtype=float).reshape(-1, 1)
         self.pub_applied.publish(wire.series_msg({"run": 0, "trial": 0, "attempt": 0, "t0_ns": 0, "safe": 1,
                                                   "rate_hz": self.p["control_rate_hz"], "start": 0},
-                                                 volts, key=self.key))
+                                                 volts, key=self.key, raw=True))
         self._lifecycle = lifecycle
         self._status(wire.OK, "output 0 V", "safe", {})
 
@@ -406,7 +406,7 @@ class StageNode(ManagedExperimentNode):
         self.pub_clock.publish(clock)
         # applied voltage u(k) for k in [k0, k1)
         self.pub_applied.publish(wire.series_msg(
-            dict(base, rate_hz=self.p["control_rate_hz"], start=k0), got.applied, key=self.key))
+            dict(base, rate_hz=self.p["control_rate_hz"], start=k0), got.applied, key=self.key, raw=True))
         if self.pub_truth is not None:
             self._publish_truth(tr, base, k0, hi, dt_ns)
         for f, k in got.triggers:
@@ -414,8 +414,8 @@ class StageNode(ManagedExperimentNode):
             if self.pub_exposure is not None:
                 self.pub_exposure.publish(wire.series_msg(
                     dict(meta, t0_ns=tr["t0"], rate_hz=self.p["camera_rate_hz"], start=f),
-                    self.driver.exposure(f), wire.UM, key=self.key))
-            self.pub_trigger.publish(wire.trigger_msg(meta, tr["t0"] + int(k) * dt_ns, key=self.key))
+                    self.driver.exposure(f), wire.UM, key=self.key, raw=True))
+            self.pub_trigger.publish(wire.trigger_msg(meta, tr["t0"] + int(k) * dt_ns, key=self.key, raw=True))
         tr["k"] = k1
         if final:
             self._finish(tr, steps)
@@ -442,7 +442,7 @@ class StageNode(ManagedExperimentNode):
             x = self.driver.truth(sel)
             self.pub_truth.publish(wire.series_msg(
                 dict(base, rate_hz=self.p["ground_truth_rate_hz"], start=int(sel[0] // rates.n_per_truth)),
-                x, wire.UM, key=self.key))
+                x, wire.UM, key=self.key, raw=True))
             self.plots.publish("plot/ground_truth", tr["t0"] + sel * dt_ns, x)
 
     def _finish(self, tr, steps):

@@ -27,7 +27,6 @@ from io import BytesIO
 import yaml
 
 from rclpy.clock import Clock as SteadyClock, ClockType
-from rclpy.serialization import deserialize_message
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.storage_mcap import Channel as McapChannel, write_channel, write_string
@@ -229,7 +228,7 @@ class TrialRecorder(ExperimentNode):
         """Write one message; returns False for bytes that are no message of the topic's type (every reader
         of the bag would fail on them) and for a copy of a trial's metrics already in the bag."""
         try:
-            msg = deserialize_message(bytes(raw), cls)
+            msg = wire.decode(cls, raw)  # cdr.py's reading for the frequent types, rclpy's for the rest
             v = wire.status_values(msg) if rel == "ilc/metrics" else None
         except Exception:  # noqa: BLE001 - bytes from any peer: whatever fails to decode is not written
             self.refused[f"malformed_{rel}"] += 1
@@ -269,7 +268,7 @@ class TrialRecorder(ExperimentNode):
         def write(data: bytes):
             if self._writer is None:
                 return
-            if not self._announced and rel == "ilc/feedforward" and self._says_matched(data, cls):
+            if not self._announced and rel == "ilc/feedforward" and self._says_matched(data):
                 self._run_matched = True
                 if self._readers_matched():
                     self._announce()
@@ -329,13 +328,13 @@ class TrialRecorder(ExperimentNode):
         self._announced = True
         self._publish_status("recording", [])
 
-    def _says_matched(self, data: bytes, cls) -> bool:
+    def _says_matched(self, data: bytes) -> bool:
         """A feedforward that says, tagged, that the run's driver saw every writer and reader of the graph
         matched before it started the run (meta matched=1, as stage_node reads it). With this recorder's own
         readers matched too (a recorder restarted mid-run gets trial 1's latched copy, whose word was about
         its predecessor), the recording starts at once, with no ANNOUNCE_WAIT_S."""
         try:
-            meta, _u = wire.parse_series(deserialize_message(data, cls), key=self.key)
+            meta, _u = wire.parse_series(data, key=self.key)
         except Exception:  # noqa: BLE001 - bytes from any peer: what does not decode says nothing
             return False
         return meta.get("matched") == "1"

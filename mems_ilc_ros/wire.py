@@ -26,9 +26,11 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
+from . import cdr
 from .core import auth
 from .core.learner import METRIC_KEYS
 from .core.trial_cycle import TrialId
@@ -81,7 +83,6 @@ def _topics():
     from diagnostic_msgs.msg import DiagnosticArray
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import Image
-    from std_msgs.msg import Header
     F, D = Float64MultiArray, DiagnosticStatus
     S, L, LS, R, ST = STREAM_QOS, LATCHED_QOS, LATCHED_SUB_QOS, RESULTS_QOS, STATUS_QOS
     J, P = JointState, PLOT_QOS
@@ -146,10 +147,12 @@ def publisher(node, name: str):
 
 
 def subscribe(node, name: str, callback, topic: str | None = None, qos: QoSProfile | None = None):
-    """node's subscription to `name` (on `topic` when remapped), with the table's type and QoS (or qos)."""
+    """node's subscription to `name` (on `topic` when remapped), with the table's type and QoS (or qos).
+    A topic of a type in RAW_TYPES hands its callback the message's CDR bytes, which the parse
+    functions below read (cdr.py): rclpy does not build its message object."""
     t = TOPICS[name]
     return node.create_subscription(t.type, topic or name, callback, qos or t.sub_qos,
-                                    event_callbacks=match_events(node, "sub"))
+                                    event_callbacks=match_events(node, "sub"), raw=t.type in RAW_TYPES)
 
 
 # A node's match report (in its /diagnostics values): for each of its publishers of a graph topic the
@@ -206,6 +209,29 @@ class WireError(ValueError):
 
 class AuthFailure(WireError):
     """A message without the run's tag, or with a wrong one: not from a node of this run."""
+
+
+# the types whose CDR bytes cdr.py writes and reads: a camera frame's trigger, measurement and exposure,
+# and every series; the builders below give their bytes with raw=True, for a publisher to send as they are
+RAW_TYPES = {Header: cdr.decode_header, JointState: cdr.decode_joint_state,
+             Float64MultiArray: cdr.decode_float64_multi_array}
+_BYTES = (bytes, bytearray, memoryview)
+
+
+def decode(cls, data):
+    """The message of type cls in CDR bytes data (a raw subscription's): for RAW_TYPES cdr.py's decoded
+    message, else rclpy's. WireError for bytes that are no message of the type."""
+    read = RAW_TYPES.get(cls)
+    try:
+        return read(data) if read is not None else deserialize_message(bytes(data), cls)
+    except Exception as exc:  # noqa: BLE001 - bytes from any peer: whatever fails to decode
+        raise WireError(f"bytes that do not decode as {cls.__module__.split('.')[0]}/{cls.__name__}: "
+                        f"{exc}") from None
+
+
+def _message(msg, cls):
+    """msg itself, or the message its CDR bytes hold."""
+    return decode(cls, msg) if isinstance(msg, _BYTES) else msg
 
 
 def _split_mac(text: str):
@@ -278,26 +304,29 @@ def meta_float(meta: dict, key: str) -> float:
         raise WireError(f"meta needs a number {key!r}, got {meta}") from None
 
 
-def series_msg(meta: dict, values: np.ndarray, scale: float = 1.0, key: bytes | None = None) -> Float64MultiArray:
-    """values (n, K) in core units times scale (e.g. UM for um -> m); tagged with key (core/auth.py)."""
+def series_msg(meta: dict, values: np.ndarray, scale: float = 1.0, key: bytes | None = None, raw: bool = False):
+    """values (n, K) in core units times scale (e.g. UM for um -> m); tagged with key (core/auth.py).
+    A Float64MultiArray, or with raw its CDR bytes."""
     values = np.atleast_2d(np.asarray(values, dtype=float))
     n, k = values.shape
     data = np.ascontiguousarray(values * scale if scale != 1.0 else values).tobytes()
     label = encode_meta(meta)
     if key is not None:
         label += f" {MAC}={auth.tag(key, label, f'{n}x{k}', data)}"
+    dims = ((label, 1, n * k), ("stage", n, k), ("sample", k, 1))
+    if raw:
+        return cdr.float64_multi_array(dims, data)
     msg = Float64MultiArray()
-    msg.layout.dim = [MultiArrayDimension(label=label, size=1, stride=n * k),
-                      MultiArrayDimension(label="stage", size=n, stride=k),
-                      MultiArrayDimension(label="sample", size=k, stride=1)]
+    msg.layout.dim = [MultiArrayDimension(label=a, size=b, stride=c) for a, b, c in dims]
     msg.layout.data_offset = 0
     msg.data = array("d", data)
     return msg
 
 
-def parse_series(msg: Float64MultiArray, scale: float = 1.0, key: bytes | None = None):
-    """(meta, values (n, K)) with values divided by scale; WireError on a malformed layout,
-    AuthFailure when key is given and the tag is missing or wrong."""
+def parse_series(msg, scale: float = 1.0, key: bytes | None = None):
+    """(meta, values (n, K)) with values divided by scale, of a Float64MultiArray or its CDR bytes;
+    WireError on a malformed layout, AuthFailure when key is given and the tag is missing or wrong."""
+    msg = _message(msg, Float64MultiArray)
     dims = msg.layout.dim
     if len(dims) != 3 or dims[1].label != "stage" or dims[2].label != "sample" or dims[0].size != 1:
         raise WireError("series layout must be [meta(1), stage(n), sample(K)]")
@@ -321,24 +350,30 @@ def set_stamp(stamp, ns: int):
     stamp.sec, stamp.nanosec = divmod(int(ns), 1_000_000_000)
 
 
-def measurement_msg(meta: dict, t_ns: int, x_um, score, key: bytes | None = None) -> JointState:
-    msg = JointState()
-    set_stamp(msg.header.stamp, t_ns)
+def measurement_msg(meta: dict, t_ns: int, x_um, score, key: bytes | None = None, raw: bool = False):
+    """A camera measurement: a JointState, or with raw its CDR bytes."""
     x_um = np.asarray(x_um, dtype=float)
     pos = (x_um * UM).tobytes()
     eff = np.asarray(score, dtype=float).tobytes()
     text = encode_meta(meta)
     if key is not None:
         text += f" {MAC}={auth.tag(key, text, str(int(t_ns)), pos, eff)}"
+    names = [f"stage{i}" for i in range(len(x_um))]
+    if raw:
+        return cdr.joint_state(t_ns, text, names, pos, b"", eff)
+    msg = JointState()
+    set_stamp(msg.header.stamp, t_ns)
     msg.header.frame_id = text
-    msg.name = [f"stage{i}" for i in range(len(x_um))]
+    msg.name = names
     msg.position = array("d", pos)
     msg.effort = array("d", eff)
     return msg
 
 
-def parse_measurement(msg: JointState, key: bytes | None = None):
-    """(meta, t_ns, x_um (n,) NaN where rejected, score (n,)); AuthFailure as parse_series."""
+def parse_measurement(msg, key: bytes | None = None):
+    """(meta, t_ns, x_um (n,) NaN where rejected, score (n,)) of a JointState or its CDR bytes;
+    AuthFailure as parse_series."""
+    msg = _message(msg, JointState)
     x = np.frombuffer(msg.position, dtype=float) if len(msg.position) else np.zeros(0)
     score = np.frombuffer(msg.effort, dtype=float) if len(msg.effort) else np.zeros(0)
     if len(msg.name) != x.size or score.size != x.size:
@@ -349,19 +384,22 @@ def parse_measurement(msg: JointState, key: bytes | None = None):
     return decode_meta(text), t_ns, x / UM, score
 
 
-def trigger_msg(meta: dict, t_ns: int, key: bytes | None = None):
-    """A camera trigger: std_msgs/Header stamped at the trigger instant, meta in frame_id."""
-    from std_msgs.msg import Header
+def trigger_msg(meta: dict, t_ns: int, key: bytes | None = None, raw: bool = False):
+    """A camera trigger: std_msgs/Header stamped at the trigger instant, meta in frame_id; with raw its
+    CDR bytes."""
     text = encode_meta(meta)
     if key is not None:
         text += f" {MAC}={auth.tag(key, text, str(int(t_ns)))}"
+    if raw:
+        return cdr.header(t_ns, text)
     hdr = Header(frame_id=text)
     set_stamp(hdr.stamp, t_ns)
     return hdr
 
 
 def parse_trigger(msg, key: bytes | None = None):
-    """(meta, t_ns) of a camera trigger; AuthFailure as parse_series."""
+    """(meta, t_ns) of a camera trigger or its CDR bytes; AuthFailure as parse_series."""
+    msg = _message(msg, Header)
     text, tag_hex = _split_mac(msg.frame_id)
     t_ns = stamp_ns(msg.stamp)
     _check_tag(key, tag_hex, "camera trigger", text, str(t_ns))
@@ -460,13 +498,13 @@ OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.E
 
 
 # ---- beta (estimator/beta): beta per stage, with the estimator's flags as values
-def beta_msg(base: dict, beta, correction: bool, clamped, key: bytes | None = None) -> Float64MultiArray:
+def beta_msg(base: dict, beta, correction: bool, clamped, key: bytes | None = None, raw: bool = False):
     flags = ",".join(str(int(bool(c))) for c in np.atleast_1d(clamped))
     return series_msg(dict(base, correction=int(bool(correction)), clamped=flags),
-                      np.asarray(beta, dtype=float)[:, None], key=key)
+                      np.asarray(beta, dtype=float)[:, None], key=key, raw=raw)
 
 
-def parse_beta(msg: Float64MultiArray, key: bytes | None = None):
+def parse_beta(msg, key: bytes | None = None):
     """(meta, beta (n,), correction, clamped (n,) bool)."""
     meta, b = parse_series(msg, key=key)
     try:

@@ -1,0 +1,242 @@
+"""The CDR bytes of the graph's three most frequent message types, written and read without rclpy.
+
+std_msgs/Header, sensor_msgs/JointState and std_msgs/Float64MultiArray as ROS 2 serializes them
+(rmw_fastrtps: plain CDR, an encapsulation header, then the fields aligned to their size from its
+end). A publisher given these bytes sends them as they are (rclpy's `publish_raw`), and a raw
+subscription hands them over undecoded: the message objects rclpy would build and convert field by
+field on every publish and take are never made. The bytes written are those rclpy writes, except
+that the padding is zero (rclpy leaves it as it finds it) and no spare bytes follow the last field;
+every reader decodes both the same (tested against rclpy's serializer).
+
+The decoded messages are small objects with the ROS field names (`header.stamp.sec`, `position`,
+`layout.dim[0].label`, ...), float64 sequences as read-only numpy arrays over the bytes; wire.py's
+parse functions read them as they read rclpy's messages. Bytes that are no message of the type
+raise CdrError.
+"""
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+_LE, _BE = b"\x00\x01", b"\x00\x00"  # the encapsulation kinds CDR_LE, CDR_BE (then two option bytes)
+_HEADER = _LE + b"\x00\x00"
+_U32 = {"<": struct.Struct("<I"), ">": struct.Struct(">I")}
+_STAMP = {"<": struct.Struct("<iI"), ">": struct.Struct(">iI")}
+_SIZE_STRIDE = {"<": struct.Struct("<II"), ">": struct.Struct(">II")}
+_F64 = {"<": np.dtype("<f8"), ">": np.dtype(">f8")}
+
+
+class CdrError(ValueError):
+    """Bytes that are not the CDR of a message of the type asked for."""
+
+
+class _Fields:
+    """A decoded message: its fields as attributes."""
+
+    __slots__ = ()
+
+    def __init__(self, *values):
+        for name, v in zip(self.__slots__, values):
+            setattr(self, name, v)
+
+    def __repr__(self):
+        return f"{type(self).__name__}({', '.join(f'{k}={getattr(self, k)!r}' for k in self.__slots__)})"
+
+
+class Time(_Fields):
+    __slots__ = ("sec", "nanosec")
+
+
+class Header(_Fields):
+    __slots__ = ("stamp", "frame_id")
+
+
+class JointState(_Fields):
+    __slots__ = ("header", "name", "position", "velocity", "effort")
+
+
+class MultiArrayDimension(_Fields):
+    __slots__ = ("label", "size", "stride")
+
+
+class MultiArrayLayout(_Fields):
+    __slots__ = ("dim", "data_offset")
+
+
+class Float64MultiArray(_Fields):
+    __slots__ = ("layout", "data")
+
+
+# ---- writing
+class _Writer:
+    def __init__(self):
+        self.parts = [_HEADER]
+        self.n = 0  # bytes after the encapsulation header (alignment counts from there)
+
+    def _align(self, a):
+        pad = -self.n % a
+        if pad:
+            self.parts.append(b"\x00" * pad)
+            self.n += pad
+
+    def u32(self, v):
+        self._align(4)
+        self.parts.append(_U32["<"].pack(v))
+        self.n += 4
+
+    def stamp(self, sec, nanosec):
+        self._align(4)
+        self.parts.append(_STAMP["<"].pack(sec, nanosec))
+        self.n += 8
+
+    def string(self, text: str):
+        b = text.encode()
+        self.u32(len(b) + 1)
+        self.parts.append(b + b"\x00")
+        self.n += len(b) + 1
+
+    def strings(self, texts):
+        self.u32(len(texts))
+        for t in texts:
+            self.string(t)
+
+    def f64s(self, data: bytes):
+        """A float64 sequence from its bytes (little-endian, as numpy's on this machine)."""
+        self.u32(len(data) // 8)
+        if data:
+            self._align(8)
+            self.parts.append(data)
+            self.n += len(data)
+
+    def bytes(self) -> bytes:
+        return b"".join(self.parts)
+
+
+def _stamp_of(t_ns: int):
+    sec, nanosec = divmod(int(t_ns), 1_000_000_000)
+    if not -2 ** 31 <= sec < 2 ** 31:
+        raise CdrError(f"stamp {t_ns} ns does not fit builtin_interfaces/Time")
+    return sec, nanosec
+
+
+def header(t_ns: int, frame_id: str) -> bytes:
+    w = _Writer()
+    w.stamp(*_stamp_of(t_ns))
+    w.string(frame_id)
+    return w.bytes()
+
+
+def joint_state(t_ns: int, frame_id: str, names, position: bytes, velocity: bytes, effort: bytes) -> bytes:
+    """position, velocity, effort: the float64 sequences' bytes (numpy's tobytes())."""
+    w = _Writer()
+    w.stamp(*_stamp_of(t_ns))
+    w.string(frame_id)
+    w.strings(names)
+    w.f64s(position)
+    w.f64s(velocity)
+    w.f64s(effort)
+    return w.bytes()
+
+
+def float64_multi_array(dims, data: bytes, data_offset: int = 0) -> bytes:
+    """dims: [(label, size, stride)]; data: the float64 values' bytes."""
+    w = _Writer()
+    w.u32(len(dims))
+    for label, size, stride in dims:
+        w.string(label)
+        w.u32(size)
+        w.u32(stride)
+    w.u32(data_offset)
+    w.f64s(data)
+    return w.bytes()
+
+
+# ---- reading
+class _Reader:
+    __slots__ = ("buf", "off", "end", "e")
+
+    def __init__(self, data):
+        buf = memoryview(data).cast("B") if not isinstance(data, bytes) else data
+        if len(buf) < 4 or bytes(buf[:2]) not in (_LE, _BE):
+            raise CdrError("no CDR encapsulation header")
+        self.buf, self.off, self.end = buf, 4, len(buf)
+        self.e = "<" if bytes(buf[:2]) == _LE else ">"
+
+    def _align(self, a):
+        self.off += -(self.off - 4) % a
+
+    def _need(self, n, what):
+        if n < 0 or self.off + n > self.end:
+            raise CdrError(f"message cut short in {what}")
+
+    def u32(self, what="a count"):
+        self._align(4)
+        self._need(4, what)
+        (v,) = _U32[self.e].unpack_from(self.buf, self.off)
+        self.off += 4
+        return v
+
+    def stamp(self):
+        self._align(4)
+        self._need(8, "the stamp")
+        sec, nanosec = _STAMP[self.e].unpack_from(self.buf, self.off)
+        self.off += 8
+        return Time(sec, nanosec)
+
+    def string(self, what="a string"):
+        n = self.u32(what)
+        self._need(n, what)
+        if n == 0 or self.buf[self.off + n - 1] != 0:
+            raise CdrError(f"{what} is not NUL-terminated")
+        try:
+            text = bytes(self.buf[self.off:self.off + n - 1]).decode()
+        except UnicodeDecodeError:
+            raise CdrError(f"{what} is not UTF-8") from None
+        self.off += n
+        return text
+
+    def strings(self, what):
+        n = self.u32(what)
+        self._need(5 * n, what)  # each at least a length and its NUL
+        return [self.string(what) for _ in range(n)]
+
+    def f64s(self, what):
+        n = self.u32(what)
+        if n:
+            self._align(8)
+            self._need(8 * n, what)
+        a = np.frombuffer(self.buf, _F64[self.e], n, self.off)
+        self.off += 8 * n
+        return a if self.e == "<" else a.astype(float)
+
+
+def decode_header(data) -> Header:
+    r = _Reader(data)
+    return Header(r.stamp(), r.string("frame_id"))
+
+
+def decode_joint_state(data) -> JointState:
+    r = _Reader(data)
+    head = Header(r.stamp(), r.string("frame_id"))
+    return JointState(head, r.strings("name"), r.f64s("position"), r.f64s("velocity"), r.f64s("effort"))
+
+
+def decode_float64_multi_array(data) -> Float64MultiArray:
+    r = _Reader(data)
+    n = r.u32("layout.dim")
+    r._need(13 * n, "layout.dim")  # each at least a label's length and NUL, then size and stride
+    dims = []
+    for _ in range(n):
+        label = r.string("a dimension's label")
+        r._align(4)
+        r._need(8, "a dimension")
+        size, stride = _SIZE_STRIDE[r.e].unpack_from(r.buf, r.off)
+        r.off += 8
+        dims.append(MultiArrayDimension(label, size, stride))
+    offset = r.u32("layout.data_offset")
+    return Float64MultiArray(MultiArrayLayout(dims, offset), r.f64s("data"))
+
+
+DECODERS = {"std_msgs/msg/Header": decode_header, "sensor_msgs/msg/JointState": decode_joint_state,
+            "std_msgs/msg/Float64MultiArray": decode_float64_multi_array}

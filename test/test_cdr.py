@@ -1,0 +1,128 @@
+"""cdr.py against rclpy's serializer: the bytes it writes read back through rclpy as the same message,
+rclpy's bytes read back through it as the same fields, and bytes that are no message are refused."""
+import random
+import struct
+
+import numpy as np
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, Header
+
+from mems_ilc_ros import cdr, wire
+
+
+def _text(rng):
+    # lengths 0-12 move every later field through each alignment; one non-ASCII letter (2 bytes in UTF-8)
+    return "".join(rng.choice("ab= z09é") for _ in range(rng.randrange(0, 13)))
+
+
+def _floats(rng, n):
+    return np.random.default_rng(rng.randrange(2 ** 32)).standard_normal(n).tobytes()
+
+
+def _cases(count=400):
+    rng = random.Random(7)
+    for _ in range(count):
+        n = rng.randrange(0, 6)
+        yield dict(t_ns=rng.randrange(-2 ** 31 * 10 ** 9, 2 ** 31 * 10 ** 9), frame_id=_text(rng),
+                   names=[_text(rng) for _ in range(n)], position=_floats(rng, n),
+                   velocity=_floats(rng, rng.choice((0, n))), effort=_floats(rng, rng.randrange(0, 4)),
+                   dims=[(_text(rng), rng.randrange(2 ** 32), rng.randrange(2 ** 32)) for _ in range(rng.randrange(4))],
+                   data=_floats(rng, rng.randrange(0, 7)), data_offset=rng.randrange(2 ** 32))
+
+
+def _stamp(t_ns):
+    return divmod(t_ns, 1_000_000_000)
+
+
+def test_written_bytes_read_by_rclpy_and_rclpy_bytes_read_back():
+    for c in _cases():
+        sec, nsec = _stamp(c["t_ns"])
+        # ours -> rclpy
+        js = deserialize_message(cdr.joint_state(c["t_ns"], c["frame_id"], c["names"], c["position"], c["velocity"],
+                                                 c["effort"]), JointState)
+        assert (js.header.stamp.sec, js.header.stamp.nanosec, js.header.frame_id, list(js.name)) == \
+            (sec, nsec, c["frame_id"], c["names"])
+        assert (js.position.tobytes(), js.velocity.tobytes(), js.effort.tobytes()) == \
+            (c["position"], c["velocity"], c["effort"])
+        hd = deserialize_message(cdr.header(c["t_ns"], c["frame_id"]), Header)
+        assert (hd.stamp.sec, hd.stamp.nanosec, hd.frame_id) == (sec, nsec, c["frame_id"])
+        fa = deserialize_message(cdr.float64_multi_array(c["dims"], c["data"], c["data_offset"]), Float64MultiArray)
+        assert [(d.label, d.size, d.stride) for d in fa.layout.dim] == c["dims"]
+        assert (fa.layout.data_offset, fa.data.tobytes()) == (c["data_offset"], c["data"])
+        # rclpy -> ours (its padding is whatever its buffer held, and it may leave spare bytes at the end)
+        d = cdr.decode_joint_state(serialize_message(js))
+        assert (d.header.stamp.sec, d.header.stamp.nanosec, d.header.frame_id, d.name) == \
+            (sec, nsec, c["frame_id"], c["names"])
+        assert (d.position.tobytes(), d.velocity.tobytes(), d.effort.tobytes()) == \
+            (c["position"], c["velocity"], c["effort"])
+        h = cdr.decode_header(serialize_message(hd))
+        assert (h.stamp.sec, h.stamp.nanosec, h.frame_id) == (sec, nsec, c["frame_id"])
+        f = cdr.decode_float64_multi_array(serialize_message(fa))
+        assert [(x.label, x.size, x.stride) for x in f.layout.dim] == c["dims"]
+        assert (f.layout.data_offset, f.data.tobytes()) == (c["data_offset"], c["data"])
+
+
+def test_big_endian_bytes_are_read_too():
+    text = b"run=1 frame=2"
+    be = b"\x00\x00\x00\x00" + struct.pack(">iII", -3, 7, len(text) + 1) + text + b"\x00"
+    h = cdr.decode_header(be)
+    assert (h.stamp.sec, h.stamp.nanosec, h.frame_id) == (-3, 7, "run=1 frame=2")
+    body = struct.pack(">I", 1) + struct.pack(">I", 2) + b"a\x00" + b"\x00\x00" + struct.pack(">II", 3, 4) + \
+        struct.pack(">I", 0) + struct.pack(">I", 2) + b"\x00" * 4 + struct.pack(">dd", 1.5, -2.0)
+    f = cdr.decode_float64_multi_array(b"\x00\x00\x00\x00" + body)
+    assert [(d.label, d.size, d.stride) for d in f.layout.dim] == [("a", 3, 4)]
+    assert f.data.tolist() == [1.5, -2.0] and f.data.dtype == np.dtype(float)
+
+
+def test_bytes_that_are_no_message_are_refused_with_cdr_error():
+    good = {cdr.decode_joint_state: cdr.joint_state(5, "run=1", ["stage0"], b"\x00" * 8, b"", b"\x00" * 8),
+            cdr.decode_header: cdr.header(5, "run=1"),
+            cdr.decode_float64_multi_array: cdr.float64_multi_array([("x", 1, 1)], b"\x00" * 8)}
+    for decode, data in good.items():
+        decode(data)
+        for cut in range(len(data)):  # every prefix of a message is refused, never read past its end
+            with pytest.raises(cdr.CdrError):
+                decode(data[:cut])
+        with pytest.raises(cdr.CdrError):
+            decode(b"\x01\x00\x00\x00" + data[4:])  # an encapsulation this reader does not know
+    with pytest.raises(cdr.CdrError, match="NUL"):
+        cdr.decode_header(b"\x00\x01\x00\x00" + struct.pack("<iII", 0, 0, 2) + b"ab")
+    with pytest.raises(cdr.CdrError, match="UTF-8"):
+        cdr.decode_header(b"\x00\x01\x00\x00" + struct.pack("<iII", 0, 0, 2) + b"\xff\x00")
+    with pytest.raises(cdr.CdrError, match="cut short"):  # a count far beyond the bytes there are
+        cdr.decode_float64_multi_array(b"\x00\x01\x00\x00" + struct.pack("<I", 2 ** 32 - 1))
+    with pytest.raises(cdr.CdrError, match="fit"):
+        cdr.header(2 ** 31 * 10 ** 9, "")
+
+
+def test_wire_reads_a_message_and_its_bytes_alike():
+    key = b"k" * 32
+    meta = {"run": 2, "trial": 3, "attempt": 1, "frame": 4}
+    values = np.arange(6.0).reshape(2, 3) * 1e-3
+    cases = [
+        (wire.series_msg(dict(meta, t0_ns=9, rate_hz=10.0, start=0), values, wire.UM, key=key),
+         wire.series_msg(dict(meta, t0_ns=9, rate_hz=10.0, start=0), values, wire.UM, key=key, raw=True),
+         lambda m: wire.parse_series(m, wire.UM, key=key)),
+        (wire.measurement_msg(meta, 123456789012, [1.5, np.nan], [0.9, 0.1], key=key),
+         wire.measurement_msg(meta, 123456789012, [1.5, np.nan], [0.9, 0.1], key=key, raw=True),
+         lambda m: wire.parse_measurement(m, key=key)),
+        (wire.trigger_msg(meta, 123456789012, key=key), wire.trigger_msg(meta, 123456789012, key=key, raw=True),
+         lambda m: wire.parse_trigger(m, key=key)),
+        (wire.beta_msg(meta, [1.1, 0.9], True, [False, True], key=key),
+         wire.beta_msg(meta, [1.1, 0.9], True, [False, True], key=key, raw=True),
+         lambda m: wire.parse_beta(m, key=key)),
+    ]
+    for msg, raw, parse in cases:
+        assert isinstance(raw, bytes)
+        assert repr(deserialize_message(raw, type(msg))) == repr(msg)  # the same message, field for field (NaN too)
+        want = repr(parse(msg))
+        assert repr(parse(raw)) == want and repr(parse(serialize_message(msg))) == want
+        for at in (raw.index(b"mac=") - 2, len(raw) - 2):  # a byte of the meta text, one near the end
+            with pytest.raises(wire.AuthFailure):  # the tag covers the bytes as it covers the message
+                parse(raw[:at] + bytes([raw[at] ^ 1]) + raw[at + 1:])
+    with pytest.raises(wire.WireError, match="do not decode as std_msgs/Float64MultiArray"):
+        wire.parse_series(b"\x00\x01\x00\x00\x05")
+    with pytest.raises(wire.WireError, match="do not decode as sensor_msgs/JointState"):
+        wire.parse_measurement(cases[1][1][:-3])
