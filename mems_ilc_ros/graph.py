@@ -509,6 +509,8 @@ class GraphRun:
             until = time.monotonic() + 1.0               # is answered "already running")
             while self.driver.replies[seq] is None and time.monotonic() < until:
                 self.executor.spin_once(timeout_sec=0.02)
+                if self.on_spin:  # a short run may play whole before the answer is taken
+                    self.on_spin(self.handle)
             reply = next((r for r in self.driver.replies.values() if r is not None), None)
         if reply is None or not reply[0]:
             raise GraphError(f"ilc/start failed: {reply[1] if reply else 'no answer from ilc_node'}")
