@@ -38,6 +38,13 @@ class TrialRecord:
         return out
 
 
+def jsonable_state(snapshot: dict) -> dict:
+    """Learner.snapshot() as JSON-able values: lists, None for a best RMS still infinite."""
+    return {"best_rms": [None if not np.isfinite(b) else float(b) for b in snapshot["best_rms"]],
+            "best_u": None if snapshot["best_u"] is None else snapshot["best_u"].tolist(),
+            "measured": [list(map(float, m)) for m in snapshot["measured"]], "frozen": list(snapshot["frozen"])}
+
+
 @dataclass
 class Learner:
     """What ilc_node runs: reference, eq. 5 in the chosen mode, scores, trial bookkeeping."""
@@ -80,14 +87,19 @@ class Learner:
             return self.frozen_stages[0]
         return "; ".join(f"stage {i}: {why}" for i, why in enumerate(self.frozen_stages) if why)
 
+    def snapshot(self) -> dict:
+        """What the learner has learnt, its arrays copied: quick to take at every step (an array's inputs
+        are large), and what restore() and jsonable_state() take."""
+        return {"best_rms": np.array(self.best_rms, dtype=float),
+                "best_u": None if self.best_u is None else self.best_u.copy(),
+                "measured": [np.array(m, dtype=float) for m in self.measured], "frozen": list(self.frozen_stages)}
+
     def state(self) -> dict:
         """What the learner has learnt, as JSON-able values (the ILC node's state file)."""
-        return {"best_rms": [None if not np.isfinite(b) else float(b) for b in self.best_rms],
-                "best_u": None if self.best_u is None else self.best_u.tolist(),
-                "measured": [list(map(float, m)) for m in self.measured], "frozen": list(self.frozen_stages)}
+        return jsonable_state(self.snapshot())
 
     def restore(self, state: dict):
-        """The inverse of state(); a state of another shape (number of stages) is refused."""
+        """The inverse of state() and of snapshot(); a state of another shape (number of stages) is refused."""
         n = self.reference.shape[0]
         if len(state["frozen"]) != n or len(state["best_rms"]) != n:
             raise ValueError(f"learner state holds {len(state['frozen'])} stages, the experiment has {n}")

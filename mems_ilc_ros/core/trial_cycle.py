@@ -27,7 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .assembly import AssemblyError, TrialBuffer
-from .learner import Learner, TrialRecord
+from .learner import Learner, TrialRecord, jsonable_state as learner_state
 from .model import PAPER, Model
 
 STATE_VERSION = 4  # 2: the learner's guard state per stage; 3: a pending trial's counts; 4: the phase names
@@ -188,7 +188,13 @@ class Status:
 
 @dataclass
 class SaveState:
-    state: dict
+    """The cycle's state after a step, for a state file: snapshot holds copies of its arrays (quick to
+    take); state, its JSON-able form, is made when it is asked for (only a node with a state file does)."""
+    snapshot: dict
+
+    @property
+    def state(self) -> dict:
+        return jsonable_state(self.snapshot)
 
 
 @dataclass
@@ -417,7 +423,7 @@ class TrialCycle:
         self.play_boot = None
         self.sent_boot = self.recorder_boot
         self.phase = Phase.PLAYING
-        self._emit(SaveState(self.state()), Send(self.key, u, self.beta_last))
+        self._emit(SaveState(self.snapshot()), Send(self.key, u, self.beta_last))
         self._status(OK, f"running trial {trial}")
 
     # ---- the stage
@@ -577,7 +583,7 @@ class TrialCycle:
             clamped = self.beta[2]
             if self.beta[1]:
                 beta = self.beta[0]
-        before = self.learner.state()  # to take the step back if the recorder loses this trial
+        before = self.learner.snapshot()  # to take the step back if the recorder loses this trial
         upd = self.learner.step(self.u, frames, x_est, clamped)
         rec = TrialRecord(self.trial, self.learner.score(self.buf.truth, frames, x_est), beta, upd.clipped,
                           self.attempt, self.learner.frozen or "on", int(self.buf.stage_report.get("clipped", 0)))
@@ -642,21 +648,25 @@ class TrialCycle:
         self.u = aw.u_next  # the state file says: trial done, its metrics due, the next input
         more = len(self.records) < self.p["trials"]
         self.phase = Phase.PLAYING if more else Phase.DONE
-        self._emit(SaveState(self.state(pending_metrics=aw.summary, pending_record=aw.used)))
+        self._emit(SaveState(self.snapshot(pending_metrics=aw.summary, pending_record=aw.used)))
         if more:
             self._send(now, self.trial + 1, aw.u_next)
         else:
             self.buf = None
-            self._emit(SaveState(self.state()))
+            self._emit(SaveState(self.snapshot()))
             self._status(OK, f"done: {len(self.records)} trials")
 
     # ---- state kept across a crash
-    def state(self, pending_metrics=None, pending_record=None) -> dict:
+    def snapshot(self, pending_metrics=None, pending_record=None) -> dict:
+        """state()'s values with the arrays copied, not yet lists (SaveState)."""
         return {"version": STATE_VERSION, "kind": STATE_KIND, "run": self.run, "phase": self.phase.value,
-                "trial": self.trial, "attempt": self.attempt, "u": None if self.u is None else self.u.tolist(),
+                "trial": self.trial, "attempt": self.attempt, "u": None if self.u is None else self.u.copy(),
                 "records": len(self.records), "pending_metrics": pending_metrics, "pending_record": pending_record,
-                "beta_last": None if self.beta_last is None else self.beta_last.tolist(),
-                "learner": self.learner.state()}
+                "beta_last": None if self.beta_last is None else np.array(self.beta_last, dtype=float),
+                "learner": self.learner.snapshot()}
+
+    def state(self, pending_metrics=None, pending_record=None) -> dict:
+        return jsonable_state(self.snapshot(pending_metrics, pending_record))
 
     def resume(self, st: dict, now: float) -> list:
         """Carry on from a state file: the trial under way is played again as its next attempt, once
@@ -687,3 +697,12 @@ class TrialCycle:
 
 
 STATE_KIND = "mems_ilc_ros.ilc_state"
+
+
+def jsonable_state(snapshot: dict) -> dict:
+    """TrialCycle.snapshot() as the JSON-able values of a state file."""
+    out = dict(snapshot, learner=learner_state(snapshot["learner"]))
+    for k in ("u", "beta_last"):
+        if out[k] is not None:
+            out[k] = out[k].tolist()
+    return out
