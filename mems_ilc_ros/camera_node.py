@@ -95,8 +95,7 @@ class CameraNode(ExperimentNode):
             self.refused["tag_sim/exposure"] += 1
             return
         except wire.WireError as exc:
-            self.get_logger().error(f"bad exposure message: {exc}")
-            return
+            return self._malformed("sim/exposure", exc)
         attempt = int(meta.get("attempt", 1))
         # 1.3 MB a frame: published only if read, and only then rendered beyond the rows the matcher reads
         publish = self.p["publish_images"] and self.pub_image.get_subscription_count() > 0
@@ -108,12 +107,21 @@ class CameraNode(ExperimentNode):
             self.pub_image.publish(wire.image_msg(img, t_ns))
         self._publish({"run": meta["run"], "trial": trial, "attempt": attempt, "frame": frame}, t_ns, match)
 
+    def _malformed(self, topic, exc):
+        """Counted (camera/status refused_malformed_<topic>); said in the log the first time only: a peer's
+        flood costs no log line per message."""
+        self.refused[f"malformed_{topic}"] += 1
+        if self.refused[f"malformed_{topic}"] == 1:
+            self.get_logger().error(f"{topic}: a message dropped ({exc}); later ones are counted only")
+
     def _on_trigger(self, msg):
         try:
             meta, t_ns = wire.parse_trigger(msg, key=self.key)
-        except wire.WireError:
+        except wire.AuthFailure:
             self.refused["tag_stage/camera_trigger"] += 1
             return
+        except wire.WireError as exc:
+            return self._malformed("stage/camera_trigger", exc)
         self._match_pairs(self.pairing.trigger(meta, t_ns))
 
     def _on_image(self, msg):

@@ -9,9 +9,12 @@ that the padding is zero (rclpy leaves it as it finds it) and no spare bytes fol
 every reader decodes both the same (tested against rclpy's serializer).
 
 The decoded messages are small objects with the ROS field names (`header.stamp.sec`, `position`,
-`layout.dim[0].label`, ...), float64 sequences as read-only numpy arrays over the bytes; wire.py's
-parse functions read them as they read rclpy's messages. Bytes that are no message of the type
-raise CdrError.
+`layout.dim[0].label`, ...), float64 sequences as numpy arrays (over the bytes where they are
+little-endian bytes); wire.py's parse functions read them as they read rclpy's messages. Bytes that
+are no message of the type raise CdrError, and so do messages beyond the graph's own: a string
+with a NUL inside (rclpy would read it cut short there), more than MAX_NAMES names or MAX_DIMS
+dimensions (a peer's huge message costs no more than it takes to refuse), and with strict, more
+than 3 bytes after the last field (what rosbags refuses in a bag).
 """
 from __future__ import annotations
 
@@ -25,6 +28,8 @@ _U32 = {"<": struct.Struct("<I"), ">": struct.Struct(">I")}
 _STAMP = {"<": struct.Struct("<iI"), ">": struct.Struct(">iI")}
 _SIZE_STRIDE = {"<": struct.Struct("<II"), ">": struct.Struct(">II")}
 _F64 = {"<": np.dtype("<f8"), ">": np.dtype(">f8")}
+MAX_NAMES = 4096  # names of a JointState: one per stage (n_stages is at most 256)
+MAX_DIMS = 16     # dimensions of a Float64MultiArray layout (a series has 3)
 
 
 class CdrError(ValueError):
@@ -81,6 +86,8 @@ class _Writer:
             self.n += pad
 
     def u32(self, v):
+        if not 0 <= v < 2 ** 32:
+            raise CdrError(f"{v} does not fit a uint32")
         self._align(4)
         self.parts.append(_U32["<"].pack(v))
         self.n += 4
@@ -92,6 +99,8 @@ class _Writer:
 
     def string(self, text: str):
         b = text.encode()
+        if b"\x00" in b:
+            raise CdrError(f"string {text!r} holds a NUL")
         self.u32(len(b) + 1)
         self.parts.append(b + b"\x00")
         self.n += len(b) + 1
@@ -103,6 +112,8 @@ class _Writer:
 
     def f64s(self, data: bytes):
         """A float64 sequence from its bytes (little-endian, as numpy's on this machine)."""
+        if len(data) % 8:
+            raise CdrError(f"{len(data)} bytes are no float64 sequence")
         self.u32(len(data) // 8)
         if data:
             self._align(8)
@@ -157,7 +168,12 @@ class _Reader:
     __slots__ = ("buf", "off", "end", "e")
 
     def __init__(self, data):
-        buf = memoryview(data).cast("B") if not isinstance(data, bytes) else data
+        if not isinstance(data, bytes):
+            try:
+                data = bytes(data)
+            except TypeError:
+                raise CdrError(f"{type(data).__name__} is not bytes") from None
+        buf = data
         if len(buf) < 4 or bytes(buf[:2]) not in (_LE, _BE):
             raise CdrError("no CDR encapsulation header")
         self.buf, self.off, self.end = buf, 4, len(buf)
@@ -189,8 +205,11 @@ class _Reader:
         self._need(n, what)
         if n == 0 or self.buf[self.off + n - 1] != 0:
             raise CdrError(f"{what} is not NUL-terminated")
+        raw = self.buf[self.off:self.off + n - 1]
+        if b"\x00" in raw:
+            raise CdrError(f"{what} holds a NUL")
         try:
-            text = bytes(self.buf[self.off:self.off + n - 1]).decode()
+            text = raw.decode()
         except UnicodeDecodeError:
             raise CdrError(f"{what} is not UTF-8") from None
         self.off += n
@@ -198,6 +217,8 @@ class _Reader:
 
     def strings(self, what):
         n = self.u32(what)
+        if n > MAX_NAMES:
+            raise CdrError(f"{n} in {what}: more than {MAX_NAMES}")
         self._need(5 * n, what)  # each at least a length and its NUL
         return [self.string(what) for _ in range(n)]
 
@@ -210,21 +231,30 @@ class _Reader:
         self.off += 8 * n
         return a if self.e == "<" else a.astype(float)
 
+    def done(self, msg, strict: bool):
+        spare = self.end - self.off
+        if strict and spare > 3:  # up to 3 bytes pad a message to 4 (what rosbags allows)
+            raise CdrError(f"{spare} bytes after the message's last field")
+        return msg
 
-def decode_header(data) -> Header:
+
+def decode_header(data, strict: bool = False) -> Header:
     r = _Reader(data)
-    return Header(r.stamp(), r.string("frame_id"))
+    return r.done(Header(r.stamp(), r.string("frame_id")), strict)
 
 
-def decode_joint_state(data) -> JointState:
+def decode_joint_state(data, strict: bool = False) -> JointState:
     r = _Reader(data)
     head = Header(r.stamp(), r.string("frame_id"))
-    return JointState(head, r.strings("name"), r.f64s("position"), r.f64s("velocity"), r.f64s("effort"))
+    return r.done(JointState(head, r.strings("name"), r.f64s("position"), r.f64s("velocity"), r.f64s("effort")),
+                  strict)
 
 
-def decode_float64_multi_array(data) -> Float64MultiArray:
+def decode_float64_multi_array(data, strict: bool = False) -> Float64MultiArray:
     r = _Reader(data)
     n = r.u32("layout.dim")
+    if n > MAX_DIMS:
+        raise CdrError(f"{n} dimensions: more than {MAX_DIMS}")
     r._need(13 * n, "layout.dim")  # each at least a label's length and NUL, then size and stride
     dims = []
     for _ in range(n):
@@ -235,8 +265,4 @@ def decode_float64_multi_array(data) -> Float64MultiArray:
         r.off += 8
         dims.append(MultiArrayDimension(label, size, stride))
     offset = r.u32("layout.data_offset")
-    return Float64MultiArray(MultiArrayLayout(dims, offset), r.f64s("data"))
-
-
-DECODERS = {"std_msgs/msg/Header": decode_header, "sensor_msgs/msg/JointState": decode_joint_state,
-            "std_msgs/msg/Float64MultiArray": decode_float64_multi_array}
+    return r.done(Float64MultiArray(MultiArrayLayout(dims, offset), r.f64s("data")), strict)

@@ -59,7 +59,8 @@ class EstimatorNode(ExperimentNode):
                 self.refused[f"tag_{topic}"] += 1
             except (wire.WireError, AssemblyError, ValueError) as exc:
                 self.refused[f"malformed_{topic}"] += 1
-                self.get_logger().error(f"{topic}: dropped: {exc}")
+                if self.refused[f"malformed_{topic}"] == 1:  # a flood: counted, not a log line each
+                    self.get_logger().error(f"{topic}: dropped: {exc} (later ones are counted only)")
         return on_message
 
     def _buffer(self, meta) -> TrialBuffer:

@@ -228,7 +228,11 @@ class TrialRecorder(ExperimentNode):
         """Write one message; returns False for bytes that are no message of the topic's type (every reader
         of the bag would fail on them) and for a copy of a trial's metrics already in the bag."""
         try:
-            msg = wire.decode(cls, raw)  # cdr.py's reading for the frequent types, rclpy's for the rest
+            if cls in wire.RAW_TYPES:  # cdr.py's reading, strict as the bag's readers are
+                msg = wire.decode(cls, raw, strict=True)
+            else:  # the bag's readers' own check (rosbags), and rclpy's message where the ledger reads it
+                self._typestore.deserialize_cdr(bytes(raw), ros_type_name(cls))
+                msg = wire.decode(cls, raw) if rel in LEDGER_TOPICS else None
             v = wire.status_values(msg) if rel == "ilc/metrics" else None
         except Exception:  # noqa: BLE001 - bytes from any peer: whatever fails to decode is not written
             self.refused[f"malformed_{rel}"] += 1

@@ -218,15 +218,21 @@ RAW_TYPES = {Header: cdr.decode_header, JointState: cdr.decode_joint_state,
 _BYTES = (bytes, bytearray, memoryview)
 
 
-def decode(cls, data):
+def decode(cls, data, strict: bool = False):
     """The message of type cls in CDR bytes data (a raw subscription's): for RAW_TYPES cdr.py's decoded
-    message, else rclpy's. WireError for bytes that are no message of the type."""
+    message (strict: refusing spare bytes after it, as rosbags does), else rclpy's. WireError for bytes
+    that are no message of the type."""
     read = RAW_TYPES.get(cls)
+    what = f"bytes that do not decode as {cls.__module__.split('.')[0]}/{cls.__name__}"
+    if read is not None:
+        try:
+            return read(data, strict)
+        except cdr.CdrError as exc:
+            raise WireError(f"{what}: {exc}") from None
     try:
-        return read(data) if read is not None else deserialize_message(bytes(data), cls)
-    except Exception as exc:  # noqa: BLE001 - bytes from any peer: whatever fails to decode
-        raise WireError(f"bytes that do not decode as {cls.__module__.split('.')[0]}/{cls.__name__}: "
-                        f"{exc}") from None
+        return deserialize_message(bytes(data), cls)
+    except Exception as exc:  # noqa: BLE001 - bytes from any peer: rclpy's errors name no one type
+        raise WireError(f"{what}: {exc}") from None
 
 
 def _message(msg, cls):
@@ -249,8 +255,8 @@ def _check_tag(key, tag_hex, what, *parts):
 
 def encode_meta(meta: dict) -> str:
     for k, v in meta.items():
-        if " " in str(k) or " " in str(v) or "=" in str(k):
-            raise WireError(f"meta key/value {k!r}={v!r} may not contain spaces")
+        if " " in str(k) or " " in str(v) or "=" in str(k) or "\x00" in str(k) + str(v):
+            raise WireError(f"meta key/value {k!r}={v!r} may not contain spaces, NULs or '=' in the key")
     return " ".join(f"{k}={v}" for k, v in meta.items())
 
 

@@ -92,7 +92,7 @@ def test_bytes_that_are_no_message_are_refused_with_cdr_error():
     with pytest.raises(cdr.CdrError, match="UTF-8"):
         cdr.decode_header(b"\x00\x01\x00\x00" + struct.pack("<iII", 0, 0, 2) + b"\xff\x00")
     with pytest.raises(cdr.CdrError, match="cut short"):  # a count far beyond the bytes there are
-        cdr.decode_float64_multi_array(b"\x00\x01\x00\x00" + struct.pack("<I", 2 ** 32 - 1))
+        cdr.decode_float64_multi_array(b"\x00\x01\x00\x00" + struct.pack("<II", 0, 0) + struct.pack("<I", 2 ** 32 - 1))
     with pytest.raises(cdr.CdrError, match="fit"):
         cdr.header(2 ** 31 * 10 ** 9, "")
 
@@ -126,3 +126,38 @@ def test_wire_reads_a_message_and_its_bytes_alike():
         wire.parse_series(b"\x00\x01\x00\x00\x05")
     with pytest.raises(wire.WireError, match="do not decode as sensor_msgs/JointState"):
         wire.parse_measurement(cases[1][1][:-3])
+
+
+def test_what_the_graph_never_sends_is_refused():
+    names = ["s"] * (cdr.MAX_NAMES + 1)
+    with pytest.raises(cdr.CdrError, match="more than"):  # a huge message costs its refusal, not its reading
+        cdr.decode_joint_state(cdr.joint_state(0, "", names, b"", b"", b""))
+    cdr.decode_joint_state(cdr.joint_state(0, "", names[1:], b"", b"", b""))
+    with pytest.raises(cdr.CdrError, match="dimensions"):
+        cdr.decode_float64_multi_array(cdr.float64_multi_array([("x", 1, 1)] * (cdr.MAX_DIMS + 1), b""))
+    # a NUL inside a string: rclpy would read the text cut short there, so neither side writes or reads it
+    with pytest.raises(cdr.CdrError, match="NUL"):
+        cdr.header(0, "run=1\x00x")
+    inner = b"\x00\x01\x00\x00" + struct.pack("<iII", 0, 0, 4) + b"a\x00b\x00"
+    with pytest.raises(cdr.CdrError, match="holds a NUL"):
+        cdr.decode_header(inner)
+    with pytest.raises(wire.WireError, match="NUL"):
+        wire.encode_meta({"run": "1\x00"})
+    # spare bytes after the last field: tolerated (rclpy tolerates them), refused with strict as rosbags does
+    h = cdr.header(5, "run=1")
+    for spare in range(6):
+        cdr.decode_header(h + bytes(spare))
+        if spare <= 3:
+            cdr.decode_header(h + bytes(spare), strict=True)
+        else:
+            with pytest.raises(cdr.CdrError, match="after the message"):
+                cdr.decode_header(h + bytes(spare), strict=True)
+    with pytest.raises(wire.WireError, match="after the message"):
+        wire.decode(Header, h + bytes(4), strict=True)
+    # what the writer cannot write
+    with pytest.raises(cdr.CdrError, match="float64"):
+        cdr.joint_state(0, "", [], b"\x00" * 7, b"", b"")
+    with pytest.raises(cdr.CdrError, match="uint32"):
+        cdr.float64_multi_array([("x", 2 ** 32, 1)], b"")
+    with pytest.raises(cdr.CdrError, match="not bytes"):
+        cdr.decode_header("run=1")

@@ -3,8 +3,11 @@ import os
 
 import numpy as np
 import pytest
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 
-from mems_ilc_ros import wire
+from mems_ilc_ros import cdr, wire
 from mems_ilc_ros.wire import metrics_msg
 from mems_ilc_ros.wire import format_keys, parse_keys
 from mems_ilc_ros.core.trial_cycle import record_counts
@@ -14,6 +17,18 @@ from mems_ilc_ros.recording import TrialLedger, read_unfinished, unfinished_bag
 def _summary(trial, attempt=1):
     return {"trial": trial, "attempts": attempt, "learning": "on", "interlock_clipped": 0, "rms_10hz_um": 0.1,
             "rms_100hz_um": 0.2, "max_abs_100hz_um": 0.3, "rms_estimator_um": 0.1, "beta": 1.0}
+
+
+def _sent(m) -> bytes:
+    """m's CDR bytes as a publisher sends them: exactly the message (rclpy's serialize_message leaves
+    spare bytes after some types, which no publisher sends and rosbags refuses in a bag)."""
+    if isinstance(m, JointState):
+        return cdr.joint_state(wire.stamp_ns(m.header.stamp), m.header.frame_id, list(m.name), m.position.tobytes(),
+                               m.velocity.tobytes(), m.effort.tobytes())
+    if isinstance(m, Float64MultiArray):
+        return cdr.float64_multi_array([(d.label, d.size, d.stride) for d in m.layout.dim], m.data.tobytes(),
+                                       m.layout.data_offset)
+    return serialize_message(m)
 
 
 def _trial_messages(run, trial, frames=3, truth_chunks=2, attempt=1):
@@ -56,14 +71,13 @@ def test_trial_keys_round_trip():
 def test_the_complete_chunks_of_a_cut_bag_are_read_back(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
-    from rclpy.serialization import serialize_message
 
     path = tmp_path / "bag"
     w = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
     w.open()
     conn = w.add_connection("/stage/ground_truth", "std_msgs/msg/Float64MultiArray",
                             typestore=get_typestore(Stores.ROS2_JAZZY))
-    raw = serialize_message(wire.series_msg({"run": 1, "trial": 1, "start": 0}, np.arange(4.0)[None]))
+    raw = wire.series_msg({"run": 1, "trial": 1, "start": 0}, np.arange(4.0)[None], raw=True)
     for t in range(5):
         w.write(conn, t, raw)
     w.storage.close_chunk()          # what the recorder does when a trial is complete
@@ -112,8 +126,7 @@ def test_the_recorder_never_overwrites_a_finished_bag_and_takes_over_an_unfinish
         for topic, m in _trial_messages(1, 1):
             name = rec.resolve_topic_name(topic)
             conn, rel, cls = rec._conns[name]
-            from rclpy.serialization import serialize_message
-            rec._file(conn, name, rel, cls, serialize_message(m), 7)
+            rec._file(conn, name, rel, cls, _sent(m), 7)
         rec._flush()
         rec._writer.storage.bio.close()
         rec._writer = None
@@ -145,7 +158,6 @@ def test_the_recorder_reports_a_trial_whose_messages_never_all_arrived(tmp_path)
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.serialization import serialize_message
 
     from conftest import small_params
     from mems_ilc_ros.graph import write_param_file
@@ -169,7 +181,7 @@ def test_the_recorder_reports_a_trial_whose_messages_never_all_arrived(tmp_path)
         for topic, m in msgs:
             name = rec.resolve_topic_name(topic)
             conn, rel, cls = rec._conns[name]
-            rec._file(conn, name, rel, cls, serialize_message(m), 5)
+            rec._file(conn, name, rel, cls, _sent(m), 5)
         rec._announced = True
         end = time.monotonic() + 5
         while time.monotonic() < end and not any(g.message == "incomplete" for g in got):
@@ -211,11 +223,10 @@ def _writers_of_a_trials_data(ros):
 
 
 def _ff(ros, matched=None, key=None):
-    from rclpy.serialization import serialize_message
     meta = {"run": 1, "trial": 1, "attempt": 1, "t0_ns": 0, "rate_hz": 1000.0, "start": 0}
     if matched:
         meta["matched"] = 1
-    return serialize_message(wire.series_msg(meta, np.full((1, 10), 4.0), key=key or ros.key))
+    return wire.series_msg(meta, np.full((1, 10), 4.0), key=key or ros.key, raw=True)
 
 
 def test_a_feedforward_that_says_the_graph_is_matched_starts_the_recording_at_once(tmp_path, monkeypatch):
@@ -260,15 +271,28 @@ def test_a_message_that_does_not_decode_is_counted_not_written_and_the_recorder_
         name = rec.resolve_topic_name("camera/measurement")
         conn, rel, cls = rec._conns[name]
         write = rec._writer_for(conn, name, rel, cls)
-        for junk in (b"", b"\x00\x01\x00\x00garbage", bytes(7)):
+        good = wire.measurement_msg({"run": 1, "trial": 1, "frame": 0}, 5, [1.0], [0.9], raw=True)
+        # the last: 4 bytes after the message, which rosbags refuses in a bag (every reader of it would fail)
+        for junk in (b"", b"\x00\x01\x00\x00garbage", bytes(7), good + bytes(4)):
             write(junk)
-        assert rec.refused["malformed_camera/measurement"] == 3 and rec.counts[name] == 0
+        assert rec.refused["malformed_camera/measurement"] == 4 and rec.counts[name] == 0
+        write(good + bytes(3))  # up to 3: a message's padding to 4 bytes, as readers allow
+        assert rec.counts[name] == 1
+        # a type cdr.py does not read: the bag readers' own check, rosbags', refuses the spare bytes too
+        sname = rec.resolve_topic_name("stage/status")
+        sconn, srel, scls = rec._conns[sname]
+        swrite = rec._writer_for(sconn, sname, srel, scls)
+        status = serialize_message(wire.status_msg("stage_node", wire.OK, "idle", {"state": "idle"}))
+        swrite(status + bytes(4))
+        assert rec.refused["malformed_stage/status"] == 1 and rec.counts[sname] == 0
+        swrite(status)
+        assert rec.counts[sname] == 1
         _writers_of_a_trials_data(ros)
         assert ros.spin_until(rec._readers_matched, 5.0)
         feed(_ff(ros, matched=True))   # the recorder still works
         assert ros.spin_until(lambda: any(g.message == "recording" for g in got), 5.0)
         v = wire.status_values([g for g in got if g.message == "recording"][0])
-        assert v["refused_malformed_camera/measurement"] == "3"
+        assert v["refused_malformed_camera/measurement"] == "4" and v["refused_malformed_stage/status"] == "1"
     finally:
         ros.close()
 
