@@ -20,6 +20,7 @@ Times are monotonic seconds, given with each event, so tests run in milliseconds
 from __future__ import annotations
 
 import enum
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -241,11 +242,11 @@ def screen_frames(frames: np.ndarray, v_max: float, model: Model | float, frame_
     out = np.where((frames >= lo) & (frames <= hi), frames, np.nan)
     max_step = model.pole_rad_s * (hi - lo) * frame_dt_s
     for row in out:
-        last = None
-        for f in range(row.size):
-            if not np.isfinite(row[f]):
+        last, vals = None, row.tolist()  # Python floats: the same IEEE operations, without numpy's per-item cost
+        for f, v in enumerate(vals):
+            if not math.isfinite(v):
                 continue
-            if last is not None and abs(row[f] - row[last]) > max_step * (f - last):
+            if last is not None and abs(v - vals[last]) > max_step * (f - last):
                 row[f] = np.nan
                 continue
             last = f
