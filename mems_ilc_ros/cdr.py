@@ -18,6 +18,7 @@ than 3 bytes after the last field (what rosbags refuses in a bag).
 """
 from __future__ import annotations
 
+import functools
 import struct
 
 import numpy as np
@@ -106,9 +107,12 @@ class _Writer:
         self.n += len(b) + 1
 
     def strings(self, texts):
-        self.u32(len(texts))
-        for t in texts:
-            self.string(t)
+        """A string sequence: its bytes made once for each list of names (a measurement's are the same
+        every frame); a sequence starts 4-aligned, so its bytes do not depend on where it starts."""
+        self._align(4)
+        block = _strings_block(tuple(texts))
+        self.parts.append(block)
+        self.n += len(block)
 
     def f64s(self, data: bytes):
         """A float64 sequence from its bytes (little-endian, as numpy's on this machine)."""
@@ -122,6 +126,15 @@ class _Writer:
 
     def bytes(self) -> bytes:
         return b"".join(self.parts)
+
+
+@functools.lru_cache(maxsize=32)
+def _strings_block(texts: tuple) -> bytes:
+    w = _Writer()
+    w.u32(len(texts))
+    for t in texts:
+        w.string(t)
+    return w.bytes()[len(_HEADER):]
 
 
 def _stamp_of(t_ns: int):
@@ -216,11 +229,22 @@ class _Reader:
         return text
 
     def strings(self, what):
+        self._align(4)
+        start = self.off
         n = self.u32(what)
         if n > MAX_NAMES:
             raise CdrError(f"{n} in {what}: more than {MAX_NAMES}")
+        known = _READ_BLOCKS.get(n)  # the bytes of the last such sequence read, and its strings
+        if known is not None and self.buf[start:start + len(known[0])] == known[0]:
+            self.off = start + len(known[0])
+            return list(known[1])
         self._need(5 * n, what)  # each at least a length and its NUL
-        return [self.string(what) for _ in range(n)]
+        out = [self.string(what) for _ in range(n)]
+        if n <= 256:
+            if len(_READ_BLOCKS) >= 16:
+                _READ_BLOCKS.clear()
+            _READ_BLOCKS[n] = (self.buf[start:self.off], tuple(out))
+        return out
 
     def f64s(self, what):
         n = self.u32(what)
@@ -236,6 +260,11 @@ class _Reader:
         if strict and spare > 3:  # up to 3 bytes pad a message to 4 (what rosbags allows)
             raise CdrError(f"{spare} bytes after the message's last field")
         return msg
+
+
+# per count of strings, the last sequence read (bytes, strings): a measurement's names are the same every
+# frame, and the same bytes read as the same strings
+_READ_BLOCKS = {}
 
 
 def decode_header(data, strict: bool = False) -> Header:

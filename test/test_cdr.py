@@ -161,3 +161,15 @@ def test_what_the_graph_never_sends_is_refused():
         cdr.float64_multi_array([("x", 2 ** 32, 1)], b"")
     with pytest.raises(cdr.CdrError, match="not bytes"):
         cdr.decode_header("run=1")
+
+
+def test_names_read_and_written_again_are_the_same_only_for_the_same_bytes():
+    """A sequence of strings is kept from message to message (a measurement's names repeat every frame):
+    the same count with other names, or the same names at another offset, still reads as written."""
+    for frame_id in ("", "a", "ab", "abc", "abcd"):
+        for names in (["stage0", "stage1"], ["stage0", "stage2"], ["x", "stage1"], ["stage0", "stage1"]):
+            d = cdr.decode_joint_state(cdr.joint_state(1, frame_id, names, b"", b"", b""))
+            assert (d.header.frame_id, d.name) == (frame_id, names)
+            d.name.append("changed")  # the caller's list: the next reading is not touched
+    assert cdr.decode_joint_state(cdr.joint_state(1, "", ["stage0", "stage1"], b"", b"", b"")).name == \
+        ["stage0", "stage1"]
