@@ -784,10 +784,13 @@ class Camera:
         return self._last_faults[1]
 
     def dropped(self, trial: int, frame_index: int, attempt: int = 1) -> bool:
-        return bool(self._faults(trial, frame_index, attempt)[0] < self.params.drop_rate)
+        # a draw in [0, 1) is never below a rate of 0: no stream made for it (the faults' stream is its own)
+        rate = self.params.drop_rate
+        return rate > 0 and bool(self._faults(trial, frame_index, attempt)[0] < rate)
 
     def occluded(self, trial: int, frame_index: int, attempt: int = 1) -> bool:
-        return bool(self._faults(trial, frame_index, attempt)[1] < self.params.occlusion_rate)
+        rate = self.params.occlusion_rate
+        return rate > 0 and bool(self._faults(trial, frame_index, attempt)[1] < rate)
 
     def _occlude(self, img, exposure_um, rng):
         """Cover every tip with a flat, noisy blob at background level (the matcher must reject it)."""
