@@ -247,13 +247,14 @@ def bench_experiment_d(processes: bool):
     params = load_experiment(_d_path(), {"seed": 0})
     sim_s = params["ilc_node"]["trials"] * params["ilc_node"]["duration_s"]
     run_core(params)  # warm-up: imports, caches
-    t_core = _best(lambda: run_core(params), repeat=3)
     run_graph(params, record=False)  # warm-up of the graph in this process
-    walls, last = {}, {}
-    for _ in range(3):  # the three kinds in turn, so that a change of load reaches each alike
+    walls, last, cores = {}, {}, []
+    for _ in range(3):  # the core and the three kinds in turn, so that a change of load reaches each alike
+        cores.append(_best(lambda: run_core(params), repeat=1))
         for kind in (("events", True), ("events", False), ("single", False)):
             last[kind] = run_graph(params, record=kind[1], executor=kind[0])
             walls.setdefault(kind, []).append(last[kind]["wall_s"])
+    t_core = min(cores)
     t_rec, t_graph, t_single = (min(w["trials"] for w in walls[k])
                                 for k in (("events", True), ("events", False), ("single", False)))
     wait = min(w["to_first_play"] for w in walls[("events", True)])
