@@ -2,7 +2,7 @@
 
 std_msgs/Header, sensor_msgs/JointState and std_msgs/Float64MultiArray as ROS 2 serializes them
 (rmw_fastrtps: plain CDR, an encapsulation header, then the fields aligned to their size from its
-end). A publisher given these bytes sends them as they are (rclpy's `publish_raw`), and a raw
+end). A publisher given these bytes sends them as they are (`Publisher.publish(bytes)`), and a raw
 subscription hands them over undecoded: the message objects rclpy would build and convert field by
 field on every publish and take are never made. The bytes written are those rclpy writes, except
 that the padding is zero (rclpy leaves it as it finds it) and no spare bytes follow the last field;
@@ -109,6 +109,8 @@ class _Writer:
     def strings(self, texts):
         """A string sequence: its bytes made once for each list of names (a measurement's are the same
         every frame); a sequence starts 4-aligned, so its bytes do not depend on where it starts."""
+        if len(texts) > MAX_NAMES:
+            raise CdrError(f"{len(texts)} strings: more than {MAX_NAMES} (no reader takes them)")
         self._align(4)
         block = _strings_block(tuple(texts))
         self.parts.append(block)
@@ -165,6 +167,8 @@ def joint_state(t_ns: int, frame_id: str, names, position: bytes, velocity: byte
 
 def float64_multi_array(dims, data: bytes, data_offset: int = 0) -> bytes:
     """dims: [(label, size, stride)]; data: the float64 values' bytes."""
+    if len(dims) > MAX_DIMS:
+        raise CdrError(f"{len(dims)} dimensions: more than {MAX_DIMS} (no reader takes them)")
     w = _Writer()
     w.u32(len(dims))
     for label, size, stride in dims:
@@ -186,11 +190,11 @@ class _Reader:
                 data = bytes(data)
             except TypeError:
                 raise CdrError(f"{type(data).__name__} is not bytes") from None
-        buf = data
-        if len(buf) < 4 or bytes(buf[:2]) not in (_LE, _BE):
+        kind = data[:2]
+        if len(data) < 4 or kind not in (_LE, _BE):
             raise CdrError("no CDR encapsulation header")
-        self.buf, self.off, self.end = buf, 4, len(buf)
-        self.e = "<" if bytes(buf[:2]) == _LE else ">"
+        self.buf, self.off, self.end = data, 4, len(data)
+        self.e = "<" if kind == _LE else ">"
 
     def _align(self, a):
         self.off += -(self.off - 4) % a
@@ -240,7 +244,7 @@ class _Reader:
             return list(known[1])
         self._need(5 * n, what)  # each at least a length and its NUL
         out = [self.string(what) for _ in range(n)]
-        if n <= 256:
+        if n <= 256 and self.off - start <= 1 << 16:  # a measurement's names; a peer's long ones are not kept
             if len(_READ_BLOCKS) >= 16:
                 _READ_BLOCKS.clear()
             _READ_BLOCKS[n] = (self.buf[start:self.off], tuple(out))

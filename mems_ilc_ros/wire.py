@@ -223,16 +223,19 @@ def decode(cls, data, strict: bool = False):
     message (strict: refusing spare bytes after it, as rosbags does), else rclpy's. WireError for bytes
     that are no message of the type."""
     read = RAW_TYPES.get(cls)
-    what = f"bytes that do not decode as {cls.__module__.split('.')[0]}/{cls.__name__}"
     if read is not None:
         try:
             return read(data, strict)
         except cdr.CdrError as exc:
-            raise WireError(f"{what}: {exc}") from None
+            raise WireError(f"bytes that do not decode as {_type_name(cls)}: {exc}") from None
     try:
         return deserialize_message(bytes(data), cls)
     except Exception as exc:  # noqa: BLE001 - bytes from any peer: rclpy's errors name no one type
-        raise WireError(f"{what}: {exc}") from None
+        raise WireError(f"bytes that do not decode as {_type_name(cls)}: {exc}") from None
+
+
+def _type_name(cls) -> str:
+    return f"{cls.__module__.split('.')[0]}/{cls.__name__}"
 
 
 def _message(msg, cls):

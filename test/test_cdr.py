@@ -130,11 +130,27 @@ def test_wire_reads_a_message_and_its_bytes_alike():
 
 def test_what_the_graph_never_sends_is_refused():
     names = ["s"] * (cdr.MAX_NAMES + 1)
+    w = cdr._Writer()  # a peer's message with one name too many (the package's writer refuses to make it)
+    w.stamp(0, 0)
+    w.string("")
+    w.u32(len(names))
+    for t in names:
+        w.string(t)
+    w.u32(0), w.u32(0), w.u32(0)
     with pytest.raises(cdr.CdrError, match="more than"):  # a huge message costs its refusal, not its reading
-        cdr.decode_joint_state(cdr.joint_state(0, "", names, b"", b"", b""))
-    cdr.decode_joint_state(cdr.joint_state(0, "", names[1:], b"", b"", b""))
+        cdr.decode_joint_state(w.bytes())
+    with pytest.raises(cdr.CdrError, match="more than"):
+        cdr.joint_state(0, "", names, b"", b"", b"")
+    assert len(cdr.decode_joint_state(cdr.joint_state(0, "", names[1:], b"", b"", b"")).name) == cdr.MAX_NAMES
+    w = cdr._Writer()
+    w.u32(cdr.MAX_DIMS + 1)
+    for _ in range(cdr.MAX_DIMS + 1):
+        w.string("x"), w.u32(1), w.u32(1)
+    w.u32(0), w.u32(0)
     with pytest.raises(cdr.CdrError, match="dimensions"):
-        cdr.decode_float64_multi_array(cdr.float64_multi_array([("x", 1, 1)] * (cdr.MAX_DIMS + 1), b""))
+        cdr.decode_float64_multi_array(w.bytes())
+    with pytest.raises(cdr.CdrError, match="dimensions"):
+        cdr.float64_multi_array([("x", 1, 1)] * (cdr.MAX_DIMS + 1), b"")
     # a NUL inside a string: rclpy would read the text cut short there, so neither side writes or reads it
     with pytest.raises(cdr.CdrError, match="NUL"):
         cdr.header(0, "run=1\x00x")

@@ -38,7 +38,7 @@ class TrialRecord:
         return out
 
 
-def jsonable_state(snapshot: dict) -> dict:
+def state_of_snapshot(snapshot: dict) -> dict:
     """Learner.snapshot() as JSON-able values: lists, None for a best RMS still infinite."""
     return {"best_rms": [None if not np.isfinite(b) else float(b) for b in snapshot["best_rms"]],
             "best_u": None if snapshot["best_u"] is None else snapshot["best_u"].tolist(),
@@ -88,15 +88,15 @@ class Learner:
         return "; ".join(f"stage {i}: {why}" for i, why in enumerate(self.frozen_stages) if why)
 
     def snapshot(self) -> dict:
-        """What the learner has learnt, its arrays copied: quick to take at every step (an array's inputs
-        are large), and what restore() and jsonable_state() take."""
+        """What the learner has learnt, its arrays copied: quick to take at every step (at 64 devices the
+        best input alone is 128 000 numbers), and what restore() and state_of_snapshot() take."""
         return {"best_rms": np.array(self.best_rms, dtype=float),
                 "best_u": None if self.best_u is None else self.best_u.copy(),
                 "measured": [np.array(m, dtype=float) for m in self.measured], "frozen": list(self.frozen_stages)}
 
     def state(self) -> dict:
         """What the learner has learnt, as JSON-able values (the ILC node's state file)."""
-        return jsonable_state(self.snapshot())
+        return state_of_snapshot(self.snapshot())
 
     def restore(self, state: dict):
         """The inverse of state() and of snapshot(); a state of another shape (number of stages) is refused."""

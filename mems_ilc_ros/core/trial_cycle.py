@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .assembly import AssemblyError, TrialBuffer
-from .learner import Learner, TrialRecord, jsonable_state as learner_state
+from .learner import Learner, TrialRecord, state_of_snapshot
 from .model import PAPER, Model
 
 STATE_VERSION = 4  # 2: the learner's guard state per stage; 3: a pending trial's counts; 4: the phase names
@@ -195,7 +195,7 @@ class SaveState:
 
     @property
     def state(self) -> dict:
-        return jsonable_state(self.snapshot)
+        return state_file_of_snapshot(self.snapshot)
 
 
 @dataclass
@@ -406,7 +406,7 @@ class TrialCycle:
         self.learner = Learner.from_params(self.p, warn=self.warn)
         if self.phase is not Phase.IDLE:
             self.learner.reference = old.reference
-            self.learner.restore(old.state())
+            self.learner.restore(old.snapshot())
 
     # ---- sending
     def _send(self, now, trial, u, attempt=1):
@@ -667,7 +667,7 @@ class TrialCycle:
                 "learner": self.learner.snapshot()}
 
     def state(self, pending_metrics=None, pending_record=None) -> dict:
-        return jsonable_state(self.snapshot(pending_metrics, pending_record))
+        return state_file_of_snapshot(self.snapshot(pending_metrics, pending_record))
 
     def resume(self, st: dict, now: float) -> list:
         """Carry on from a state file: the trial under way is played again as its next attempt, once
@@ -700,9 +700,9 @@ class TrialCycle:
 STATE_KIND = "mems_ilc_ros.ilc_state"
 
 
-def jsonable_state(snapshot: dict) -> dict:
+def state_file_of_snapshot(snapshot: dict) -> dict:
     """TrialCycle.snapshot() as the JSON-able values of a state file."""
-    out = dict(snapshot, learner=learner_state(snapshot["learner"]))
+    out = dict(snapshot, learner=state_of_snapshot(snapshot["learner"]))
     for k in ("u", "beta_last"):
         if out[k] is not None:
             out[k] = out[k].tolist()
