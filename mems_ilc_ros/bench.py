@@ -54,6 +54,21 @@ def _best_side_by_side(fns: dict, repeat=5, number=1) -> dict:
     return best
 
 
+def _in_own_process(name: str, *args) -> list:
+    """The rows of section `name` measured in a process of its own, as a `mems-ilc run` has one: after the
+    array sections in the bench's process (frames of 256 devices, their caches, a grown heap) the graph's
+    D ran about 1.1x slower and the core's about 1.1x faster than in a fresh process."""
+    import json
+    import subprocess
+    import sys
+
+    code = (f"import json, sys; from mems_ilc_ros import bench; "
+            f"sys.stdout.write('ROWS' + json.dumps(bench.{name}(*{list(args)!r})) + '\\n')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    line = next(line for line in out.splitlines() if line.startswith("ROWS"))
+    return [tuple(r) for r in json.loads(line[4:])]
+
+
 def _goal(ok: bool, text: str) -> str:
     return f"[goal {text}: {'met' if ok else 'NOT met'}]"
 
@@ -378,8 +393,11 @@ def main(argv=None):
     sections = [bench_arrays, bench_array_run,
                 lambda: bench_trial_length((2.0, 30.0, 120.0) if ns.quick else (2.0, 30.0, 600.0)), bench_estimator]
     if not ns.no_graph:
-        sections += [lambda: bench_experiment_d(not ns.no_processes), bench_whole_process,
-                     lambda: bench_graph_trial_length((2.0, 30.0) if ns.quick else (2.0, 60.0)), bench_graph_arrays]
+        # the graph's sections each in a process of its own (_in_own_process); the whole process's runs
+        # are processes of their own anyway
+        sections += [lambda: _in_own_process("bench_experiment_d", not ns.no_processes), bench_whole_process,
+                     lambda: _in_own_process("bench_graph_trial_length", (2.0, 30.0) if ns.quick else (2.0, 60.0)),
+                     lambda: _in_own_process("bench_graph_arrays")]
     width = 84
     print(f"{'what':<{width}}  {'value':>10}     ratio, goal", flush=True)
     failed = 0
