@@ -21,7 +21,7 @@ from . import diagnostics, wire
 from .core.build import camera_from_params
 from .core.rates import Rates
 from .core.vision import PAIR_COUNTS, TriggerPairing
-from .node_common import ExperimentNode, await_readers_once, run_node
+from .node_common import ExperimentNode, await_readers_once, count_refused, run_node
 
 
 class CameraNode(ExperimentNode):
@@ -108,11 +108,9 @@ class CameraNode(ExperimentNode):
         self._publish({"run": meta["run"], "trial": trial, "attempt": attempt, "frame": frame}, t_ns, match)
 
     def _malformed(self, topic, exc):
-        """Counted (camera/status refused_malformed_<topic>); said in the log the first time only: a peer's
-        flood costs no log line per message."""
-        self.refused[f"malformed_{topic}"] += 1
-        if self.refused[f"malformed_{topic}"] == 1:
-            self.get_logger().error(f"{topic}: a message dropped ({exc}); later ones are counted only")
+        """Counted in camera/status (refused_malformed_<topic>), logged the first time."""
+        count_refused(self, f"malformed_{topic}", self.get_logger().error,
+                      f"{topic}: a message dropped ({exc}); later ones are counted only")
 
     def _on_trigger(self, msg):
         try:

@@ -21,7 +21,7 @@ from .core.assembly import AssemblyError, TrialBuffer
 from .core.build import estimator_from_params
 from .core.estimation import TrialEstimator
 from .core.rates import Rates
-from .node_common import ExperimentNode, await_readers_once, run_node
+from .node_common import ExperimentNode, await_readers_once, count_refused, run_node
 
 
 class EstimatorNode(ExperimentNode):
@@ -58,9 +58,8 @@ class EstimatorNode(ExperimentNode):
             except wire.AuthFailure:
                 self.refused[f"tag_{topic}"] += 1
             except (wire.WireError, AssemblyError, ValueError) as exc:
-                self.refused[f"malformed_{topic}"] += 1
-                if self.refused[f"malformed_{topic}"] == 1:  # a flood: counted, not a log line each
-                    self.get_logger().error(f"{topic}: dropped: {exc} (later ones are counted only)")
+                count_refused(self, f"malformed_{topic}", self.get_logger().error,
+                              f"{topic}: dropped: {exc} (later ones are counted only)")
         return on_message
 
     def _buffer(self, meta) -> TrialBuffer:

@@ -43,6 +43,14 @@ def _descriptor(p, fixed: bool) -> ParameterDescriptor:
     return d
 
 
+def count_refused(node, key: str, log, text: str):
+    """node.refused[key] += 1, and text to log the first time only: a peer's flood of bad messages costs
+    a count each, not a log line each (the counts go out in the node's status)."""
+    node.refused[key] += 1
+    if node.refused[key] == 1:
+        log(text)
+
+
 class ExperimentNode(Node):
     """A node whose parameters are its block of an experiment file (core/params.py).
 

@@ -33,9 +33,9 @@ from rosbags.rosbag2.storage_mcap import Channel as McapChannel, write_channel, 
 
 from . import bag_types, bag_yaml, diagnostics, wire
 from .bag_yaml import libyaml_in_rosbags
-from .node_common import ExperimentNode, run_node
+from .node_common import ExperimentNode, count_refused, run_node
 from .recording import TrialLedger, read_unfinished, unfinished_bag
-from .wire import format_keys
+from .wire import format_keys, ros_type_name
 
 # topic, message class, rosbags type name, QoS of the subscription
 # topic, message class, QoS of the subscription: every recorded topic of the graph (wire.TOPICS); the
@@ -58,11 +58,6 @@ INCOMPLETE_AFTER_S = 1.0  # a trial still short of messages this long after its 
 
 def qos_of(topic):
     return _QOS[topic]
-
-
-def ros_type_name(cls) -> str:
-    """'std_msgs/msg/Float64MultiArray' for std_msgs.msg.Float64MultiArray."""
-    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
 
 
 def bag_typestore():
@@ -230,15 +225,13 @@ class TrialRecorder(ExperimentNode):
         try:
             if cls in wire.RAW_TYPES:  # cdr.py's reading, strict as the bag's readers are
                 msg = wire.decode(cls, raw, strict=True)
-            else:  # the bag's readers' own check (rosbags), and rclpy's message where the ledger reads it
-                self._typestore.deserialize_cdr(bytes(raw), ros_type_name(cls))
-                msg = wire.decode(cls, raw) if rel in LEDGER_TOPICS else None
+            else:  # the bag's readers' own reading (rosbags): its message has the fields the ledger reads
+                msg = self._typestore.deserialize_cdr(bytes(raw), ros_type_name(cls))
             v = wire.status_values(msg) if rel == "ilc/metrics" else None
         except Exception:  # noqa: BLE001 - bytes from any peer: whatever fails to decode is not written
-            self.refused[f"malformed_{rel}"] += 1
-            if self.refused[f"malformed_{rel}"] == 1:
-                self.get_logger().warn(f"{name}: a message that does not decode as {ros_type_name(cls)}: "
-                                       "not written (counted in trial_recorder/status refused_malformed_*)")
+            count_refused(self, f"malformed_{rel}", self.get_logger().warn,
+                          f"{name}: a message that does not decode as {ros_type_name(cls)}: "
+                          "not written (counted in trial_recorder/status refused_malformed_*)")
             return False
         if v is not None:
             key = (v.get("run"), v.get("trial"), v.get("attempts"), v.get("record_frames"))

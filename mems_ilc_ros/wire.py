@@ -227,15 +227,16 @@ def decode(cls, data, strict: bool = False):
         try:
             return read(data, strict)
         except cdr.CdrError as exc:
-            raise WireError(f"bytes that do not decode as {_type_name(cls)}: {exc}") from None
+            raise WireError(f"bytes that do not decode as {ros_type_name(cls)}: {exc}") from None
     try:
         return deserialize_message(bytes(data), cls)
     except Exception as exc:  # noqa: BLE001 - bytes from any peer: rclpy's errors name no one type
-        raise WireError(f"bytes that do not decode as {_type_name(cls)}: {exc}") from None
+        raise WireError(f"bytes that do not decode as {ros_type_name(cls)}: {exc}") from None
 
 
-def _type_name(cls) -> str:
-    return f"{cls.__module__.split('.')[0]}/{cls.__name__}"
+def ros_type_name(cls) -> str:
+    """'std_msgs/msg/Float64MultiArray' for std_msgs.msg.Float64MultiArray."""
+    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
 
 
 def _message(msg, cls):

@@ -122,9 +122,9 @@ def test_wire_reads_a_message_and_its_bytes_alike():
         for at in (raw.index(b"mac=") - 2, len(raw) - 2):  # a byte of the meta text, one near the end
             with pytest.raises(wire.AuthFailure):  # the tag covers the bytes as it covers the message
                 parse(raw[:at] + bytes([raw[at] ^ 1]) + raw[at + 1:])
-    with pytest.raises(wire.WireError, match="do not decode as std_msgs/Float64MultiArray"):
+    with pytest.raises(wire.WireError, match="do not decode as std_msgs/msg/Float64MultiArray"):
         wire.parse_series(b"\x00\x01\x00\x00\x05")
-    with pytest.raises(wire.WireError, match="do not decode as sensor_msgs/JointState"):
+    with pytest.raises(wire.WireError, match="do not decode as sensor_msgs/msg/JointState"):
         wire.parse_measurement(cases[1][1][:-3])
 
 
