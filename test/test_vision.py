@@ -190,8 +190,37 @@ def test_a_device_that_jumps_is_found_in_the_full_window():
     # a prediction just off the window's edge: the peak lies on the edge of the small window, not inside
     off = (cam.matcher.near_radius_um + 1.5) * np.array([1, 1, 1, -1])  # (+ at 70 um: the window moves inside)
     edge = cam.matcher.match(frame, np.stack([x + off, np.zeros(4)], 1))
-    assert edge.accepted.all() and not edge.near.any()
+    # (the next two were off alike the first: found near their predictions moved by its shift; the last not)
+    assert edge.accepted.all() and edge.near.tolist() == [False, True, True, False]
     assert np.max(np.abs(edge.x_um - full.x_um)) <= 1e-3 * cam.params.jitter_um
+
+
+def test_devices_that_moved_alike_are_found_near_the_first_ones_shift():
+    """All devices off their predictions by the same far move (a learned input changed alike, the scene's
+    jitter): the first missed one is looked for over the whole travel, the others near their predictions
+    moved as far; one that moved otherwise is still found over the whole travel."""
+    cam = _camera(n=16)
+    rng = stream(5, "t")
+    x = rng.uniform(12.0, 48.0, 16)
+    frame = cam.frame(x[:, None] + np.linspace(0.0, 0.3, 4)[None, :], 1, 0)
+    full = cam.matcher.match(frame)
+    move = 4 * cam.matcher.near_radius_um
+    pred = np.stack([full.x_um - move + rng.uniform(-0.5, 0.5, 16), full.y_um + rng.uniform(-0.3, 0.3, 16)], 1)
+    got = cam.matcher.match(frame, pred)
+    assert got.accepted.all() and list(got.near) == [False] + [True] * 15
+    for k in ("x_um", "y_um"):
+        assert np.max(np.abs(getattr(got, k) - getattr(full, k))) <= 1e-3 * cam.params.jitter_um
+    pred[5, 0] += 2 * move   # this one moved the other way
+    pred[0, 0] = full.x_um[0] + 0.5  # and the first is found near its own prediction now
+    got = cam.matcher.match(frame, pred)
+    assert got.accepted.all() and got.near.tolist() == [True, False] + [True] * 3 + [False] + [True] * 10
+    assert np.max(np.abs(got.x_um - full.x_um)) <= 1e-3 * cam.params.jitter_um
+    # the first missed one not found at all (out of view): the others as before, each over the whole travel
+    gone = cam.frame(np.concatenate([[400.0], x[1:]])[:, None] + np.zeros((1, 4)), 1, 1)
+    ref = cam.matcher.match(gone)
+    got = cam.matcher.match(gone, np.stack([full.x_um - move, full.y_um], 1))
+    assert not got.accepted[0] and got.accepted[1:].all() and not got.near[1:].any()
+    assert np.max(np.abs(got.x_um[1:] - ref.x_um[1:])) <= 1e-3 * cam.params.jitter_um
 
 
 def test_no_prediction_for_a_device_means_the_full_window_and_bad_shapes_are_refused():

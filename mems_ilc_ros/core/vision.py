@@ -560,7 +560,10 @@ class Matcher:
 
     With a prediction, each device is first looked for within near_radius_um (x) and near_radius_y_um (y)
     of its predicted position; a device whose score there is low, or whose peak lies on the edge of that
-    window, is looked for over the whole x travel at the predicted y, and then in the full window.
+    window, is looked for over the whole x travel at the predicted y, and then in the full window. Of two or
+    more devices missed near their predictions, only the first is looked for over the whole travel at once:
+    the others are looked for near their predictions moved by as much as that one's was off (devices of
+    one camera mostly move alike), and only those still missed over the whole travel.
     """
 
     params: CameraParams
@@ -655,23 +658,38 @@ class Matcher:
         return out
 
     def _match_near(self, frame, pred, windows, out):
-        """Small windows around the predictions; then, for the devices not found there, the whole travel
-        in x at the predicted y (one batch each). Marks what it finds; the rest is left to _match_full."""
-        upp = self.params.um_per_px
-        (hx, hy), rx, ry = self._half, self.rest_px[:, 0], self.rest_px[:, 1]
+        """Small windows around the predictions (moved by the first missed device's shift for the others
+        missed, see the class), then the whole travel in x at the predicted y for the devices still missed.
+        Marks what it finds; the rest is left to _match_full."""
+        ns, wide = self._near, self._wide_search(windows)
         ok = np.isfinite(pred).all(axis=1)
-        cx = np.rint(rx + np.where(ok, pred[:, 0], 0.0) / upp).astype(np.int64) + self._tx - hx
-        cy = np.rint(ry + np.where(ok, pred[:, 1], 0.0) / upp).astype(np.int64) + self._ty - hy
-        cy = np.clip(cy, windows[:, 2], windows[:, 3] - self._near.ny + 1)
-        fits_y = windows[:, 3] - windows[:, 2] + 1 >= self._near.ny
-        ns = self._near
-        idx = np.flatnonzero(ok & fits_y & (windows[:, 1] - windows[:, 0] + 1 >= ns.nx))
-        found = self._match_windows(ns, frame, idx, np.clip(cx, windows[:, 0], windows[:, 1] - ns.nx + 1)[idx],
-                                    cy[idx], out)
+        fits_y = windows[:, 3] - windows[:, 2] + 1 >= ns.ny
+        span = windows[:, 1] - windows[:, 0] + 1
+        idx = np.flatnonzero(ok & fits_y & (span >= ns.nx))
+        cx, cy = self._near_origin(pred[idx], idx, windows)
+        found = self._match_windows(ns, frame, idx, cx, cy, out)
         out.near[idx[found]] = True
-        wide = self._wide_search(windows)
-        idx = np.flatnonzero(ok & fits_y & ~out.accepted & (windows[:, 1] - windows[:, 0] + 1 >= wide.nx))
-        self._match_windows(wide, frame, idx, windows[idx, 0], cy[idx], out)
+        can_wide = ok & fits_y & (span >= wide.nx)
+        missed = idx[~found]
+        if len(missed) > 1 and can_wide[missed[0]]:
+            lead, rest = missed[:1], missed[1:]
+            can_wide[lead] = False  # looked for over the whole travel here, not again below
+            lead_cy = self._near_origin(pred[lead], lead, windows)[1]
+            if self._match_windows(wide, frame, lead, windows[lead, 0], lead_cy, out)[0]:
+                shift = np.array([out.x_um[lead[0]], out.y_um[lead[0]]]) - pred[lead[0]]
+                cx, cy = self._near_origin(pred[rest] + shift, rest, windows)
+                out.near[rest[self._match_windows(ns, frame, rest, cx, cy, out)]] = True
+        idx = np.flatnonzero(can_wide & ~out.accepted)
+        self._match_windows(wide, frame, idx, windows[idx, 0], self._near_origin(pred[idx], idx, windows)[1], out)
+
+    def _near_origin(self, pred, idx, windows):
+        """(cx, cy): the first template positions of the small windows centred on pred (m, 2 um) of devices
+        idx, inside their full windows (cy is also the row of the whole-travel search at that y)."""
+        upp = self.params.um_per_px
+        (hx, hy), ns, win = self._half, self._near, windows[idx]
+        cx = np.rint(self.rest_px[idx, 0] + pred[:, 0] / upp).astype(np.int64) + self._tx - hx
+        cy = np.rint(self.rest_px[idx, 1] + pred[:, 1] / upp).astype(np.int64) + self._ty - hy
+        return np.clip(cx, win[:, 0], win[:, 1] - ns.nx + 1), np.clip(cy, win[:, 2], win[:, 3] - ns.ny + 1)
 
     def _wide_search(self, windows):
         """The x travel of the narrowest full window, at the small window's height."""
