@@ -7,6 +7,7 @@ one frame can show an array of stages.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import accumulate
 from typing import ClassVar
 
 import cv2
@@ -117,7 +118,7 @@ def _box_profiles_grid(first_col, rest, boxes_px, sigma_px, width):
         psi = _psi(z)
     else:
         k0 = np.floor(e - _ERF_SATURATED_Z * s - edges[:, :1, None]).astype(np.int64) - 1
-        k0 = np.clip(k0, 0, width + 1 - span)[..., None] + np.arange(span)   # (m, edges, M, span)
+        k0 = np.minimum(np.maximum(k0, 0), width + 1 - span)[..., None] + np.arange(span)   # (m, edges, M, span)
         k0 += (np.arange(m * n_edges * n_samples) * (width + 1)).reshape(m, n_edges, n_samples, 1)
         k0 = k0.reshape(-1)
         near = z.reshape(-1)[k0]          # the z within 9 sigma of each edge
@@ -371,7 +372,7 @@ class Renderer:
             counts = [(b[2] - b[1]) * (b[4] - b[3]) for b in box_list]
             words = [-(-n * 2 // 8) for n in counts]
             raw = rng.bit_generator.random_raw(sum(words))
-            starts = np.concatenate([[0], np.cumsum(words)]).tolist()
+            starts = list(accumulate(words, initial=0))
             read2, gain = np.float32(p.read_noise_dn ** 2), np.float32(p.shot_noise_gain)
             table = _normal_table()
         for g0 in range(0, len(box_list), group):
@@ -412,11 +413,11 @@ class Renderer:
 
 def _mean_over_samples(a, axis):
     """a.mean(axis) with the samples added in order, as the mean over axis 0 of one device's (M, cols)."""
-    a = np.moveaxis(a, axis, 0)
-    acc = a[0].copy()
-    for i in range(1, a.shape[0]):
-        acc += a[i]
-    acc /= a.shape[0]
+    lead = (slice(None),) * axis   # a[lead + (i,)]: sample i, without np.moveaxis's cost
+    acc = a[lead + (0,)].copy()
+    for i in range(1, a.shape[axis]):
+        acc += a[lead + (i,)]
+    acc /= a.shape[axis]
     return acc
 
 
@@ -460,7 +461,8 @@ def _parabolic_many(lm, c, rp):
     """_parabolic for arrays."""
     den = lm - 2.0 * c + rp
     ok = (den < 0) & np.isfinite(den)
-    return np.where(ok, np.clip(0.5 * (lm - rp) / np.where(ok, den, -1.0), -0.5, 0.5), 0.0)
+    step = np.maximum(0.5 * (lm - rp) / np.where(ok, den, -1.0), -0.5)
+    return np.where(ok, np.minimum(step, 0.5, out=step), 0.0)   # np.clip's numbers, without its cost
 
 
 # OpenBLAS runs a matrix product on several threads above m*n*k = 2^18; on shared cores, next to the
@@ -680,7 +682,8 @@ class Matcher:
                 cx, cy = self._near_origin(pred[rest] + shift, rest, windows)
                 out.near[rest[self._match_windows(ns, frame, rest, cx, cy, out)]] = True
         idx = np.flatnonzero(can_wide & ~out.accepted)
-        self._match_windows(wide, frame, idx, windows[idx, 0], self._near_origin(pred[idx], idx, windows)[1], out)
+        if len(idx):
+            self._match_windows(wide, frame, idx, windows[idx, 0], self._near_origin(pred[idx], idx, windows)[1], out)
 
     def _near_origin(self, pred, idx, windows):
         """(cx, cy): the first template positions of the small windows centred on pred (m, 2 um) of devices
@@ -689,7 +692,9 @@ class Matcher:
         (hx, hy), ns, win = self._half, self._near, windows[idx]
         cx = np.rint(self.rest_px[idx, 0] + pred[:, 0] / upp).astype(np.int64) + self._tx - hx
         cy = np.rint(self.rest_px[idx, 1] + pred[:, 1] / upp).astype(np.int64) + self._ty - hy
-        return np.clip(cx, win[:, 0], win[:, 1] - ns.nx + 1), np.clip(cy, win[:, 2], win[:, 3] - ns.ny + 1)
+        # np.clip's own rule (the upper bound wins), without its cost: a few us a call
+        return (np.minimum(np.maximum(cx, win[:, 0]), win[:, 1] - ns.nx + 1),
+                np.minimum(np.maximum(cy, win[:, 2]), win[:, 3] - ns.ny + 1))
 
     def _wide_search(self, windows):
         """The x travel of the narrowest full window, at the small window's height."""
