@@ -27,6 +27,7 @@ _LE, _BE = b"\x00\x01", b"\x00\x00"  # the encapsulation kinds CDR_LE, CDR_BE (t
 _HEADER = _LE + b"\x00\x00"
 _U32 = {"<": struct.Struct("<I"), ">": struct.Struct(">I")}
 _STAMP = {"<": struct.Struct("<iI"), ">": struct.Struct(">iI")}
+_PAD_U32 = tuple(b"\x00" * pad for pad in range(4))  # the zero bytes before a uint32 at each offset mod 4
 _SIZE_STRIDE = {"<": struct.Struct("<II"), ">": struct.Struct(">II")}
 _F64 = {"<": np.dtype("<f8"), ">": np.dtype(">f8")}
 MAX_NAMES = 4096  # names of a JointState: one per stage (n_stages is at most 256)
@@ -38,13 +39,10 @@ class CdrError(ValueError):
 
 
 class _Fields:
-    """A decoded message: its fields as attributes."""
+    """A decoded message: its fields as attributes (each class sets them in its own __init__: a generic
+    loop over the names costs a few us a message)."""
 
     __slots__ = ()
-
-    def __init__(self, *values):
-        for name, v in zip(self.__slots__, values):
-            setattr(self, name, v)
 
     def __repr__(self):
         return f"{type(self).__name__}({', '.join(f'{k}={getattr(self, k)!r}' for k in self.__slots__)})"
@@ -53,25 +51,43 @@ class _Fields:
 class Time(_Fields):
     __slots__ = ("sec", "nanosec")
 
+    def __init__(self, sec, nanosec):
+        self.sec, self.nanosec = sec, nanosec
+
 
 class Header(_Fields):
     __slots__ = ("stamp", "frame_id")
+
+    def __init__(self, stamp, frame_id):
+        self.stamp, self.frame_id = stamp, frame_id
 
 
 class JointState(_Fields):
     __slots__ = ("header", "name", "position", "velocity", "effort")
 
+    def __init__(self, header, name, position, velocity, effort):
+        self.header, self.name, self.position, self.velocity, self.effort = header, name, position, velocity, effort
+
 
 class MultiArrayDimension(_Fields):
     __slots__ = ("label", "size", "stride")
+
+    def __init__(self, label, size, stride):
+        self.label, self.size, self.stride = label, size, stride
 
 
 class MultiArrayLayout(_Fields):
     __slots__ = ("dim", "data_offset")
 
+    def __init__(self, dim, data_offset):
+        self.dim, self.data_offset = dim, data_offset
+
 
 class Float64MultiArray(_Fields):
     __slots__ = ("layout", "data")
+
+    def __init__(self, layout, data):
+        self.layout, self.data = layout, data
 
 
 # ---- writing
@@ -89,9 +105,9 @@ class _Writer:
     def u32(self, v):
         if not 0 <= v < 2 ** 32:
             raise CdrError(f"{v} does not fit a uint32")
-        self._align(4)
-        self.parts.append(_U32["<"].pack(v))
-        self.n += 4
+        pad = -self.n % 4   # _align(4) in line: the writer's most frequent step
+        self.parts.append(_PAD_U32[pad] + _U32["<"].pack(v))
+        self.n += pad + 4
 
     def stamp(self, sec, nanosec):
         self._align(4)
@@ -204,11 +220,12 @@ class _Reader:
             raise CdrError(f"message cut short in {what}")
 
     def u32(self, what="a count"):
-        self._align(4)
-        self._need(4, what)
-        (v,) = _U32[self.e].unpack_from(self.buf, self.off)
-        self.off += 4
-        return v
+        off = self.off
+        off += -(off - 4) % 4   # _align(4) and _need(4) in line: the reader's most frequent step
+        if off + 4 > self.end:
+            raise CdrError(f"message cut short in {what}")
+        self.off = off + 4
+        return _U32[self.e].unpack_from(self.buf, off)[0]
 
     def stamp(self):
         self._align(4)
@@ -219,17 +236,19 @@ class _Reader:
 
     def string(self, what="a string"):
         n = self.u32(what)
-        self._need(n, what)
-        if n == 0 or self.buf[self.off + n - 1] != 0:
+        off, buf = self.off, self.buf
+        if off + n > self.end:
+            raise CdrError(f"message cut short in {what}")
+        if n == 0 or buf[off + n - 1] != 0:
             raise CdrError(f"{what} is not NUL-terminated")
-        raw = self.buf[self.off:self.off + n - 1]
+        raw = buf[off:off + n - 1]
         if b"\x00" in raw:
             raise CdrError(f"{what} holds a NUL")
         try:
             text = raw.decode()
         except UnicodeDecodeError:
             raise CdrError(f"{what} is not UTF-8") from None
-        self.off += n
+        self.off = off + n
         return text
 
     def strings(self, what):

@@ -259,7 +259,8 @@ def _check_tag(key, tag_hex, what, *parts):
 
 def encode_meta(meta: dict) -> str:
     for k, v in meta.items():
-        if " " in str(k) or " " in str(v) or "=" in str(k) or "\x00" in str(k) + str(v):
+        sk, sv = str(k), str(v)
+        if " " in sk or " " in sv or "=" in sk or "\x00" in sk or "\x00" in sv:
             raise WireError(f"meta key/value {k!r}={v!r} may not contain spaces, NULs or '=' in the key")
     return " ".join(f"{k}={v}" for k, v in meta.items())
 
