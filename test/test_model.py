@@ -30,6 +30,14 @@ def test_the_paper_model_is_eq_1_2_and_its_keys_give_it_back():
     assert plant.discretize(1e-3) == plant.discretize(1e-3, 85.0) == PAPER.discretize(1e-3)
 
 
+def test_the_gain_at_one_voltage_is_polyvals_number_bit_for_bit():
+    """Model.gain_at (the estimator's one-stage beta step, eq. 21's g(u_avg)) against np.polyval."""
+    other = Model(gain_poly=(0.004, -0.07, 0.31, 0.2), pole_rad_s=60.0, v_valid=(0.0, 12.0))
+    u = np.concatenate([np.linspace(-3.0, 15.0, 4001), np.random.default_rng(0).uniform(0.0, 10.0, 4000), [-0.0]])
+    for m in (PAPER, other):
+        assert [m.gain_at(float(v)) for v in u] == m.gain(u).tolist()
+
+
 def test_a_model_of_any_order_drives_every_function_of_the_plant():
     lin = Model((2.0,), 40.0, (0.0, 8.0))          # g = 2 um/V: h = 2 u, increasing everywhere
     assert lin.branch_start_v == 0.0 and lin.monotonic_limit_v() == np.inf

@@ -279,9 +279,10 @@ class Estimator:
         n, steps = u.shape
         if y.shape != (n, steps + 1):
             raise EstimatorError(f"measurements have shape {y.shape}, expected {(n, steps + 1)}")
-        if not np.all(np.isfinite(u)):
+        if not np.isfinite(u).all():
             raise EstimatorError("applied input has non-finite values")
-        beta = np.broadcast_to(np.asarray(beta_prev, dtype=float), (n,)).copy()
+        beta = np.empty(n)
+        beta[:] = beta_prev   # a scalar or one per stage
         s = self.open_loop_unit(u)
         affine = p.beta_model == "affine"
         if affine:
@@ -382,7 +383,9 @@ class Estimator:
         res, _ = _frame_recursion(G, np.vstack([y_m, np.zeros_like(y_m)]), p_m)
         ab = res.mean(axis=1)
         a, b = ab[:g_cnt], ab[g_cnt:]
-        g_avg = self.model.gain(u.mean(axis=1))
+        u_avg = u.mean(axis=1)
+        # one stage: np.polyval's Horner steps on a Python float, the same numbers without its set-up
+        g_avg = np.array([self.model.gain_at(float(u_avg[0]))]) if g_cnt == 1 else self.model.gain(u_avg)
         active = np.abs(g_avg) >= p.g_min_um_per_v
         if not active.all():
             for i in np.flatnonzero(~active):

@@ -74,6 +74,13 @@ class Model:
         """g(u), um/V."""
         return np.polyval(self._poly, u)
 
+    def gain_at(self, u: float) -> float:
+        """g(u) at one voltage, um/V: np.polyval's steps (y = y u + c from y = 0) on Python floats."""
+        y = 0.0
+        for c in self.gain_poly:
+            y = y * u + c
+        return y
+
     def static_map(self, u):
         """h(u) = g(u) u, the static displacement (eq. 4 with beta = 1), um."""
         u = np.asarray(u, dtype=float)
