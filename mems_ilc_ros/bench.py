@@ -215,12 +215,10 @@ def bench_estimator():
     y[0, ::100] = x[0, ::100] + 0.22 * np.random.default_rng(0).standard_normal(21)
     p = from_schema(EstimatorParams, beta_correction=True)
     est = Estimator(p)
-    ours_warm = _best(lambda: est.run(u, y, 1.0), repeat=9, number=20)
 
     def cold():
         est_mod._gains_cached.cache_clear()
         est.run(u, y, 1.0)
-    ours_cold = _best(cold, repeat=7, number=5)
     mask = np.isfinite(y[0])
     mask[0] = False
     G = est.gains_for(mask)
@@ -230,7 +228,11 @@ def bench_estimator():
         prior = np.zeros((1, 2001))
         prior[:, 1:] = lfilter([est.b_unit], [1.0, -est.a_d], static_map(u), axis=1)
         return smooth(G, forward(G, prior, y0))
-    t_floor = _best(floor, repeat=9, number=20)
+    # ours and the floor in turns, many rounds of 20 calls (a round's best moved 2x between benches
+    # when each was timed once, apart); the cold runs in rounds of their own
+    times = _best_side_by_side({"ours": lambda: est.run(u, y, 1.0), "floor": floor}, repeat=40, number=20)
+    ours_warm, t_floor = times["ours"], times["floor"]
+    ours_cold = _best(cold, repeat=7, number=5)
     v = static_map(u)[0]
 
     def filterpy_forward():
