@@ -130,7 +130,7 @@ def bench_arrays(sizes=SIZES):
 
 @contextmanager
 def _timed_matching(log):
-    """Time every Matcher.match and count the devices found near the prediction."""
+    """Time every Matcher.match and count the devices found in a small window (MatchResult.near)."""
     from .core import vision
 
     real = vision.Matcher.match
@@ -173,7 +173,7 @@ def bench_array_run(n=64, trials=3):
     diff = max(abs(a[k] - b[k]) for a, b in zip(out[True][1]["trials"], out[False][1]["trials"])
                for k in ("rms_100hz_um", "rms_estimator_um"))
     return [(f"{n} devices, {trials} trials of D (core): matching per frame, whole run", per_on * 1e3, "ms",
-             f"{on['near'] / on['devices']:.0%} of the devices found near the prediction; without it "
+             f"{on['near'] / on['devices']:.0%} of the devices found in a small window; without prediction "
              f"{per_off * 1e3:.2f} ms: {per_off / per_on:.1f}x; run {off['wall']:.1f} s -> {on['wall']:.1f} s; "
              f"figures differ by {diff:.1e} um"
              )]

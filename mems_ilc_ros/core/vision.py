@@ -413,6 +413,7 @@ class Renderer:
 
 def _mean_over_samples(a, axis):
     """a.mean(axis) with the samples added in order, as the mean over axis 0 of one device's (M, cols)."""
+    axis %= a.ndim
     lead = (slice(None),) * axis   # a[lead + (i,)]: sample i, without np.moveaxis's cost
     acc = a[lead + (0,)].copy()
     for i in range(1, a.shape[axis]):
@@ -435,7 +436,8 @@ def _overlapping(boxes) -> bool:
 class MatchResult:
     """Per device: x (um from rest), y (um, lateral), NCC score, accepted flag and a reason if not.
 
-    near: the position was found in the small window around the prediction (else in the full window).
+    near: the position was found in a small window: around the prediction, or around it moved by the shift
+    of the first device missed there (see Matcher); else over the whole travel or in the full window.
     """
 
     x_um: np.ndarray
@@ -462,7 +464,7 @@ def _parabolic_many(lm, c, rp):
     den = lm - 2.0 * c + rp
     ok = (den < 0) & np.isfinite(den)
     step = np.maximum(0.5 * (lm - rp) / np.where(ok, den, -1.0), -0.5)
-    return np.where(ok, np.minimum(step, 0.5, out=step), 0.0)   # np.clip's numbers, without its cost
+    return np.where(ok, np.minimum(step, 0.5), 0.0)   # np.clip's numbers, without its cost
 
 
 # OpenBLAS runs a matrix product on several threads above m*n*k = 2^18; on shared cores, next to the
