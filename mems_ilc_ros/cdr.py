@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import struct
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -38,56 +39,50 @@ class CdrError(ValueError):
     """Bytes that are not the CDR of a message of the type asked for."""
 
 
-class _Fields:
-    """A decoded message: its fields as attributes (each class sets them in its own __init__: a generic
-    loop over the names costs a few us a message)."""
-
-    __slots__ = ()
-
-    def __repr__(self):
-        return f"{type(self).__name__}({', '.join(f'{k}={getattr(self, k)!r}' for k in self.__slots__)})"
+# the decoded messages: dataclasses with slots, whose generated __init__ sets each field in turn (a
+# generic loop over the names cost a few us a message); eq=False: compared and hashed as objects, as
+# rclpy's messages are not
+_fields = dataclass(slots=True, eq=False)
 
 
-class Time(_Fields):
-    __slots__ = ("sec", "nanosec")
-
-    def __init__(self, sec, nanosec):
-        self.sec, self.nanosec = sec, nanosec
-
-
-class Header(_Fields):
-    __slots__ = ("stamp", "frame_id")
-
-    def __init__(self, stamp, frame_id):
-        self.stamp, self.frame_id = stamp, frame_id
+@_fields
+class Time:
+    sec: int
+    nanosec: int
 
 
-class JointState(_Fields):
-    __slots__ = ("header", "name", "position", "velocity", "effort")
-
-    def __init__(self, header, name, position, velocity, effort):
-        self.header, self.name, self.position, self.velocity, self.effort = header, name, position, velocity, effort
-
-
-class MultiArrayDimension(_Fields):
-    __slots__ = ("label", "size", "stride")
-
-    def __init__(self, label, size, stride):
-        self.label, self.size, self.stride = label, size, stride
+@_fields
+class Header:
+    stamp: Time
+    frame_id: str
 
 
-class MultiArrayLayout(_Fields):
-    __slots__ = ("dim", "data_offset")
+@_fields
+class JointState:
+    header: Header
+    name: list
+    position: np.ndarray
+    velocity: np.ndarray
+    effort: np.ndarray
 
-    def __init__(self, dim, data_offset):
-        self.dim, self.data_offset = dim, data_offset
+
+@_fields
+class MultiArrayDimension:
+    label: str
+    size: int
+    stride: int
 
 
-class Float64MultiArray(_Fields):
-    __slots__ = ("layout", "data")
+@_fields
+class MultiArrayLayout:
+    dim: list
+    data_offset: int
 
-    def __init__(self, layout, data):
-        self.layout, self.data = layout, data
+
+@_fields
+class Float64MultiArray:
+    layout: MultiArrayLayout
+    data: np.ndarray
 
 
 # ---- writing
