@@ -84,6 +84,12 @@ def _psi(z):
     return out
 
 
+def _clip(a, lo, hi):
+    """np.clip(a, lo, hi)'s numbers by its own rule (the upper bound wins), without its set-up: a few us a
+    call on the small arrays of a frame."""
+    return np.minimum(np.maximum(a, lo), hi)
+
+
 def _box_profile(centres_px, a_px, b_px, sigma_px):
     """Box [a, b] blurred by a Gaussian and integrated over each unit pixel: values in [0, 1]."""
     return _box_profiles(centres_px, [(a_px, b_px)], sigma_px)[0]
@@ -118,7 +124,7 @@ def _box_profiles_grid(first_col, rest, boxes_px, sigma_px, width):
         psi = _psi(z)
     else:
         k0 = np.floor(e - _ERF_SATURATED_Z * s - edges[:, :1, None]).astype(np.int64) - 1
-        k0 = np.minimum(np.maximum(k0, 0), width + 1 - span)[..., None] + np.arange(span)   # (m, edges, M, span)
+        k0 = _clip(k0, 0, width + 1 - span)[..., None] + np.arange(span)   # (m, edges, M, span)
         k0 += (np.arange(m * n_edges * n_samples) * (width + 1)).reshape(m, n_edges, n_samples, 1)
         k0 = k0.reshape(-1)
         near = z.reshape(-1)[k0]          # the z within 9 sigma of each edge
@@ -463,8 +469,7 @@ def _parabolic_many(lm, c, rp):
     """_parabolic for arrays."""
     den = lm - 2.0 * c + rp
     ok = (den < 0) & np.isfinite(den)
-    step = np.maximum(0.5 * (lm - rp) / np.where(ok, den, -1.0), -0.5)
-    return np.where(ok, np.minimum(step, 0.5), 0.0)   # np.clip's numbers, without its cost
+    return np.where(ok, _clip(0.5 * (lm - rp) / np.where(ok, den, -1.0), -0.5, 0.5), 0.0)
 
 
 # OpenBLAS runs a matrix product on several threads above m*n*k = 2^18; on shared cores, next to the
@@ -694,9 +699,7 @@ class Matcher:
         (hx, hy), ns, win = self._half, self._near, windows[idx]
         cx = np.rint(self.rest_px[idx, 0] + pred[:, 0] / upp).astype(np.int64) + self._tx - hx
         cy = np.rint(self.rest_px[idx, 1] + pred[:, 1] / upp).astype(np.int64) + self._ty - hy
-        # np.clip's own rule (the upper bound wins), without its cost: a few us a call
-        return (np.minimum(np.maximum(cx, win[:, 0]), win[:, 1] - ns.nx + 1),
-                np.minimum(np.maximum(cy, win[:, 2]), win[:, 3] - ns.ny + 1))
+        return _clip(cx, win[:, 0], win[:, 1] - ns.nx + 1), _clip(cy, win[:, 2], win[:, 3] - ns.ny + 1)
 
     def _wide_search(self, windows):
         """The x travel of the narrowest full window, at the small window's height."""
