@@ -29,7 +29,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [f"{n} = {package_name}.{n}:main" for n in NODES]
-        + ["mems-ilc = mems_ilc_ros.cli:main"],
+        + ["mems-ilc = mems_ilc_ros.cli:entry"],
         # stage_node's devices (stage_driver.py): a lab's package adds its own to this group
         "mems_ilc_ros.stage_drivers": ["sim = mems_ilc_ros.sim_driver:SimDriver"],
     },

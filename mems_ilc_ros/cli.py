@@ -18,6 +18,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from . import paper as paper_mod  # noqa: E402 - after the BLAS setting
 from .core.params import ParamError, load_experiment  # noqa: E402
+from .process_exit import exit_process  # noqa: E402
 
 
 class RunFailed(RuntimeError):
@@ -540,5 +541,14 @@ def main(argv=None) -> int:
         return 1
 
 
+def entry() -> None:
+    """The `mems-ilc` command: main(), then exit_process (no fixed teardown wait once all is written)."""
+    try:
+        code = main()
+    except SystemExit as exc:
+        code = exc.code
+    exit_process(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
