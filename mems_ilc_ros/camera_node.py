@@ -22,6 +22,7 @@ from .core.build import camera_from_params
 from .core.rates import Rates
 from .core.vision import PAIR_COUNTS, TriggerPairing
 from .node_common import ExperimentNode, await_readers_once, count_refused, run_node
+from .process_exit import exit_process
 
 
 class CameraNode(ExperimentNode):
@@ -143,7 +144,8 @@ class CameraNode(ExperimentNode):
 
 
 def main(args=None):
-    return run_node(CameraNode, args)
+    """The node's process (its console script): run_node, then exit_process with its code."""
+    exit_process(run_node(CameraNode, args))
 
 
 if __name__ == "__main__":

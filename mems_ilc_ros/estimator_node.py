@@ -22,6 +22,7 @@ from .core.build import estimator_from_params
 from .core.estimation import TrialEstimator
 from .core.rates import Rates
 from .node_common import ExperimentNode, await_readers_once, count_refused, run_node
+from .process_exit import exit_process
 
 
 class EstimatorNode(ExperimentNode):
@@ -132,7 +133,8 @@ class EstimatorNode(ExperimentNode):
 
 
 def main(args=None):
-    return run_node(EstimatorNode, args)
+    """The node's process (its console script): run_node, then exit_process with its code."""
+    exit_process(run_node(EstimatorNode, args))
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from . import diagnostics, wire
 from .core import trial_cycle as tc
 from .core.state_file import StateFile
 from .node_common import ExperimentNode, run_node
+from .process_exit import exit_process
 
 
 class IlcNode(ExperimentNode):
@@ -206,7 +207,8 @@ class IlcNode(ExperimentNode):
 
 
 def main(args=None):
-    return run_node(IlcNode, args)
+    """The node's process (its console script): run_node, then exit_process with its code."""
+    exit_process(run_node(IlcNode, args))
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ from .core.plant import InputError, clip_input
 from .core.rates import Rates, tick_steps
 from .core.stage_sim import refusal
 from .node_common import ManagedExperimentNode, run_node, wait_acked
+from .process_exit import exit_process
 
 IMAGES_READ_AGE_S = 0.1  # _images_read asks the graph at most this often (wall s)
 
@@ -458,7 +459,8 @@ class StageNode(ManagedExperimentNode):
 
 
 def main(args=None):
-    return run_node(StageNode, args)
+    """The node's process (its console script): run_node, then exit_process with its code."""
+    exit_process(run_node(StageNode, args))
 
 
 if __name__ == "__main__":

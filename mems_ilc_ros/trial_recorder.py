@@ -34,6 +34,7 @@ from rosbags.rosbag2.storage_mcap import Channel as McapChannel, write_channel, 
 from . import bag_types, bag_yaml, diagnostics, wire
 from .bag_yaml import libyaml_in_rosbags
 from .node_common import ExperimentNode, count_refused, run_node
+from .process_exit import exit_process
 from .recording import TrialLedger, read_unfinished, unfinished_bag
 from .wire import format_keys, ros_type_name
 
@@ -364,7 +365,8 @@ class TrialRecorder(ExperimentNode):
 
 
 def main(args=None):
-    return run_node(TrialRecorder, args)
+    """The node's process (its console script): run_node, then exit_process with its code."""
+    exit_process(run_node(TrialRecorder, args))
 
 
 if __name__ == "__main__":
