@@ -154,6 +154,7 @@ class TrialRecorder(ExperimentNode):
         self._seen_metrics = set()
         self._dirty = False
         self._announced = False
+        self._connections_made = False  # _make_connections has run
         self._run_matched = False   # a tagged feedforward said the run's graph was matched
         self._ledger_readers = []   # this recorder's readers of ANNOUNCE_AFTER
         self.refused = Counter()    # messages not written, by why and topic (malformed_<topic>), as other nodes count
@@ -167,7 +168,9 @@ class TrialRecorder(ExperimentNode):
             self._conns, self._bag_conns = {}, {}
             for topic, cls, qos in topics:
                 name = self.resolve_topic_name(topic)
-                self._conns[name] = (None, topic, cls)  # the bag's connection: at the topic's first message
+                # the bag's connection: once the trials' readers are matched (_tick), for each topic that has
+                # publishers then; else at the topic's first message
+                self._conns[name] = (None, topic, cls)
                 self.counts[name] = 0
             if killed:
                 self._write_recovered(recovered, killed)
@@ -262,6 +265,15 @@ class TrialRecorder(ExperimentNode):
                 name, msgtype, msgdef=msgdef, rihs01=digest, offered_qos_profiles=qos)
         return conn
 
+    def _make_connections(self):
+        """The bag's connection of every topic that has publishers now, as rosbag2's recorder creates a topic
+        when it subscribes to it: made before the trials (about 0.5 ms each: the graph's publishers, the
+        type's definition, the MCAP schema and channel), not at their first messages in trial 1."""
+        self._connections_made = True
+        for name, (_conn, rel, cls) in self._conns.items():
+            if name not in self._bag_conns and self.count_publishers(name) > 0:
+                self._connection(name, rel, cls)
+
     def _writer_for(self, conn, name, rel, cls):
         def write(data: bytes):
             if self._writer is None:
@@ -299,6 +311,8 @@ class TrialRecorder(ExperimentNode):
         now = time.monotonic()
         if not self._announced:
             waited = now - self._started
+            if not self._connections_made and self._readers_matched():
+                self._make_connections()
             if self._run_matched and self._readers_matched():
                 self._announce()
             elif (all(self.count_publishers(t) > 0 for t in ANNOUNCE_AFTER) and waited > ANNOUNCE_WAIT_S) \

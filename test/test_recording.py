@@ -319,3 +319,31 @@ def test_the_recorder_s_types_parsed_from_their_definitions_are_rosbags_jazzy_ty
     monkeypatch.setattr(bag_types, "_definition", lambda _t: "uint8[ broken\n")   # one that does not parse
     fallback = bag_types.store_of.__wrapped__(("sensor_msgs/msg/JointState",))
     assert len(fallback.fielddefs) > 100
+
+
+def test_the_bag_s_topics_are_made_before_the_trials_for_the_publishers_there(tmp_path, monkeypatch):
+    """Once its readers of a trial's data have matched, the recorder makes the bag's connection of every
+    topic that has publishers (with their offered QoS), before any message: trial 1 does not pay for them.
+    A topic without publishers then gets its connection at its first message, as before."""
+    from rosbags.rosbag2 import Reader
+
+    from mems_ilc_ros import trial_recorder
+
+    ros, rec, _got, _name, _feed = _recorder_bench(tmp_path, monkeypatch)
+    try:
+        _writers_of_a_trials_data(ros)
+        assert ros.spin_until(lambda: rec._connections_made, 5.0)
+        made = {c.topic: c for c in rec._writer.connections}
+        want = {rec.resolve_topic_name(t) for t in trial_recorder.ANNOUNCE_AFTER}
+        assert set(made) == want  # the peer's topics, and only those (the harness has no other writers)
+        assert all(len(made[t].ext.offered_qos_profiles) == 1 for t in want)
+        assert sum(rec.counts.values()) == 0
+        name = rec.resolve_topic_name("ilc/reference")
+        conn, rel, cls = rec._conns[name]
+        assert rec._file(conn, name, rel, cls, wire.series_msg({"run": 1}, np.zeros((1, 3)), raw=True), 7)
+        assert name in {c.topic for c in rec._writer.connections}
+    finally:
+        ros.close()
+    with Reader(tmp_path / "bag") as r:
+        counts = {c.topic: c.msgcount for c in r.connections}
+    assert counts == {**{t: 0 for t in want}, name: 1}
