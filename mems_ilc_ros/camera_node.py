@@ -1,6 +1,6 @@
 """camera_node: the device tips' positions from frames, by pattern matching at the camera rate.
 
-frame_source render - on each trigger (sim/exposure from stage_node) render the frame from the tips'
+frame_source render - for each frame of sim/exposure (a stage tick's frames, from stage_node) render it from the tips'
                       exposure positions, publish it on camera/image_raw (sensor-data QoS) when
                       something subscribes to it, match it.
 frame_source topic  - match every frame a camera driver publishes on image_topic (mono8, mono16,
@@ -90,8 +90,9 @@ class CameraNode(ExperimentNode):
             return
         try:
             meta, x_um = wire.parse_series(msg, wire.UM, key=self.key)
-            trial, frame = wire.meta_int(meta, "trial"), wire.meta_int(meta, "frame")
-            t_ns = wire.meta_int(meta, "t0_ns") + int(round(frame * 1e9 / self.p["camera_rate_hz"]))
+            trial, first = wire.meta_int(meta, "trial"), wire.meta_int(meta, "frame")
+            t0_ns = wire.meta_int(meta, "t0_ns")
+            frames = wire.exposure_frames(meta, x_um)
         except wire.AuthFailure:
             self.refused["tag_sim/exposure"] += 1
             return
@@ -100,13 +101,15 @@ class CameraNode(ExperimentNode):
         attempt = int(meta.get("attempt", 1))
         # 1.3 MB a frame: published only if read, and only then rendered beyond the rows the matcher reads
         publish = self.p["publish_images"] and self.pub_image.get_subscription_count() > 0
-        img, match = self.camera.measure(x_um, trial, frame, attempt, full_frame=publish)
-        if img is None:
-            self.get_logger().warn(f"trial {trial} frame {frame}: frame lost (drop_rate {self.p['drop_rate']})")
-            return
-        if publish:
-            self.pub_image.publish(wire.image_msg(img, t_ns))
-        self._publish({"run": meta["run"], "trial": trial, "attempt": attempt, "frame": frame}, t_ns, match)
+        for frame, x in enumerate(np.split(x_um, frames, axis=1), start=first):
+            t_ns = t0_ns + int(round(frame * 1e9 / self.p["camera_rate_hz"]))
+            img, match = self.camera.measure(np.ascontiguousarray(x), trial, frame, attempt, full_frame=publish)
+            if img is None:
+                self.get_logger().warn(f"trial {trial} frame {frame}: frame lost (drop_rate {self.p['drop_rate']})")
+                continue
+            if publish:
+                self.pub_image.publish(wire.image_msg(img, t_ns))
+            self._publish({"run": meta["run"], "trial": trial, "attempt": attempt, "frame": frame}, t_ns, match)
 
     def _malformed(self, topic, exc):
         """Counted in camera/status (refused_malformed_<topic>), logged the first time."""

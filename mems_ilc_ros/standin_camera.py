@@ -87,7 +87,7 @@ def stamp_ns(s: StandinSettings, trigger_ns: int, rng: np.random.Generator) -> i
 
 
 class StandinCamera(Node):
-    """Publishes draw()'s frame on camera/frames for every sim/exposure message."""
+    """Publishes draw()'s frame on camera/frames for every frame of a sim/exposure message."""
 
     def __init__(self, settings: StandinSettings, key: bytes | None = None, **kwargs):
         super().__init__("standin_camera", **kwargs)
@@ -101,15 +101,18 @@ class StandinCamera(Node):
     def _on_exposure(self, msg):
         try:
             meta, x_um = wire.parse_series(msg, wire.UM, key=self.key)
-            trial, frame = wire.meta_int(meta, "trial"), wire.meta_int(meta, "frame")
-            trigger = wire.meta_int(meta, "t0_ns") + int(round(frame * 1e9 / wire.meta_float(meta, "rate_hz")))
+            trial, first = wire.meta_int(meta, "trial"), wire.meta_int(meta, "frame")
+            t0_ns, rate_hz = wire.meta_int(meta, "t0_ns"), wire.meta_float(meta, "rate_hz")
+            frames = wire.exposure_frames(meta, x_um)
         except wire.WireError:
             self.refused += 1
             return
-        rng = stream(self.s.seed, "standin-camera", trial, frame, int(meta.get("attempt", 1)))
-        img = draw(self.s, x_um, rng)
-        self.pub.publish(wire.image_msg(img, stamp_ns(self.s, trigger, rng), "standin_camera", "rgb8"))
-        self.frames += 1
+        for frame, x in enumerate(np.split(x_um, frames, axis=1), start=first):
+            trigger = t0_ns + int(round(frame * 1e9 / rate_hz))
+            rng = stream(self.s.seed, "standin-camera", trial, frame, int(meta.get("attempt", 1)))
+            img = draw(self.s, np.ascontiguousarray(x), rng)
+            self.pub.publish(wire.image_msg(img, stamp_ns(self.s, trigger, rng), "standin_camera", "rgb8"))
+            self.frames += 1
 
 
 def write_bag(path: str, frames, topic: str = "camera/frames", encoding: str = "rgb8"):

@@ -96,7 +96,7 @@ def _topics():
         ("stage/ground_truth", F, S, S, "stage_node", ("ilc_node",), "the simulated device's x at f_g (m)"),
         ("stage/camera_trigger", Header, S, S, "stage_node", (),
          "trigger instants (stamp), frame ids; read by camera_node with frame_source: topic"),
-        ("sim/exposure", F, S, S, "stage_node", ("camera_node",), "tip positions over each exposure (m)"),
+        ("sim/exposure", F, S, S, "stage_node", ("camera_node",), "tip positions over the exposures of a tick's frames (m)"),
         ("stage/trial_done", D, S, S, "stage_node", ("estimator_node", "ilc_node"), "a trial played, interlock counts"),
         ("stage/status", D, ST, ST, "stage_node", ("ilc_node", "driver"), "state, limits, refused counts, boot"),
         ("camera/measurement", JointState, S, S, "camera_node", ("estimator_node", "ilc_node"),
@@ -351,6 +351,16 @@ def parse_series(msg, scale: float = 1.0, key: bytes | None = None):
     if scale != 1.0:
         values = values / scale
     return decode_meta(label), values
+
+
+def exposure_frames(meta: dict, x) -> int:
+    """How many frames a sim/exposure message holds (meta frames, 1 without): its samples (n, frames * M) are
+    the frames' exposures one after another, from frame `frame` on. WireError for a count that does not
+    divide the samples."""
+    frames = meta_int(meta, "frames") if "frames" in meta else 1
+    if frames < 1 or x.shape[1] % frames or x.shape[1] == 0:
+        raise WireError(f"sim/exposure: {x.shape[1]} samples are not {frames} frames' exposures")
+    return frames
 
 
 def stamp_ns(stamp) -> int:

@@ -29,10 +29,15 @@ def _expected_counts(p):
     ip = p["ilc_node"]
     rates = Rates.from_params(ip)
     trials = ip["trials"]
-    ticks = -(-rates.steps // tick_steps(dict(p["stage_node"], control_rate_hz=ip["control_rate_hz"]), rates))
+    step = tick_steps(dict(p["stage_node"], control_rate_hz=ip["control_rate_hz"]), rates)
+    ticks = -(-rates.steps // step)
+    # a tick's frames in one sim/exposure message: the ticks that hold a trigger (the last also k = K)
+    spans = [(k0, min(k0 + step, rates.steps) + (k0 + step >= rates.steps)) for k0 in range(0, rates.steps, step)]
+    exposures = sum(any(a <= f < b for f in rates.frame_steps) for a, b in spans)
+    assert exposures < len(rates.frame_steps)  # the test's ticks hold more than one frame
     return {"/ilc/feedforward": trials, "/ilc/reference": 1, "/stage/applied_voltage": trials * ticks,
             "/stage/ground_truth": trials * ticks, "/camera/measurement": trials * len(rates.frame_steps),
-            "/stage/camera_trigger": trials * len(rates.frame_steps), "/sim/exposure": trials * len(rates.frame_steps),
+            "/stage/camera_trigger": trials * len(rates.frame_steps), "/sim/exposure": trials * exposures,
             "/stage/trial_done": trials, "/estimator/estimate": trials, "/estimator/beta": trials,
             "/estimator/mean_residual": trials, "/ilc/metrics": trials, "/clock": trials * ticks}
 
@@ -61,8 +66,9 @@ def test_bag_with_rosbags_anyreader_and_qos(recorded):
     d, p, _ = recorded
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
+    from mems_ilc_ros import wire
     counts = Counter()
-    samples = 0
+    samples, exposed = 0, {}
     with AnyReader([d / "bag"], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
         for conn, _t, raw in reader.messages():
@@ -70,10 +76,15 @@ def test_bag_with_rosbags_anyreader_and_qos(recorded):
             msg = reader.deserialize(raw, conn.msgtype)
             if conn.topic == "/stage/ground_truth":
                 samples += msg.layout.dim[2].size
+            if conn.topic == "/sim/exposure":  # every frame once, in order, in the tick's message
+                meta, x = wire.parse_series(bytes(raw))
+                first, n = int(meta["frame"]), wire.exposure_frames(meta, x)
+                exposed.setdefault(int(meta["trial"]), []).extend(range(first, first + n))
     for topic, n in _expected_counts(p).items():
         assert counts[topic] == n, (topic, counts[topic], n)
     rates = Rates.from_params(p["ilc_node"])
     assert samples == p["ilc_node"]["trials"] * len(rates.truth_steps)
+    assert exposed == {t: list(range(len(rates.frame_steps))) for t in range(1, p["ilc_node"]["trials"] + 1)}
     assert qos["/ilc/feedforward"][0].durability.name == "TRANSIENT_LOCAL"
     assert qos["/stage/ground_truth"][0].reliability.name == "RELIABLE"
 

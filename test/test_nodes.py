@@ -198,6 +198,30 @@ def test_camera_renders_matches_and_stamps_with_the_trigger(ros):
     assert images[0].encoding == "mono8" and (images[0].height, images[0].width) == (cp["height_px"], cp["width_px"])
 
 
+def test_camera_measures_each_frame_of_a_tick_s_exposure_message(ros):
+    """sim/exposure holds a stage tick's frames one after another (meta frames): one measurement each, in
+    order, stamped at its own trigger and the same as the frame sent alone; a count that does not divide
+    the samples is refused as malformed, and nothing of it is measured."""
+    from mems_ilc_ros.camera_node import CameraNode
+    cam = ros.add(CameraNode(context=ros.context))
+    peer = ros.node("peer")
+    meas = collect(ros, "camera/measurement", JointState)
+    pub = peer.create_publisher(Float64MultiArray, "sim/exposure", wire.STREAM_QOS)
+    meta = {"run": 1, "trial": 2, "attempt": 1, "frame": 3, "t0_ns": 5_000_000_000, "rate_hz": 10.0, "start": 3}
+    x = np.concatenate([np.full((1, 5), 20.0), np.linspace(30.0, 31.0, 5)[None], np.full((1, 5), 40.0)], axis=1)
+    ros.spin_until(lambda: pub.get_subscription_count() > 0, 5)
+    pub.publish(tagged(wire.series_msg, dict(meta, frames=2), x, wire.UM))      # 15 samples are not 2 frames
+    pub.publish(tagged(wire.series_msg, dict(meta, frames=3), x, wire.UM))
+    assert ros.spin_until(lambda: len(meas) == 3)
+    assert ros.spin_until(lambda: cam.refused.get("malformed_sim/exposure") == 1, 2)
+    cp = ros.params["camera_node"]
+    alone = camera_from_params(cp)
+    for j, m in enumerate(meas):
+        mm, t, xm, _s = wire.parse_measurement(m)
+        assert (mm["frame"], t) == (str(3 + j), 5_000_000_000 + (3 + j) * 100_000_000)
+        np.testing.assert_array_equal(xm, alone.measure(x[:, 5 * j:5 * j + 5], 2, 3 + j)[1].x_um)
+
+
 def test_camera_matches_frames_from_another_driver(tmp_path):
     from mems_ilc_ros.camera_node import CameraNode
     from mems_ilc_ros.wire import image_msg
