@@ -48,10 +48,13 @@ class CameraNode(ExperimentNode):
         diagnostics.of(self, self.counts)
         self.create_timer(0.5, self._publish_status, clock=Clock(clock_type=ClockType.STEADY_TIME))  # wall time
 
+    @property
+    def _frames_per_trial(self) -> int:
+        return len(Rates.from_params(self.p).frame_steps)   # a trial's frames, k = 0 to K
+
     def _pairing(self) -> TriggerPairing:
         p = self.p
-        return TriggerPairing(p["pairing"], int(round(1e9 / p["camera_rate_hz"])),
-                              len(Rates.from_params(p).frame_steps),   # a trial's frames, k = 0 to K
+        return TriggerPairing(p["pairing"], int(round(1e9 / p["camera_rate_hz"])), self._frames_per_trial,
                               tolerance_ns=int(round(p["pair_tolerance_s"] * 1e9)),
                               offset_ns=int(round(p["pair_offset_s"] * 1e9)))
 
@@ -92,7 +95,7 @@ class CameraNode(ExperimentNode):
             meta, x_um = wire.parse_series(msg, wire.UM, key=self.key)
             trial, first = wire.meta_int(meta, "trial"), wire.meta_int(meta, "frame")
             t0_ns = wire.meta_int(meta, "t0_ns")
-            frames = wire.exposure_frames(meta, x_um)
+            frames = wire.exposure_frames(meta, x_um, self._frames_per_trial)
         except wire.AuthFailure:
             self.refused["tag_sim/exposure"] += 1
             return

@@ -41,13 +41,14 @@ def read_bag_frame(path: str, topic: str | None = None, index: int = 0) -> tuple
         if not images or (topic is None and len(names) > 1):
             raise VisionError(f"{path}: {'no' if not names else 'which'} image topic "
                               f"({', '.join(names) or 'none'} in the bag); name one with --topic")
+        k = -1  # an image topic may be in the bag with no message (the recorder makes it before the trials)
         for k, (conn, _t, raw) in enumerate(reader.messages(connections=images)):
             if k == index:
                 m = reader.deserialize(raw, conn.msgtype)
                 gray = gray_frame(np.asarray(m.data, np.uint8).tobytes(), m.height, m.width, m.step, m.encoding,
                                   bool(m.is_bigendian))
                 return gray, f"{conn.topic}[{index}]"
-    raise VisionError(f"{path}: the image topic holds {k + 1 if images else 0} frames, no frame {index}")
+    raise VisionError(f"{path}: the image topic holds {k + 1} frames, no frame {index}")
 
 
 def read_frame(source: str, topic: str | None = None, index: int = 0) -> tuple:

@@ -640,8 +640,8 @@ class GraphRun:
             self.executor.shutdown()
         self._destroy(self.nodes)
         self._stop_children()
-        if self.driver is not None:
-            self._destroy([self.driver])
+        if self.driver is not None:  # a live view too: every node of this process's context is destroyed
+            self._destroy(self.driver.local_nodes[1:] + [self.driver])
         if self.ctx is not None:
             rclpy.try_shutdown(context=self.ctx)
         self._restore_env()

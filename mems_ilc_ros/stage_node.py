@@ -410,13 +410,12 @@ class StageNode(ManagedExperimentNode):
             dict(base, rate_hz=self.p["control_rate_hz"], start=k0), got.applied, key=self.key, raw=True))
         if self.pub_truth is not None:
             self._publish_truth(tr, base, k0, hi, dt_ns)
-        if got.triggers and self.pub_exposure is not None:  # the tick's frames in one message, in frame order
-            f0 = got.triggers[0][0]
-            self.pub_exposure.publish(wire.series_msg(
-                {"run": tr["run"], "trial": tr["trial"], "attempt": tr["attempt"], "frame": f0,
-                 "frames": len(got.triggers), "t0_ns": tr["t0"], "rate_hz": self.p["camera_rate_hz"], "start": f0},
-                np.concatenate([self.driver.exposure(f) for f, _k in got.triggers], axis=1), wire.UM,
-                key=self.key, raw=True))
+        if got.triggers and self.pub_exposure is not None:  # the tick's frames in one message (wire.exposure_runs)
+            for f0, count, x in wire.exposure_runs([(f, self.driver.exposure(f)) for f, _k in got.triggers]):
+                self.pub_exposure.publish(wire.series_msg(
+                    {"run": tr["run"], "trial": tr["trial"], "attempt": tr["attempt"], "frame": f0, "frames": count,
+                     "t0_ns": tr["t0"], "rate_hz": self.p["camera_rate_hz"], "start": f0},
+                    x, wire.UM, key=self.key, raw=True))
         for f, k in got.triggers:
             meta = {"run": tr["run"], "trial": tr["trial"], "attempt": tr["attempt"], "frame": f}
             self.pub_trigger.publish(wire.trigger_msg(meta, tr["t0"] + int(k) * dt_ns, key=self.key, raw=True))

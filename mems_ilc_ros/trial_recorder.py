@@ -337,6 +337,8 @@ class TrialRecorder(ExperimentNode):
             self._publish_status("incomplete", [], incomplete=late)
 
     def _announce(self):
+        if not self._connections_made:  # announced at the run's word before a tick saw the readers matched
+            self._make_connections()
         self._announced = True
         self._publish_status("recording", [])
 

@@ -353,14 +353,31 @@ def parse_series(msg, scale: float = 1.0, key: bytes | None = None):
     return decode_meta(label), values
 
 
-def exposure_frames(meta: dict, x) -> int:
+def exposure_frames(meta: dict, x, frames_per_trial: int | None = None) -> int:
     """How many frames a sim/exposure message holds (meta frames, 1 without): its samples (n, frames * M) are
-    the frames' exposures one after another, from frame `frame` on. WireError for a count that does not
-    divide the samples."""
+    the exposures of frames `frame`, `frame` + 1, ... one after another. WireError for a count that does not
+    divide the samples, or (frames_per_trial given) that runs past the trial's last frame."""
     frames = meta_int(meta, "frames") if "frames" in meta else 1
-    if frames < 1 or x.shape[1] % frames or x.shape[1] == 0:
+    if frames < 1 or x.shape[1] == 0 or x.shape[1] % frames:
         raise WireError(f"sim/exposure: {x.shape[1]} samples are not {frames} frames' exposures")
+    if frames_per_trial is not None and not 0 <= meta_int(meta, "frame") <= frames_per_trial - frames:
+        raise WireError(f"sim/exposure: frames {meta['frame']} to {meta_int(meta, 'frame') + frames - 1} "
+                        f"of a trial of {frames_per_trial}")
     return frames
+
+
+def exposure_runs(exposures) -> list:
+    """[(first frame, count, samples (n, count * M))]: the exposures [(frame, (n, M) samples)] of a tick
+    as few sim/exposure messages as hold them, one per run of consecutive frames whose samples have
+    the same shape (a driver's frames need not be either)."""
+    out = []
+    for f, x in exposures:
+        last = out[-1] if out else None
+        if last is not None and f == last[0] + len(last[1]) and x.shape == last[1][0].shape:
+            last[1].append(x)
+        else:
+            out.append((f, [x]))
+    return [(f, len(xs), np.concatenate(xs, axis=1)) for f, xs in out]
 
 
 def stamp_ns(stamp) -> int:

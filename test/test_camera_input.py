@@ -282,3 +282,16 @@ def test_sequence_pairing_needs_no_common_clock_and_pairs_as_the_stamps_do(tmp_p
     assert not stamp.get("refused") and not sequence.get("refused")
     assert [t["rms_100hz_um"] for t in sequence["trials"]] == [t["rms_100hz_um"] for t in stamp["trials"]]
     assert sequence["final"]["beta"] == stamp["final"]["beta"]
+
+
+def test_a_bag_whose_image_topic_has_no_message_says_so(tmp_path):
+    """The recorder makes a topic before the trials: with record_images on and no frame published, the
+    bag lists camera/image_raw with no message; a template from it is refused in one line."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    from mems_ilc_ros.camera_tools import read_frame
+    from mems_ilc_ros.core.vision import VisionError
+    with Writer(tmp_path / "bag", version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        w.add_connection("/camera/image_raw", "sensor_msgs/msg/Image", typestore=get_typestore(Stores.ROS2_JAZZY))
+    with pytest.raises(VisionError, match="holds 0 frames, no frame 0"):
+        read_frame(str(tmp_path / "bag"))

@@ -201,7 +201,7 @@ def test_camera_renders_matches_and_stamps_with_the_trigger(ros):
 def test_camera_measures_each_frame_of_a_tick_s_exposure_message(ros):
     """sim/exposure holds a stage tick's frames one after another (meta frames): one measurement each, in
     order, stamped at its own trigger and the same as the frame sent alone; a count that does not divide
-    the samples is refused as malformed, and nothing of it is measured."""
+    the samples, or frames past the trial's last, are refused as malformed, and nothing of them measured."""
     from mems_ilc_ros.camera_node import CameraNode
     cam = ros.add(CameraNode(context=ros.context))
     peer = ros.node("peer")
@@ -211,9 +211,11 @@ def test_camera_measures_each_frame_of_a_tick_s_exposure_message(ros):
     x = np.concatenate([np.full((1, 5), 20.0), np.linspace(30.0, 31.0, 5)[None], np.full((1, 5), 40.0)], axis=1)
     ros.spin_until(lambda: pub.get_subscription_count() > 0, 5)
     pub.publish(tagged(wire.series_msg, dict(meta, frames=2), x, wire.UM))      # 15 samples are not 2 frames
+    last = len(Rates.from_params(ros.params["camera_node"]).frame_steps) - 1  # the trial's last frame
+    pub.publish(tagged(wire.series_msg, dict(meta, frame=last - 1, start=last - 1, frames=3), x, wire.UM))  # past it
     pub.publish(tagged(wire.series_msg, dict(meta, frames=3), x, wire.UM))
     assert ros.spin_until(lambda: len(meas) == 3)
-    assert ros.spin_until(lambda: cam.refused.get("malformed_sim/exposure") == 1, 2)
+    assert ros.spin_until(lambda: cam.refused.get("malformed_sim/exposure") == 2, 2)
     cp = ros.params["camera_node"]
     alone = camera_from_params(cp)
     for j, m in enumerate(meas):

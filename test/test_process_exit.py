@@ -24,11 +24,13 @@ exit_process(int(code) if code and code.isdigit() else code)
 """
 
 
+_BUFFERED = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout buffered, as by default
+
+
 def _run(tmp_path, thread="no", code="3"):
     out = str(tmp_path / "f")
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout buffered, as by default
     p = subprocess.run([sys.executable, "-c", PROGRAM, out, thread, code], capture_output=True, text=True,
-                       timeout=60, env=env)
+                       timeout=60, env=_BUFFERED)
     return p, out
 
 
@@ -67,3 +69,15 @@ def test_the_mems_ilc_command_exits_through_it_with_mains_codes(tmp_path):
     assert again.returncode == 2 and again.stderr.startswith("mems-ilc: error:")
     with open(EXE) as fh:
         assert "entry()" in fh.read()  # the console script is cli.entry (setup.py), not cli.main
+
+
+def test_what_c_code_wrote_to_stdout_arrives_and_a_closed_stdout_is_no_error(tmp_path):
+    code = ("import ctypes; from mems_ilc_ros.process_exit import exit_process; "
+            "ctypes.CDLL(None).printf(b'from C\\n'); exit_process(4)")
+    with open(tmp_path / "out", "w") as out:  # a file: C's stdout is fully buffered, kept until a flush
+        p = subprocess.run([sys.executable, "-c", code], stdout=out, timeout=60, env=_BUFFERED)
+    assert p.returncode == 4 and _read(tmp_path / "out") == "from C\n"
+    closed = subprocess.run([sys.executable, "-c", "import sys; from mems_ilc_ros.process_exit import exit_process; "
+                             "assert sys.stdout is None; exit_process(4)"], preexec_fn=lambda: os.close(1),
+                            capture_output=False, stderr=subprocess.PIPE, text=True, timeout=60)
+    assert (closed.returncode, closed.stderr) == (4, "")

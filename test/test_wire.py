@@ -126,3 +126,20 @@ def test_a_tag_is_rfc_2104_hmac_sha256_of_the_length_prefixed_parts():
             want = std_hmac.new(key, text, hashlib.sha256).hexdigest()[:auth.TAG_HEX]
             assert auth.tag(key, *parts) == want
             assert auth.verify(key, want, *parts) and not auth.verify(rng.bytes(32), want, *parts)
+
+
+def test_a_tick_s_exposures_go_as_runs_of_consecutive_frames_of_one_shape():
+    """wire.exposure_runs: one message for consecutive frames whose samples have one shape; a gap in the
+    frames or another sample count starts another; exposure_frames reads each back."""
+    import numpy as np
+    a, b, c, d, e = (np.full((2, m), float(v)) for v, m in ((1, 5), (2, 5), (3, 5), (4, 7), (5, 7)))
+    runs = wire.exposure_runs([(3, a), (4, b), (6, c), (7, d), (8, e)])
+    assert [(f, n, x.shape) for f, n, x in runs] == [(3, 2, (2, 10)), (6, 1, (2, 5)), (7, 2, (2, 14))]
+    np.testing.assert_array_equal(runs[0][2], np.concatenate([a, b], axis=1))
+    for f, n, x in runs:
+        assert wire.exposure_frames({"frame": str(f), "frames": str(n)}, x, frames_per_trial=9) == n
+    assert wire.exposure_frames({"frame": "0"}, a) == 1  # a message of one frame, as before
+    for meta, x in (({"frame": "0", "frames": "2"}, a), ({"frame": "0", "frames": "0"}, a),
+                    ({"frame": "8", "frames": "2"}, runs[0][2]), ({"frame": "-1", "frames": "1"}, a)):
+        with pytest.raises(wire.WireError):
+            wire.exposure_frames(meta, x, frames_per_trial=9)
