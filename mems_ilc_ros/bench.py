@@ -285,7 +285,8 @@ def bench_experiment_d(processes: bool):
             ("  of which ilc/start to the stage playing trial 1", wait, "s",
              f"without it RTF {sim_s / (t_rec - wait):.1f}x, graph/core {(t_rec - wait) / t_core:.2f}"),
             ("experiment D, graph in one process, no recording", t_graph, "s",
-             f"RTF {sim_s / t_graph:.1f}x; with / without recording {t_rec / t_graph:.2f}; "
+             f"RTF {sim_s / t_graph:.1f}x; graph/core {t_graph / t_core:.2f} (neither writes a bag); "
+             f"with / without recording {t_rec / t_graph:.2f}; "
              f"max |graph - core| {same:.1e} um {_goal(same <= 1e-9, '<= 1e-9')}"),
             ("experiment D, same, on rclpy's SingleThreadedExecutor", t_single, "s",
              f"RTF {sim_s / t_single:.1f}x; the EventsExecutor is {t_single / t_graph:.2f}x faster")]
