@@ -1,8 +1,8 @@
 """camera_node: the device tips' positions from frames, by pattern matching at the camera rate.
 
-frame_source render - for each frame of sim/exposure (a stage tick's frames, from stage_node) render it from the tips'
-                      exposure positions, publish it on camera/image_raw (sensor-data QoS) when
-                      something subscribes to it, match it.
+frame_source render - for each frame of sim/exposure (a stage tick's frames, from stage_node)
+                      render it from the tips' exposure positions, publish it on camera/image_raw
+                      (sensor-data QoS) when something subscribes to it, match it.
 frame_source topic  - match every frame a camera driver publishes on image_topic (mono8, mono16,
                       rgb8 or bgr8), paired with a trigger of stage/camera_trigger by stamp (within
                       pair_tolerance_s of the trigger instant plus pair_offset_s) or by sequence
