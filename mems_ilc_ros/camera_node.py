@@ -93,9 +93,8 @@ class CameraNode(ExperimentNode):
             return
         try:
             meta, x_um = wire.parse_series(msg, wire.UM, key=self.key)
-            trial, first = wire.meta_int(meta, "trial"), wire.meta_int(meta, "frame")
-            t0_ns = wire.meta_int(meta, "t0_ns")
-            frames = wire.exposure_frames(meta, x_um, self._frames_per_trial)
+            trial, t0_ns = wire.meta_int(meta, "trial"), wire.meta_int(meta, "t0_ns")
+            exposures = wire.split_exposures(meta, x_um, self._frames_per_trial)
         except wire.AuthFailure:
             self.refused["tag_sim/exposure"] += 1
             return
@@ -104,9 +103,9 @@ class CameraNode(ExperimentNode):
         attempt = int(meta.get("attempt", 1))
         # 1.3 MB a frame: published only if read, and only then rendered beyond the rows the matcher reads
         publish = self.p["publish_images"] and self.pub_image.get_subscription_count() > 0
-        for frame, x in enumerate(np.split(x_um, frames, axis=1), start=first):
+        for frame, x in exposures:
             t_ns = t0_ns + int(round(frame * 1e9 / self.p["camera_rate_hz"]))
-            img, match = self.camera.measure(np.ascontiguousarray(x), trial, frame, attempt, full_frame=publish)
+            img, match = self.camera.measure(x, trial, frame, attempt, full_frame=publish)
             if img is None:
                 self.get_logger().warn(f"trial {trial} frame {frame}: frame lost (drop_rate {self.p['drop_rate']})")
                 continue

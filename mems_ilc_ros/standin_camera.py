@@ -101,16 +101,16 @@ class StandinCamera(Node):
     def _on_exposure(self, msg):
         try:
             meta, x_um = wire.parse_series(msg, wire.UM, key=self.key)
-            trial, first = wire.meta_int(meta, "trial"), wire.meta_int(meta, "frame")
+            trial = wire.meta_int(meta, "trial")
             t0_ns, rate_hz = wire.meta_int(meta, "t0_ns"), wire.meta_float(meta, "rate_hz")
-            frames = wire.exposure_frames(meta, x_um)
+            exposures = wire.split_exposures(meta, x_um)
         except wire.WireError:
             self.refused += 1
             return
-        for frame, x in enumerate(np.split(x_um, frames, axis=1), start=first):
+        for frame, x in exposures:
             trigger = t0_ns + int(round(frame * 1e9 / rate_hz))
             rng = stream(self.s.seed, "standin-camera", trial, frame, int(meta.get("attempt", 1)))
-            img = draw(self.s, np.ascontiguousarray(x), rng)
+            img = draw(self.s, x, rng)
             self.pub.publish(wire.image_msg(img, stamp_ns(self.s, trigger, rng), "standin_camera", "rgb8"))
             self.frames += 1
 

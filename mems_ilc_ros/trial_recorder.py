@@ -168,8 +168,8 @@ class TrialRecorder(ExperimentNode):
             self._conns, self._bag_conns = {}, {}
             for topic, cls, qos in topics:
                 name = self.resolve_topic_name(topic)
-                # the bag's connection: once the trials' readers are matched (_tick), for each topic that has
-                # publishers then; else at the topic's first message
+                # the bag's connection: made by _make_connections for each topic that has publishers once
+                # the trials' readers are matched; else at the topic's first message
                 self._conns[name] = (None, topic, cls)
                 self.counts[name] = 0
             if killed:

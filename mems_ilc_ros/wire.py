@@ -361,10 +361,18 @@ def exposure_frames(meta: dict, x, frames_per_trial: int | None = None) -> int:
     frames = meta_int(meta, "frames") if "frames" in meta else 1
     if frames < 1 or x.shape[1] == 0 or x.shape[1] % frames:
         raise WireError(f"sim/exposure: {x.shape[1]} samples are not {frames} frames' exposures")
-    if frames_per_trial is not None and not 0 <= meta_int(meta, "frame") <= frames_per_trial - frames:
-        raise WireError(f"sim/exposure: frames {meta['frame']} to {meta_int(meta, 'frame') + frames - 1} "
-                        f"of a trial of {frames_per_trial}")
+    first = meta_int(meta, "frame")
+    if frames_per_trial is not None and not 0 <= first <= frames_per_trial - frames:
+        raise WireError(f"sim/exposure: frames {first} to {first + frames - 1} of a trial of {frames_per_trial}")
     return frames
+
+
+def split_exposures(meta: dict, x, frames_per_trial: int | None = None) -> list:
+    """[(frame, (n, M) samples)] of a sim/exposure message, each frame's samples contiguous; WireError as
+    exposure_frames."""
+    frames = exposure_frames(meta, x, frames_per_trial)
+    return [(f, np.ascontiguousarray(part))
+            for f, part in enumerate(np.split(x, frames, axis=1), start=meta_int(meta, "frame"))]
 
 
 def exposure_runs(exposures) -> list:

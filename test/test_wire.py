@@ -138,6 +138,10 @@ def test_a_tick_s_exposures_go_as_runs_of_consecutive_frames_of_one_shape():
     np.testing.assert_array_equal(runs[0][2], np.concatenate([a, b], axis=1))
     for f, n, x in runs:
         assert wire.exposure_frames({"frame": str(f), "frames": str(n)}, x, frames_per_trial=9) == n
+    back = [p for f, n, x in runs for p in wire.split_exposures({"frame": str(f), "frames": str(n)}, x, 9)]
+    assert [f for f, _x in back] == [3, 4, 6, 7, 8] and all(x.flags.c_contiguous for _f, x in back)
+    for (_f, got), want in zip(back, (a, b, c, d, e)):
+        np.testing.assert_array_equal(got, want)
     assert wire.exposure_frames({"frame": "0"}, a) == 1  # a message of one frame, as before
     for meta, x in (({"frame": "0", "frames": "2"}, a), ({"frame": "0", "frames": "0"}, a),
                     ({"frame": "8", "frames": "2"}, runs[0][2]), ({"frame": "-1", "frames": "1"}, a)):
