@@ -10,9 +10,10 @@ changes state tens of times a second), and a node being destroyed sends what it 
 Its key values are numbers (as text, the way DiagnosticStatus carries them): the trial, the figures
 of the last trial, beta, frames used, and the refused_* counts the node keeps.
 
-The values sent by the 1 s timer and on each match event of an endpoint also hold the node's match
-report (wire.match_counts): the readers each of its writers has matched, the writers each reader
-has; mems-ilc starts a run once every endpoint of its nodes has matched its counterparts.
+The values sent by the 1 s timer and after the match events of its endpoints (one message for the
+events queued together) also hold the node's match report (wire.match_counts): the readers each of
+its writers has matched, the writers each reader has; mems-ilc starts a run once every endpoint of
+its nodes has matched its counterparts.
 
 The plot streams (plot/*, parameter publish_plot_streams, off by default) carry a series one
 sensor_msgs/JointState per sample, stamped with the sample's sim time (wire.plot_samples).
@@ -44,7 +45,8 @@ class Diagnostics:
         self.pub = wire.publisher(node, "/diagnostics")
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         node.create_timer(period_s, self.publish_matched, clock=steady)
-        node._on_matched = self.publish_matched  # wire.match_events: an endpoint (un)matched a peer
+        node._on_matched = self._matched  # wire.match_events: an endpoint (un)matched a peer
+        self._match_due = False  # a match report is to go out once the events queued before it have run
         self._last = -float("inf")  # time.monotonic() of the last message
         self._level_sent = None       # and its level
         self._held = False            # a state change not sent yet
@@ -91,12 +93,29 @@ class Diagnostics:
         values = self.snapshot()
         if matched:
             values.update(wire.match_counts(self.node))
+            self._match_due = False
         self._last, self._level_sent, self._held = time.monotonic(), self.level, False
         self.pub.publish(wire.diagnostics_msg(name, self.level, self.message, values,
                                               self.node.get_clock().now().nanoseconds, self.hardware_id))
 
     def publish_matched(self):
         self.publish(matched=True)
+
+    def _matched(self):
+        """A match event: the report goes out as a task of the node's executor, which the EventsExecutor runs
+        after the events already queued: a node's ~20 endpoints matching at its start make one report, not
+        20 (each ~0.2 ms, and the start of a run waited for them). Not spinning yet: at once."""
+        if self._match_due:
+            return
+        executor = self.node.executor
+        if executor is None:
+            return self.publish_matched()
+        self._match_due = True  # cleared by the report, the task's or the 1 s timer's
+        executor.create_task(self._report_due)
+
+    def _report_due(self):
+        if self._match_due:
+            self.publish_matched()
 
 
 class _Watched:

@@ -276,6 +276,12 @@ PROGRESS_EVERY_S = 5.0   # ... every this many wall seconds
 # signal, a node gone, a stall, the end) run between slices, about this late at most; with an on_spin hook
 # the graph spins a callback at a time
 PLAY_SLICE_S = 0.005
+CONNECT_SLICE_S = 0.002  # the wait for a connected graph checks it about this often
+# the one-process graph makes its nodes in this order, after the driver: a reader made after the writer of
+# a latched topic got its history 60-70 ms later in this graph of ~250 endpoints (a message sent with both
+# there arrives at once), so the readers of what the start waits on come first: the driver and ilc_node
+# read stage/status, the recorder every topic (ilc_node's reader of the recorder's status comes after it)
+CREATE_ORDER = ("trial_recorder", "ilc_node", "stage_node", "camera_node", "estimator_node")
 
 
 def _progress_printer(driver, progress):
@@ -407,14 +413,16 @@ class GraphRun:
                    domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
         self.executor = make_executor(self.ctx, self.executor_kind)
         self.stop.install()
+        # the driver first: its readers of the nodes' latched topics are there when the nodes send (made
+        # after them, the driver got the stage's status 60-70 ms late: see CREATE_ORDER)
+        self.driver = Driver(self.ctx, recording=self.record, total=self.ip["trials"], key=self.key,
+                             duration_s=self.ip["duration_s"] if self.progress else 0.0, nodes=self.names)
         if self.processes:
             self.launch = launch_file.graph_processes(self.param_file, self.record)
             for name in self.names:
                 self._launch(name)
         else:
             self._create_nodes()
-        self.driver = Driver(self.ctx, recording=self.record, total=self.ip["trials"], key=self.key,
-                             duration_s=self.ip["duration_s"] if self.progress else 0.0, nodes=self.names)
         if self.progress:
             self.driver.progress = _progress_printer(self.driver, self.progress)
         for n in self.nodes + [self.driver]:
@@ -434,8 +442,8 @@ class GraphRun:
         from .trial_recorder import TrialRecorder
         classes = {"stage_node": StageNode, "camera_node": CameraNode, "estimator_node": EstimatorNode,
                    "ilc_node": IlcNode, "trial_recorder": TrialRecorder}
-        for name in self.names:
-            self.nodes.append(classes[name](context=self.ctx))
+        made = {name: classes[name](context=self.ctx) for name in CREATE_ORDER if name in self.names}
+        self.nodes.extend(made[name] for name in self.names)  # the recorder last: destroyed last
 
     def _launch(self, name, mode="w"):
         log = open(self._log(name), mode)
@@ -466,23 +474,30 @@ class GraphRun:
         matched=1 (the stage then waits for its readers itself), with a note saying which."""
         deadline = time.monotonic() + self.startup_timeout_s
         connected_at = None
-        while True:
-            if self.stop.signum:
-                raise GraphInterrupted(self.stop.signum, self.summary())
-            self.executor.spin_once(timeout_sec=0.05)
-            self._check_children()
-            base = self.driver.missing_connections()
-            missing = base or self.driver.unmatched()
-            if not missing:
-                break
-            if not base:
-                connected_at = connected_at or time.monotonic()
-                if time.monotonic() - connected_at > self.MATCH_WAIT_S:
-                    self.driver.notes.append(f"started with endpoints unmatched after {self.MATCH_WAIT_S:.0f} s: "
-                                             + "; ".join(missing))
-                    break
-            if time.monotonic() > deadline:
-                raise GraphError(f"graph not connected after {self.startup_timeout_s:.0f} s: " + "; ".join(missing))
+        # the checks once a slice: once per callback (spin_once) they took a third of the wait, the match
+        # events of ~80 endpoints each followed by a count of every topic's readers
+        slices = SliceSpinner(self.driver, self.executor, CONNECT_SLICE_S)
+        try:
+            while True:
+                if self.stop.signum:
+                    raise GraphInterrupted(self.stop.signum, self.summary())
+                slices.spin()
+                self._check_children()
+                base = self.driver.missing_connections()
+                missing = base or self.driver.unmatched()
+                if not missing:
+                    return
+                if not base:
+                    connected_at = connected_at or time.monotonic()
+                    if time.monotonic() - connected_at > self.MATCH_WAIT_S:
+                        self.driver.notes.append(f"started with endpoints unmatched after {self.MATCH_WAIT_S:.0f} s: "
+                                                 + "; ".join(missing))
+                        return
+                if time.monotonic() > deadline:
+                    raise GraphError(f"graph not connected after {self.startup_timeout_s:.0f} s: "
+                                     + "; ".join(missing))
+        finally:
+            slices.destroy()
 
     # ---- an on_spin hook's tools (processes mode)
     def kill(self, name):

@@ -1,5 +1,8 @@
 """What stock ROS 2 tools read: /diagnostics from every node, the plot streams (on request only),
 and a bag whose metadata is what rosbag2 on Jazzy writes (distro, offered QoS, type hashes)."""
+import os
+import time
+
 import numpy as np
 import pytest
 import yaml
@@ -230,3 +233,62 @@ def test_diagnostics_of_quick_state_changes_go_out_at_most_every_min_gap_the_lat
         assert ros.spin_until(lambda: any(h[2] == "still broken" for h in heard), timeout=5), heard
     levels = {h[2]: h[1] for h in heard}
     assert levels["broken"] == levels["still broken"] == wire.ERROR[0]
+
+
+@pytest.mark.parametrize("kind", ["events", "single"])
+def test_match_events_queued_together_make_one_match_report(tmp_path, kind):
+    """A node's endpoints matching at its start (~20 events at once) send one match report, as a task
+    the EventsExecutor runs after the events queued before it (rclpy's SingleThreadedExecutor may run
+    the task between the events: at most one report per event, as before); the last report holds the
+    counts after the last event. Before a node spins (no executor) an event sends its report at once."""
+    import rclpy
+    from rclpy.context import Context
+    from std_msgs.msg import Header
+
+    from mems_ilc_ros import diagnostics
+    from mems_ilc_ros.node_common import make_executor
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+    try:
+        executor = make_executor(ctx, kind)
+        node = rclpy.create_node("coalesce_probe", context=ctx)
+        diag = diagnostics.of(node)
+        sent = []
+        publish = diag.pub.publish
+        diag.pub.publish = lambda msg: (sent.append({kv.key: kv.value for kv in msg.status[0].values}),
+                                        publish(msg))
+        node._on_matched()                       # not spinning yet: at once
+        assert len(sent) == 1 and wire.MATCH_REPORT in sent[0]
+        executor.add_node(node)
+        peer = rclpy.create_node("coalesce_peer", context=ctx)
+        executor.add_node(peer)
+        subs = [wire.subscribe(node, "stage/camera_trigger", lambda m: None) for _ in range(5)]
+        pub = wire.publisher(peer, "stage/camera_trigger")
+        end = time.monotonic() + 10
+        while time.monotonic() < end and (pub.get_subscription_count() < 5 or
+                                          any(s.get_publisher_count() < 1 for s in subs)):
+            time.sleep(0.01)
+        assert pub.get_subscription_count() == 5
+        sent.clear()
+        for _ in range(40):
+            executor.spin_once(timeout_sec=0.01)
+        reports = [s for s in sent if wire.MATCH_REPORT in s]
+        key = wire.MATCH_WRITERS + "stage/camera_trigger"
+        assert reports and int(float(reports[-1][key])) == 5
+        assert len(reports) == 1 if kind == "events" else 1 <= len(reports) <= 6, reports
+        executor.shutdown()
+        for n in (node, peer):
+            n.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_the_one_process_graph_makes_the_readers_of_latched_topics_first():
+    """The driver, then the nodes in CREATE_ORDER: every reader of stage/status (what a run's start waits
+    on) is made before stage_node, and the recorder, which reads every topic, first of all."""
+    from mems_ilc_ros.core.params import NODES
+    from mems_ilc_ros.graph import CREATE_ORDER
+    assert sorted(CREATE_ORDER) == sorted(NODES)
+    readers = [n for n in wire.TOPICS["stage/status"].subscribers if n in NODES]
+    assert readers and all(CREATE_ORDER.index(n) < CREATE_ORDER.index("stage_node") for n in readers)
+    assert CREATE_ORDER[0] == "trial_recorder"
