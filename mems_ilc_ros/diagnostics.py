@@ -10,8 +10,8 @@ changes state tens of times a second), and a node being destroyed sends what it 
 Its key values are numbers (as text, the way DiagnosticStatus carries them): the trial, the figures
 of the last trial, beta, frames used, and the refused_* counts the node keeps.
 
-The values sent by the 1 s timer and after the match events of its endpoints (one message for the
-events queued together) also hold the node's match report (wire.match_counts): the readers each of
+The values sent by the 1 s timer and after the match events of its endpoints (on the EventsExecutor
+one message for the events queued together) also hold the node's match report (wire.match_counts): the readers each of
 its writers has matched, the writers each reader has; mems-ilc starts a run once every endpoint of
 its nodes has matched its counterparts.
 
@@ -47,6 +47,7 @@ class Diagnostics:
         node.create_timer(period_s, self.publish_matched, clock=steady)
         node._on_matched = self._matched  # wire.match_events: an endpoint (un)matched a peer
         self._match_due = False  # a match report is to go out once the events queued before it have run
+        self._closed = False     # close(): the node is being destroyed
         self._last = -float("inf")  # time.monotonic() of the last message
         self._level_sent = None       # and its level
         self._held = False            # a state change not sent yet
@@ -72,6 +73,12 @@ class Diagnostics:
         if self._held:
             self.publish()
 
+    def close(self):
+        """Before the node is destroyed: what is held back goes out, and a match report still due (its
+        task may run after the node is gone) is dropped."""
+        self.flush()
+        self._closed = True
+
     def snapshot(self) -> dict:
         values = dict(self.values)
         refused = getattr(self.node, "refused", None)
@@ -84,8 +91,8 @@ class Diagnostics:
         return values
 
     def publish(self, matched: bool = False):
-        """With matched, the values carry the node's match report (wire.match_counts): sent from the
-        executor only (the timer, a match event), once every endpoint of the node exists."""
+        """With matched, the values carry the node's match report (wire.match_counts): sent by the 1 s
+        timer and after match events (their task, or at once before the node spins)."""
         if not self.node.context.ok():
             return
         # the node's name with its namespace (one /diagnostics for every namespace): 'lab1/stage_node'
@@ -102,19 +109,22 @@ class Diagnostics:
         self.publish(matched=True)
 
     def _matched(self):
-        """A match event: the report goes out as a task of the node's executor, which the EventsExecutor runs
-        after the events already queued: a node's ~20 endpoints matching at its start make one report, not
-        20 (each ~0.2 ms, and the start of a run waited for them). Not spinning yet: at once."""
-        if self._match_due:
+        """A match event: the report goes out as a task of the node's executor. The EventsExecutor runs it
+        after the events already queued, so a node's ~20 endpoints matching at its start make one report,
+        not 20 (each ~0.2 ms, and the start of a run waited for them); rclpy's SingleThreadedExecutor (a
+        node's own process) runs it at its next spin, often between two events. Not spinning yet: at once."""
+        if self._match_due or self._closed:
             return
         executor = self.node.executor
         if executor is None:
             return self.publish_matched()
-        self._match_due = True  # cleared by the report, the task's or the 1 s timer's
+        # cleared by any match report (the task's or the 1 s timer's): a task lost with its executor (shut
+        # down, or the node moved to another) holds the next events' report back until that beat at most
+        self._match_due = True
         executor.create_task(self._report_due)
 
     def _report_due(self):
-        if self._match_due:
+        if self._match_due and not self._closed:
             self.publish_matched()
 
 

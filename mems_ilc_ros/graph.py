@@ -417,6 +417,10 @@ class GraphRun:
         # after them, the driver got the stage's status 60-70 ms late: see CREATE_ORDER)
         self.driver = Driver(self.ctx, recording=self.record, total=self.ip["trials"], key=self.key,
                              duration_s=self.ip["duration_s"] if self.progress else 0.0, nodes=self.names)
+        if self.live_port is not None:  # the view too, before the nodes: it reads their latched topics
+            from . import live
+            view = live.attach(self.ctx, self.executor, self.params, port=self.live_port, key=self.key)
+            self.driver.local_nodes.append(view)  # the view's readers match before trial 1 too
         if self.processes:
             self.launch = launch_file.graph_processes(self.param_file, self.record)
             for name in self.names:
@@ -427,10 +431,6 @@ class GraphRun:
             self.driver.progress = _progress_printer(self.driver, self.progress)
         for n in self.nodes + [self.driver]:
             self.executor.add_node(n)
-        if self.live_port is not None:
-            from . import live
-            view = live.attach(self.ctx, self.executor, self.params, port=self.live_port, key=self.key)
-            self.driver.local_nodes.append(view)  # the view's readers match before trial 1 too
         self.handle = GraphHandle(self.driver, self.executor, self.kill, self.restart)
         self._wait_connected()
 
@@ -442,8 +442,13 @@ class GraphRun:
         from .trial_recorder import TrialRecorder
         classes = {"stage_node": StageNode, "camera_node": CameraNode, "estimator_node": EstimatorNode,
                    "ilc_node": IlcNode, "trial_recorder": TrialRecorder}
-        made = {name: classes[name](context=self.ctx) for name in CREATE_ORDER if name in self.names}
-        self.nodes.extend(made[name] for name in self.names)  # the recorder last: destroyed last
+        made = {}
+        try:
+            for name in CREATE_ORDER:
+                if name in self.names:
+                    made[name] = classes[name](context=self.ctx)
+        finally:  # the nodes made before one that failed are destroyed by close() too (the bag closed)
+            self.nodes.extend(made[name] for name in self.names if name in made)  # the recorder last
 
     def _launch(self, name, mode="w"):
         log = open(self._log(name), mode)

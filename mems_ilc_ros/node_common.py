@@ -137,7 +137,7 @@ class ExperimentNode(Node):
     def destroy_node(self):
         diag = getattr(self, "_diagnostics", None)
         if diag is not None:  # a state held back (diagnostics.MIN_GAP_S) goes out before the node does
-            diag.flush()
+            diag.close()
         super().destroy_node()
 
 

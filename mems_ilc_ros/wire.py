@@ -131,7 +131,7 @@ TOPICS = _topics()
 
 def match_events(node, kind: str):
     """Event callbacks ("pub" or "sub") that call node._on_matched() when the endpoint matches or loses
-    a peer (diagnostics.Diagnostics sets it: the node's match report goes out at once)."""
+    a peer (diagnostics.Diagnostics sets it: the node's match report goes out after the events queued)."""
     from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 
     def on_matched(_info):

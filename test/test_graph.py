@@ -240,3 +240,44 @@ def test_a_slice_of_spinning_ends_while_callbacks_keep_coming(kind):
         node.destroy_node()
     finally:
         rclpy.shutdown(context=ctx)
+
+
+def test_the_one_process_graph_makes_its_nodes_in_create_order_and_keeps_the_recorder_last(monkeypatch):
+    """In CREATE_ORDER (the readers of what the start waits on first: every reader of stage/status
+    before stage_node, the recorder first of all), while GraphRun.nodes keeps the names' order, the
+    recorder last (destroyed last, it closes the bag)."""
+    from mems_ilc_ros import wire
+    from mems_ilc_ros.core.params import NODES
+    from mems_ilc_ros.graph import CREATE_ORDER, GraphRun
+    assert sorted(CREATE_ORDER) == sorted(NODES) and CREATE_ORDER[0] == "trial_recorder"
+    readers = [n for n in wire.TOPICS["stage/status"].subscribers if n in NODES]
+    assert readers and all(CREATE_ORDER.index(n) < CREATE_ORDER.index("stage_node") for n in readers)
+    made = []
+
+    class Fake:
+        def __init__(self, context=None):
+            made.append(self.name)
+
+        def get_name(self):
+            return self.name
+    for module, cls, name in (("stage_node", "StageNode", "stage_node"), ("camera_node", "CameraNode", "camera_node"),
+                              ("estimator_node", "EstimatorNode", "estimator_node"),
+                              ("ilc_node", "IlcNode", "ilc_node"), ("trial_recorder", "TrialRecorder", "trial_recorder")):
+        monkeypatch.setattr(f"mems_ilc_ros.{module}.{cls}", type(cls, (Fake,), {"name": name}))
+    g = GraphRun(small_params(), record=True)
+    g._create_nodes()
+    assert made == list(CREATE_ORDER)
+    assert [n.get_name() for n in g.nodes] == list(g.names) and g.nodes[-1].get_name() == "trial_recorder"
+
+
+def test_a_node_that_fails_to_start_leaves_the_ones_made_before_it_to_be_destroyed(tmp_path):
+    """stage_node refuses an unknown driver after the recorder and ilc_node were made: GraphRun.close
+    destroys them (the recorder closes its bag), nothing of the run is left behind."""
+    from mems_ilc_ros.core.params import ParamError
+    from mems_ilc_ros.graph import GraphRun
+    g = GraphRun(small_params(stage_node__driver="no_such_daq"), run_dir=str(tmp_path), record=True)
+    with pytest.raises(ParamError, match="unknown driver 'no_such_daq'"):
+        g.start()
+    assert [n.get_name() for n in g.nodes] == ["ilc_node", "trial_recorder"]
+    assert g.close() == []
+    assert (tmp_path / "bag" / "metadata.yaml").exists()  # closed: rosbag2 writes it at the end

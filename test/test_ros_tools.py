@@ -252,7 +252,8 @@ def test_match_events_queued_together_make_one_match_report(tmp_path, kind):
     try:
         executor = make_executor(ctx, kind)
         node = rclpy.create_node("coalesce_probe", context=ctx)
-        diag = diagnostics.of(node)
+        # no beat of the 1 s timer within the test (it sends a match report of its own)
+        diag = node._diagnostics = diagnostics.Diagnostics(node, period_s=3600.0)
         sent = []
         publish = diag.pub.publish
         diag.pub.publish = lambda msg: (sent.append({kv.key: kv.value for kv in msg.status[0].values}),
@@ -282,13 +283,3 @@ def test_match_events_queued_together_make_one_match_report(tmp_path, kind):
     finally:
         rclpy.try_shutdown(context=ctx)
 
-
-def test_the_one_process_graph_makes_the_readers_of_latched_topics_first():
-    """The driver, then the nodes in CREATE_ORDER: every reader of stage/status (what a run's start waits
-    on) is made before stage_node, and the recorder, which reads every topic, first of all."""
-    from mems_ilc_ros.core.params import NODES
-    from mems_ilc_ros.graph import CREATE_ORDER
-    assert sorted(CREATE_ORDER) == sorted(NODES)
-    readers = [n for n in wire.TOPICS["stage/status"].subscribers if n in NODES]
-    assert readers and all(CREATE_ORDER.index(n) < CREATE_ORDER.index("stage_node") for n in readers)
-    assert CREATE_ORDER[0] == "trial_recorder"
