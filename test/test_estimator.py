@@ -200,3 +200,13 @@ def test_one_stage_s_beta_passes_on_floats_are_the_array_passes_bit_for_bit(upda
         seen.add("clamped" if one[3][0] else "passes" if "passes" in one[2][0] else
                  "skipped" if not one[1][0] else "converged")
     assert seen == {"clamped", "passes", "converged", "skipped"}
+
+
+def test_row_means_and_the_beta_search_stacks_are_np_means_numbers_bit_for_bit():
+    """_mean_rows is a.mean(axis=1) without its set-up: the same pairwise sum and division, so the same
+    bits, for the lengths a trial's frames and inputs have (odd, even, past numpy's 8-wide blocks)."""
+    from mems_ilc_ros.core.estimator import _mean_rows
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 7, 8, 9, 21, 128, 129, 2000, 6001):
+        a = rng.standard_normal((3, n)) * 10.0 ** rng.integers(-6, 6, size=(3, 1))
+        assert np.array_equal(_mean_rows(a).view(np.uint64), a.mean(axis=1).view(np.uint64)), n

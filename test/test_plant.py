@@ -147,3 +147,20 @@ def test_a_run_of_short_trials_does_not_import_scipy_signal(over):
             "print(sorted(m for m in ('scipy.signal', 'scipy.stats', 'scipy.linalg') if m in sys.modules))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_from_rest_the_filter_without_its_state_gives_the_same_bits():
+    """simulate_first_order from x0 = 0 calls scipy's lfilter without zi (its zero state): the same
+    numbers as with zi = a_d x0 = 0, bit for bit; from another x0 it passes the state."""
+    import sys
+
+    from scipy.signal import lfilter
+    assert "scipy.signal" in sys.modules  # the lfilter path, not the short loop
+    rng = np.random.default_rng(3)
+    v = rng.standard_normal((3, 5000)) * 1e3
+    a, b = 0.918, 0.0813
+    want, _ = lfilter([b], [1.0, -a], v, axis=1, zi=np.zeros((3, 1)))
+    got = plant.simulate_first_order(v, a, b, 0.0)
+    assert np.array_equal(got[:, 1:].view(np.uint64), want.view(np.uint64)) and (got[:, 0] == 0).all()
+    want2, _ = lfilter([b], [1.0, -a], v, axis=1, zi=np.full((3, 1), a * 2.5))
+    assert np.array_equal(plant.simulate_first_order(v, a, b, 2.5)[:, 1:], want2)

@@ -181,6 +181,12 @@ def gains(mask: np.ndarray, a_d: float, q: float, r: float, p0: float) -> Gains:
     return _gains_cached(len(mask) - 1, mask.tobytes(), float(a_d), float(q), float(r), float(p0))
 
 
+def _mean_rows(a: np.ndarray) -> np.ndarray:
+    """a.mean(axis=1), the same numbers (the same pairwise sum, divided by the count) without
+    np.mean's set-up, which on a trial's 20 frames took longer than the sum."""
+    return np.add.reduce(a, axis=1) / a.shape[1]
+
+
 @dataclass
 class FilterPass:
     """One forward pass: priors x(k|k-1), posteriors x(k|k) and the residuals of eq. 20."""
@@ -330,7 +336,7 @@ class Estimator:
             fp = forward(G, p_open, yy)
             xf[idx] = fp.x_filt
             xs[idx] = smooth(G, fp)
-            mean_res[idx] = fp.residual.mean(axis=1) if len(G.meas) else np.nan
+            mean_res[idx] = _mean_rows(fp.residual) if len(G.meas) else np.nan
             if len(G.meas) == 0:
                 for j in np.arange(n)[idx]:
                     notes[j] = "no measurements: open-loop estimate"
@@ -381,9 +387,9 @@ class Estimator:
         # one recursion for both: rows of (y - free) give a, rows of s give b
         p_m = np.vstack([np.broadcast_to(free[meas], y_m.shape), -s[:, meas]])
         res, _ = _frame_recursion(G, np.vstack([y_m, np.zeros_like(y_m)]), p_m)
-        ab = res.mean(axis=1)
+        ab = _mean_rows(res)
         a, b = ab[:g_cnt], ab[g_cnt:]
-        u_avg = u.mean(axis=1)
+        u_avg = _mean_rows(u)
         # one stage: np.polyval's Horner steps on a Python float, the same numbers without its set-up
         g_avg = np.array([self.model.gain_at(float(u_avg[0]))]) if g_cnt == 1 else self.model.gain(u_avg)
         active = np.abs(g_avg) >= p.g_min_um_per_v

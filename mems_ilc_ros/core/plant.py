@@ -125,7 +125,10 @@ def simulate_first_order(v, a_d, b_d, x0=0.0):
     from scipy.signal import lfilter
 
     if np.ndim(a_d) == 0 and np.ndim(b_d) == 0:  # one model for every stage: one filter call
-        x[:, 1:], _ = lfilter([float(b_d)], [1.0, -float(a_d)], v, axis=1, zi=(float(a_d) * x[:, :1]))
+        if np.ndim(x0) == 0 and x0 == 0.0:  # from rest: lfilter's zero state, the same numbers without zi
+            x[:, 1:] = lfilter([float(b_d)], [1.0, -float(a_d)], v, axis=1)
+        else:
+            x[:, 1:], _ = lfilter([float(b_d)], [1.0, -float(a_d)], v, axis=1, zi=(float(a_d) * x[:, :1]))
         return x
     a_d = np.broadcast_to(np.asarray(a_d, dtype=float), (n,))
     b_d = np.broadcast_to(np.asarray(b_d, dtype=float), (n,))
