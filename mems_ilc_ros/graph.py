@@ -278,7 +278,7 @@ PROGRESS_EVERY_S = 5.0   # ... every this many wall seconds
 PLAY_SLICE_S = 0.005
 CONNECT_SLICE_S = 0.002  # the wait for a connected graph checks it about this often
 # the one-process graph makes its nodes in this order, after the driver: a reader made after the writer of
-# a latched topic got its history 60-70 ms later in this graph of ~250 endpoints (a message sent with both
+# a latched topic got its history 60-70 ms later in this graph of ~150 endpoints (a message sent with both
 # there arrives at once), so the readers of what the start waits on come first: the driver and ilc_node
 # read stage/status, the recorder every topic (ilc_node's reader of the recorder's status comes after it)
 CREATE_ORDER = ("trial_recorder", "ilc_node", "stage_node", "camera_node", "estimator_node")
