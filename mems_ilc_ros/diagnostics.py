@@ -11,9 +11,9 @@ Its key values are numbers (as text, the way DiagnosticStatus carries them): the
 of the last trial, beta, frames used, and the refused_* counts the node keeps.
 
 The values sent by the 1 s timer and after the match events of its endpoints (on the EventsExecutor
-one message for the events queued together) also hold the node's match report (wire.match_counts): the readers each of
-its writers has matched, the writers each reader has; mems-ilc starts a run once every endpoint of
-its nodes has matched its counterparts.
+one message for the events queued together) also hold the node's match report (wire.match_counts):
+the readers each of its writers has matched, the writers each reader has; mems-ilc starts a run
+once every endpoint of its nodes has matched its counterparts.
 
 The plot streams (plot/*, parameter publish_plot_streams, off by default) carry a series one
 sensor_msgs/JointState per sample, stamped with the sample's sim time (wire.plot_samples).

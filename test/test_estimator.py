@@ -202,7 +202,7 @@ def test_one_stage_s_beta_passes_on_floats_are_the_array_passes_bit_for_bit(upda
     assert seen == {"clamped", "passes", "converged", "skipped"}
 
 
-def test_row_means_and_the_beta_search_stacks_are_np_means_numbers_bit_for_bit():
+def test_row_means_are_np_means_numbers_bit_for_bit():
     """_mean_rows is a.mean(axis=1) without its set-up: the same pairwise sum and division, so the same
     bits, for the lengths a trial's frames and inputs have (odd, even, past numpy's 8-wide blocks)."""
     from mems_ilc_ros.core.estimator import _mean_rows
