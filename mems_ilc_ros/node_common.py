@@ -183,25 +183,38 @@ class ManagedExperimentNode(LifecycleNodeMixin, ExperimentNode):
 PARENT_PID_ENV = "MEMS_ILC_PARENT_PID"  # set by mems-ilc for the nodes it starts: end with it
 PARENT_WATCH_S = 0.2  # how often a started node checks that mems-ilc still runs
 _PR_SET_PDEATHSIG = 1
+# the kernel's word that mems-ilc died: a signal of its own, since the SIGTERM of a user and the death
+# of a parent call for different waits, and the parent pid (os.getppid) of a node whose mems-ilc is
+# being killed changes only once every thread of that process has gone, some time after the signal
+PARENT_DEATH_SIGNAL = signal.SIGRTMIN
 
 
 class _Stop:
-    """SIGINT / SIGTERM, or the death of the mems-ilc that started the node, end the spin loop."""
+    """SIGINT / SIGTERM, or the death of the mems-ilc (pid parent) that started the node, end the spin
+    loop; orphaned says it was the death."""
 
-    def __init__(self):
-        self.why = None
+    def __init__(self, parent: int | None = None):
+        self.why, self.parent, self.orphaned = None, parent, False
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
+        signal.signal(PARENT_DEATH_SIGNAL, self._on_parent_death)  # before prctl: its default ends the process
 
     def _on_signal(self, signum, _frame):
         self.why = f"signal {signum}"
 
+    def _on_parent_death(self, _signum, _frame):
+        self.parent_exited()
+
+    def parent_exited(self):
+        self.why, self.orphaned = f"parent process {self.parent} exited", True
+
 
 def _die_with_parent(parent: int) -> bool:
-    """The kernel sends SIGTERM when the parent dies (SIGKILL included); False if it is gone already."""
+    """The kernel sends PARENT_DEATH_SIGNAL when the parent dies (SIGKILL included); False if it is
+    gone already."""
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        libc.prctl(_PR_SET_PDEATHSIG, int(PARENT_DEATH_SIGNAL), 0, 0, 0)
     except (OSError, AttributeError):  # not Linux: the parent watch in the spin loop remains
         pass
     return os.getppid() == parent
@@ -304,8 +317,8 @@ class SliceSpinner:
         self.node.destroy_timer(self._timer)
 
 
-def _spin(node, stop: _Stop, parent: int | None):
-    """Spin until a signal, rclpy shutdown, or (parent set) the parent process is gone."""
+def _spin(node, stop: _Stop):
+    """Spin until a signal, rclpy shutdown, or (stop.parent set) the parent process is gone."""
     # a node process spins on SingleThreadedExecutor: on EventsExecutor, trial 1 of a --processes run
     # lost its camera frames in 1 of 6 runs, before await_readers (the one-process graph, whose nodes
     # share one executor made before anything is sent, spins on EventsExecutor)
@@ -315,21 +328,22 @@ def _spin(node, stop: _Stop, parent: int | None):
     try:
         while stop.why is None and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
-            if parent is not None and time.monotonic() > next_watch:
+            if stop.parent is not None and time.monotonic() > next_watch:
                 next_watch = time.monotonic() + PARENT_WATCH_S
-                if os.getppid() != parent:
-                    stop.why = f"parent process {parent} exited"
+                if os.getppid() != stop.parent:
+                    stop.parent_exited()
     finally:
         executor.remove_node(node)
         executor.shutdown()
 
 
-def _safe_stop(node):
-    """The node's last act before it is destroyed (stage_node: the output to 0 V), with rclpy still up."""
+def _safe_stop(node, ack_timeout_s: float):
+    """The node's last act before it is destroyed (stage_node: the output to 0 V), with rclpy still up;
+    what it sends waits at most ack_timeout_s for its readers' acknowledgement."""
     safe_stop = getattr(node, "safe_stop", None)
     if callable(safe_stop):
         try:
-            safe_stop()
+            safe_stop(ack_timeout_s=ack_timeout_s)
         except Exception:  # the node still has to be destroyed; the traceback goes to its log
             traceback.print_exc()
             return 1
@@ -337,6 +351,7 @@ def _safe_stop(node):
 
 
 FLUSH_S = 0.5  # at most this long, in all (its safe stop's wait included), a stopping node waits for acks
+ORPHAN_FLUSH_S = 0.1  # the same once mems-ilc died: the readers of its driver never acknowledge
 
 
 def wait_acked(pubs, timeout_s: float):
@@ -366,16 +381,16 @@ def run_node(node_cls, args=None) -> int:
     """main() of every node: spin until SIGINT / SIGTERM / shutdown, then stop safely and clean up.
 
     The node's own handlers take the signals (not rclpy's), so after a signal the context is still
-    up: node.safe_stop() (if the node has one) runs first and can still publish, what it sent is
-    acknowledged by its readers (at most FLUSH_S from the stop, safe_stop's own wait included), then
-    the node is destroyed (the recorder closes
-    its bag). A node started by mems-ilc (MEMS_ILC_PARENT_PID in its
-    environment) also ends this way when mems-ilc dies, even by SIGKILL: PR_SET_PDEATHSIG sends it
-    SIGTERM, and a watch of os.getppid() every PARENT_WATCH_S covers systems without prctl.
+    up: node.safe_stop(ack_timeout_s) (if the node has one) runs first and can still publish, what it
+    sent is acknowledged by its readers (at most FLUSH_S from the stop, safe_stop's own wait included),
+    then the node is destroyed (the recorder closes its bag). A node started by mems-ilc
+    (MEMS_ILC_PARENT_PID in its environment) also ends this way when mems-ilc dies, even by SIGKILL,
+    its waits then cut to ORPHAN_FLUSH_S: PR_SET_PDEATHSIG sends it PARENT_DEATH_SIGNAL, and a watch
+    of os.getppid() every PARENT_WATCH_S covers systems without prctl.
     Exit code 0 after a signal, 2 for bad parameters or a bag path it cannot use, 1 for an error.
     """
-    stop = _Stop()
     parent = int(os.environ[PARENT_PID_ENV]) if os.environ.get(PARENT_PID_ENV) else None
+    stop = _Stop(parent)
     if parent is not None and not _die_with_parent(parent):
         return 0  # mems-ilc ended before this node got going
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
@@ -383,7 +398,7 @@ def run_node(node_cls, args=None) -> int:
     code = 0
     try:
         node = node_cls()
-        _spin(node, stop, parent)
+        _spin(node, stop)
         if stop.why:
             node.get_logger().info(f"stopping: {stop.why}")
     except ExternalShutdownException:
@@ -394,8 +409,11 @@ def run_node(node_cls, args=None) -> int:
         code = 2
     finally:
         if node is not None:
-            end = time.monotonic() + FLUSH_S  # one budget: the safe stop's own wait (the stage's 0 V) counts
-            code = _safe_stop(node) or code
+            # one budget, the safe stop's own wait (the stage's 0 V) counted; a short one once mems-ilc
+            # died, whose readers would hold every wait to its end
+            budget = ORPHAN_FLUSH_S if stop.orphaned else FLUSH_S
+            end = time.monotonic() + budget
+            code = _safe_stop(node, budget) or code
             _flush(node, max(0.0, end - time.monotonic()))
             node.destroy_node()
         rclpy.try_shutdown()

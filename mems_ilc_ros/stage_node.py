@@ -79,6 +79,7 @@ class StageNode(ManagedExperimentNode):
         self.refused = Counter()    # feedforwards refused, by reason code
         self.held_for_readers = 0   # feedforwards that waited for the readers (a stage restarted mid-run)
         self._refusal_reported = 0.0
+        self._zero_ack_s = ZERO_ACK_S  # the last 0 V's wait for acknowledgement (safe_stop may shorten it)
         self._make_publishers()
         wire.subscribe(self, "ilc/feedforward", self._on_feedforward)
         self._pending = None        # (run, trial, attempt, u) waiting to be played
@@ -181,13 +182,13 @@ class StageNode(ManagedExperimentNode):
 
     def _close_device(self, lifecycle: str):
         """0 V (if a device is open), the device closed, and the 0 V acknowledged by its readers (at
-        most ZERO_ACK_S in all) so that a recorder still up holds it even when this process ends next."""
+        most ZERO_ACK_S in all, or what safe_stop was given) so that a recorder still up holds it even when this process ends next."""
         if self.driver is None:
             return
         self._output_zero(lifecycle)
         self.driver.on_shutdown()
         self.driver = None
-        wait_acked((self.pub_applied, self.pub_status._pub), ZERO_ACK_S)
+        wait_acked((self.pub_applied, self.pub_status._pub), self._zero_ack_s)
 
     def _enter(self, lifecycle: str, message: str):
         self._lifecycle = lifecycle
@@ -205,14 +206,19 @@ class StageNode(ManagedExperimentNode):
         self._lifecycle = lifecycle
         self._status(wire.OK, "output 0 V", "safe", {})
 
-    def safe_stop(self):
+    def safe_stop(self, ack_timeout_s: float = ZERO_ACK_S):
         """The stage's last act, on shutdown or when the node that started it dies: the shutdown
-        transition (0 V, device closed); 0 V directly if the state machine cannot take it."""
+        transition (0 V, device closed); 0 V directly if the state machine cannot take it. The 0 V
+        waits at most ack_timeout_s for its readers' acknowledgement."""
+        self._zero_ack_s = ack_timeout_s
         try:
             if self.lifecycle_state in ("unconfigured", "inactive", "active"):
                 self.trigger_shutdown()
         finally:
-            self._close_device("finalized")
+            try:
+                self._close_device("finalized")
+            finally:
+                self._zero_ack_s = ZERO_ACK_S
 
     def destroy_node(self):
         """Whoever ends the node (run_node, an in-process graph, a test) ends it through shutdown: 0 V."""

@@ -392,14 +392,14 @@ def test_sigkill_of_mems_ilc_ends_every_node_it_started(tmp_path, experiments_di
         c.kill()
     proc.wait()
     assert not alive, f"still running {took:.1f} s after SIGKILL of mems-ilc: {alive}"
-    for name in ("stage_node", "ilc_node", "trial_recorder"):  # each took its clean shut-down path: the
-        log = (out / "logs" / f"{name}.log").read_text()          # death signal, or the parent watch if first
-        assert re.search(r"stopping: (signal 15|parent process \d+ exited)", log), log
+    for name in names:  # each took its clean shut-down path (the death signal, or the parent watch if
+        log = (out / "logs" / f"{name}.log").read_text()  # first) knowing that mems-ilc had died
+        assert re.search(r"stopping: parent process \d+ exited$", log, re.M), log
     assert (out / "bag" / "metadata.yaml").exists()  # the recorder closed its bag
 
 
 NODE = """
-import os, sys
+import json, os, sys
 from rclpy.node import Node
 from mems_ilc_ros import node_common
 if {no_prctl}:
@@ -408,8 +408,8 @@ class Probe(Node):
     def __init__(self):
         super().__init__("probe")
         open({ready!r}, "w").close()
-    def safe_stop(self):
-        open({stopped!r}, "w").write(str(self.context.ok()))
+    def safe_stop(self, ack_timeout_s):
+        open({stopped!r}, "w").write(json.dumps([self.context.ok(), ack_timeout_s]))
 sys.exit(node_common.run_node(Probe))
 """
 PARENT = """
@@ -421,23 +421,33 @@ time.sleep(600)
 """
 
 
-@pytest.mark.parametrize("no_prctl", [False, True], ids=["pdeathsig", "parent_watch"])
-def test_a_node_stops_safely_when_its_parent_is_killed(tmp_path, no_prctl):
+@pytest.mark.parametrize("how", ["pdeathsig", "parent_watch", "sigterm"])
+def test_a_node_stops_safely_when_its_parent_is_killed(tmp_path, how):
+    """Its safe stop runs with rclpy up; with mems-ilc dead, the waits for acknowledgements are short
+    (the dead process's readers never acknowledge), after a plain SIGTERM the usual FLUSH_S."""
+    from mems_ilc_ros.node_common import FLUSH_S, ORPHAN_FLUSH_S
     ready, stopped = str(tmp_path / "ready"), str(tmp_path / "stopped")
-    code = NODE.format(no_prctl=no_prctl, ready=ready, stopped=stopped)
+    code = NODE.format(no_prctl=how == "parent_watch", ready=ready, stopped=stopped)
     parent = subprocess.Popen([sys.executable, "-c", PARENT.format(code=code)], stdout=subprocess.PIPE, text=True)
     child = psutil.Process(int(parent.stdout.readline()))
     end = time.monotonic() + 30
     while not os.path.exists(ready) and time.monotonic() < end:
         time.sleep(0.05)
     assert os.path.exists(ready)
-    parent.kill()
+    if how == "sigterm":
+        child.terminate()
+        alive = ended([child], 2.0)
+        parent.kill()
+    else:
+        parent.kill()
+        alive = ended([child], 2.0)
     parent.wait()
-    alive = ended([child], 2.0)
     for c in alive:
         c.kill()
     assert not alive
-    assert open(stopped).read() == "True"  # safe_stop ran with rclpy still up (it can still publish)
+    ok, ack_timeout_s = json.loads(open(stopped).read())
+    assert ok is True  # safe_stop ran with rclpy still up (it can still publish)
+    assert ack_timeout_s == pytest.approx(FLUSH_S if how == "sigterm" else ORPHAN_FLUSH_S, abs=0.02)
 
 
 # ---- files

@@ -173,7 +173,9 @@ def test_every_transition_and_the_refusals_of_a_stage_that_is_not_active(tmp_pat
     assert stage.driver is None and len(b.safe()) == 3  # destroying a finalized stage outputs nothing more
 
 
-def test_autostart_is_active_at_once_and_the_node_exit_is_a_shutdown_with_0_v(tmp_path):
+def test_autostart_is_active_at_once_and_the_node_exit_is_a_shutdown_with_0_v(tmp_path, monkeypatch):
+    from mems_ilc_ros import stage_node
+    waits = []
     ros = RosHarness(tmp_path)
     try:
         b = Bench(ros)
@@ -181,7 +183,9 @@ def test_autostart_is_active_at_once_and_the_node_exit_is_a_shutdown_with_0_v(tm
         assert ros.spin_until(b.ready)
         b.send(np.full((1, b.rates.steps), 4.0), 1)
         assert ros.spin_until(lambda: b.done() == [1])
-        b.stage.safe_stop()                                      # what run_node does at exit
+        monkeypatch.setattr(stage_node, "wait_acked", lambda pubs, timeout_s: waits.append(timeout_s))
+        b.stage.safe_stop(ack_timeout_s=0.07)                    # what run_node does at exit
+        assert waits == [0.07] and b.stage._zero_ack_s == stage_node.ZERO_ACK_S  # the 0 V's wait as given
         assert b.stage.lifecycle_state == "finalized" and b.stage.driver is None
         assert ros.spin_until(lambda: len(b.safe()) == 1)
         assert ros.spin_until(lambda: b.values()["lifecycle"] == "finalized")
