@@ -381,12 +381,12 @@ def run_node(node_cls, args=None) -> int:
     """main() of every node: spin until SIGINT / SIGTERM / shutdown, then stop safely and clean up.
 
     The node's own handlers take the signals (not rclpy's), so after a signal the context is still
-    up: node.safe_stop(ack_timeout_s) (if the node has one) runs first and can still publish, what it
-    sent is acknowledged by its readers (at most FLUSH_S from the stop, safe_stop's own wait included),
-    then the node is destroyed (the recorder closes its bag). A node started by mems-ilc
-    (MEMS_ILC_PARENT_PID in its environment) also ends this way when mems-ilc dies, even by SIGKILL,
-    its waits then cut to ORPHAN_FLUSH_S: PR_SET_PDEATHSIG sends it PARENT_DEATH_SIGNAL, and a watch
-    of os.getppid() every PARENT_WATCH_S covers systems without prctl.
+    up: node.safe_stop(ack_timeout_s) (if the node has one) runs first and can still publish, then the
+    stop is logged, what the node sent is acknowledged by its readers (at most FLUSH_S from the stop,
+    safe_stop's own wait included), then the node is destroyed (the recorder closes its bag). A node
+    started by mems-ilc (MEMS_ILC_PARENT_PID in its environment) also ends this way when mems-ilc
+    dies, even by SIGKILL, its waits then cut to ORPHAN_FLUSH_S: PR_SET_PDEATHSIG sends it
+    PARENT_DEATH_SIGNAL, and a watch of os.getppid() every PARENT_WATCH_S covers systems without prctl.
     Exit code 0 after a signal, 2 for bad parameters or a bag path it cannot use, 1 for an error.
     """
     parent = int(os.environ[PARENT_PID_ENV]) if os.environ.get(PARENT_PID_ENV) else None
@@ -399,8 +399,6 @@ def run_node(node_cls, args=None) -> int:
     try:
         node = node_cls()
         _spin(node, stop)
-        if stop.why:
-            node.get_logger().info(f"stopping: {stop.why}")
     except ExternalShutdownException:
         pass
     except (ParamError, ValueError, OSError) as exc:  # auth.AuthError is a ValueError
@@ -414,6 +412,8 @@ def run_node(node_cls, args=None) -> int:
             budget = ORPHAN_FLUSH_S if stop.orphaned else FLUSH_S
             end = time.monotonic() + budget
             code = _safe_stop(node, budget) or code
+            if stop.why:  # after the safe stop: a process's first log call takes 0.03-0.3 s (rclpy's
+                node.get_logger().info(f"stopping: {stop.why}")  # caller lookup scans every module)
             _flush(node, max(0.0, end - time.monotonic()))
             node.destroy_node()
         rclpy.try_shutdown()
