@@ -17,6 +17,7 @@ plays again the one under way). A finished bag is never overwritten.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import time
 import uuid
@@ -130,9 +131,24 @@ class JazzyWriter(Writer):
         self.metapath.write_text(_with_distro(self.metapath.read_text()))
 
 
+_DISTRO_LINE = re.compile(r"^( *)ros_distro: rosbags$", re.M)  # what rosbags' writer puts there
+
+
 def _with_distro(text: str) -> str:
-    """metadata.yaml's text (whole, or its rosbag2_bagfile_information block) with ros_distro set
-    (libyaml: a bag's close parses and writes its metadata twice, in the time a stopping recorder has)."""
+    """metadata.yaml's text (whole, or its rosbag2_bagfile_information block) with ros_distro set.
+
+    rosbags writes the line ``ros_distro: rosbags`` (a plain scalar: no quotes, nothing after it):
+    that line alone is replaced, the text the YAML round trip below gives for it (tested), in 0.2 ms
+    for 6 ms (a bag's close writes its metadata twice, in the time a stopping recorder has). Any
+    other text takes the round trip (libyaml)."""
+    if len(_DISTRO_LINE.findall(text)) == 1:
+        text = _DISTRO_LINE.sub(lambda m: f"{m.group(1)}ros_distro: {ROS_DISTRO}", text)
+        return text if text.endswith("\n") else text + "\n"  # as the dump ends (the MCAP's copy is stripped)
+    return _with_distro_yaml(text)
+
+
+def _with_distro_yaml(text: str) -> str:
+    """_with_distro by a YAML round trip."""
     doc = yaml.load(text, Loader=bag_yaml.LOADER)
     (doc.get("rosbag2_bagfile_information") or doc)["ros_distro"] = ROS_DISTRO
     return yaml.dump(doc, Dumper=bag_yaml.DUMPER, sort_keys=False)

@@ -281,3 +281,18 @@ def test_a_node_that_fails_to_start_leaves_the_ones_made_before_it_to_be_destroy
     assert [n.get_name() for n in g.nodes] == ["ilc_node", "trial_recorder"]
     assert g.close() == []
     assert (tmp_path / "bag" / "metadata.yaml").exists()  # closed: rosbag2 writes it at the end
+
+
+@pytest.mark.parametrize("name", sorted(f for f in os.listdir(os.path.join(os.path.dirname(__file__), "..", "config",
+                                                                          "experiments")) if f.endswith(".yaml")))
+def test_the_runs_parameter_file_is_yaml_safe_dumps_text(name, experiments_dir, tmp_path):
+    """graph_params.yaml, written with libyaml's emitter, holds PyYAML's safe_dump text of the same
+    document, byte for byte, for every shipped experiment, and reads back as the run's parameters."""
+    import yaml
+    from mems_ilc_ros.graph import NODES, write_param_file
+    params = load_experiment(os.path.join(experiments_dir, name), {"seed": 3})
+    text = open(write_param_file(params, str(tmp_path / "graph_params.yaml"))).read()
+    doc = {f"/**/{n}": {"ros__parameters": dict(params[n], use_sim_time=n != "stage_node")} for n in NODES}
+    header, body = text.split("\n", 1)
+    assert header.startswith("# Effective parameters") and body == yaml.safe_dump(doc, sort_keys=False)
+    assert yaml.safe_load(body)["/**/ilc_node"]["ros__parameters"] == dict(params["ilc_node"], use_sim_time=True)

@@ -134,6 +134,25 @@ def test_plot_streams_are_off_by_default(tmp_path):
     assert heard["arrays"] > 0  # the graph ran and was heard
 
 
+def test_the_distro_line_replaced_in_place_is_the_yaml_round_trips_text(with_plots):
+    """metadata.yaml and the MCAP's copy: rosbags' texts (ros_distro: rosbags, as its writer puts it)
+    come out of _with_distro's one-line replacement as out of its YAML round trip, byte for byte."""
+    from mcap.reader import make_reader
+    from mems_ilc_ros.trial_recorder import _DISTRO_LINE, _with_distro, _with_distro_yaml
+    bag = with_plots[0] / "bag"
+    final = (bag / "metadata.yaml").read_text()
+    with open(next(bag.glob("*.mcap")), "rb") as fh:
+        block = next(m for m in make_reader(fh).iter_metadata() if m.name == "rosbag2").metadata["serialized_metadata"]
+    texts = [final.replace("ros_distro: jazzy", "ros_distro: rosbags"),
+             block.replace("ros_distro: jazzy", "ros_distro: rosbags").strip()]  # rosbags strips this one
+    assert texts[0].count("\n") > 100 and "topics_with_message_count" in texts[1]
+    for text, written in zip(texts, (final, block)):
+        assert len(_DISTRO_LINE.findall(text)) == 1  # the one-line path is the one taken
+        assert _with_distro(text) == _with_distro_yaml(text) == written
+    other = texts[0].replace("ros_distro: rosbags", "ros_distro: 'rosbags'")  # not rosbags' line: the round trip
+    assert _with_distro(other) == _with_distro_yaml(other) == final
+
+
 def test_bag_metadata_is_what_rosbag2_on_jazzy_writes(with_plots):
     from mcap.reader import make_reader
     d, _heard, infos, _p = with_plots
