@@ -122,13 +122,18 @@ class JazzyWriter(Writer):
         close = storage.close
 
         def close_with_distro(version, metadata: str):
-            close(version, _with_distro(metadata))
+            close(version, self._with_distro(metadata))
         storage.close = close_with_distro
 
     def close(self):
         with self._yaml():
             super().close()
-        self.metapath.write_text(_with_distro(self.metapath.read_text()))
+        self.metapath.write_text(self._with_distro(self.metapath.read_text()))
+
+    def _with_distro(self, text: str) -> str:
+        # libyaml's text with its one line replaced is the round trip's (tested); ruamel's (fast_yaml
+        # off) wraps long scalars at 80 columns, which the round trip writes as libyaml does
+        return _with_distro(text) if self.fast_yaml else _with_distro_yaml(text)
 
 
 _DISTRO_LINE = re.compile(r"^( *)ros_distro: rosbags$", re.M)  # what rosbags' writer puts there
