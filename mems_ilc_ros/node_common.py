@@ -381,9 +381,9 @@ def run_node(node_cls, args=None) -> int:
     """main() of every node: spin until SIGINT / SIGTERM / shutdown, then stop safely and clean up.
 
     The node's own handlers take the signals (not rclpy's), so after a signal the context is still
-    up: node.safe_stop(ack_timeout_s) (if the node has one) runs first and can still publish, then the
-    stop is logged, what the node sent is acknowledged by its readers (at most FLUSH_S from the stop,
-    safe_stop's own wait included), then the node is destroyed (the recorder closes its bag). A node
+    up: node.safe_stop(ack_timeout_s) (if the node has one) runs first and can still publish, what the
+    node sent is acknowledged by its readers (at most FLUSH_S from the stop, safe_stop's own wait
+    included), the stop is logged, then the node is destroyed (the recorder closes its bag). A node
     started by mems-ilc (MEMS_ILC_PARENT_PID in its environment) also ends this way when mems-ilc
     dies, even by SIGKILL, its waits then cut to ORPHAN_FLUSH_S: PR_SET_PDEATHSIG sends it
     PARENT_DEATH_SIGNAL, and a watch of os.getppid() every PARENT_WATCH_S covers systems without prctl.
@@ -412,9 +412,9 @@ def run_node(node_cls, args=None) -> int:
             budget = ORPHAN_FLUSH_S if stop.orphaned else FLUSH_S
             end = time.monotonic() + budget
             code = _safe_stop(node, budget) or code
-            if stop.why:  # after the safe stop: a process's first log call takes 0.03-0.3 s (rclpy's
-                node.get_logger().info(f"stopping: {stop.why}")  # caller lookup scans every module)
             _flush(node, max(0.0, end - time.monotonic()))
+            if stop.why:  # after the safe stop and the flush: a process's first log call takes 0.03-0.3 s
+                node.get_logger().info(f"stopping: {stop.why}")  # (rclpy's caller lookup scans every module)
             node.destroy_node()
         rclpy.try_shutdown()
     return code

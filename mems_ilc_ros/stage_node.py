@@ -55,6 +55,7 @@ OK_RET, FAILURE_RET, ERROR_RET = (TransitionCallbackReturn.SUCCESS, TransitionCa
 
 class StageNode(ManagedExperimentNode):
     schema_name = "stage_node"
+    _zero_ack_s = ZERO_ACK_S  # the last 0 V's wait for acknowledgement (safe_stop may shorten it)
 
     def __init__(self, **kwargs):
         super().__init__("stage_node", **kwargs)
@@ -79,7 +80,6 @@ class StageNode(ManagedExperimentNode):
         self.refused = Counter()    # feedforwards refused, by reason code
         self.held_for_readers = 0   # feedforwards that waited for the readers (a stage restarted mid-run)
         self._refusal_reported = 0.0
-        self._zero_ack_s = ZERO_ACK_S  # the last 0 V's wait for acknowledgement (safe_stop may shorten it)
         self._make_publishers()
         wire.subscribe(self, "ilc/feedforward", self._on_feedforward)
         self._pending = None        # (run, trial, attempt, u) waiting to be played
@@ -182,7 +182,8 @@ class StageNode(ManagedExperimentNode):
 
     def _close_device(self, lifecycle: str):
         """0 V (if a device is open), the device closed, and the 0 V acknowledged by its readers (at
-        most ZERO_ACK_S in all, or what safe_stop was given) so that a recorder still up holds it even when this process ends next."""
+        most ZERO_ACK_S in all, or what safe_stop was given) so that a recorder still up holds it
+        even when this process ends next."""
         if self.driver is None:
             return
         self._output_zero(lifecycle)

@@ -8,7 +8,7 @@ from conftest import small_params
 from mems_ilc_ros.core.runner import run_core
 from mems_ilc_ros.core.params import load_experiment
 from mems_ilc_ros.graph import GraphError, run_graph
-from mems_ilc_ros.paper import EXPERIMENTS
+from mems_ilc_ros.paper import EXPERIMENTS, config_dir
 
 FIELDS = ("rms_10hz_um", "rms_100hz_um", "max_abs_100hz_um", "rms_estimator_um", "beta", "attempts",
           "interlock_clipped")
@@ -283,8 +283,7 @@ def test_a_node_that_fails_to_start_leaves_the_ones_made_before_it_to_be_destroy
     assert (tmp_path / "bag" / "metadata.yaml").exists()  # closed: rosbag2 writes it at the end
 
 
-@pytest.mark.parametrize("name", sorted(f for f in os.listdir(os.path.join(os.path.dirname(__file__), "..", "config",
-                                                                          "experiments")) if f.endswith(".yaml")))
+@pytest.mark.parametrize("name", sorted(f for f in os.listdir(config_dir()) if f.endswith(".yaml")))
 def test_the_runs_parameter_file_is_yaml_safe_dumps_text(name, experiments_dir, tmp_path):
     """graph_params.yaml, written with libyaml's emitter, holds PyYAML's safe_dump text of the same
     document, byte for byte, for every shipped experiment, and reads back as the run's parameters."""

@@ -399,17 +399,21 @@ def test_sigkill_of_mems_ilc_ends_every_node_it_started(tmp_path, experiments_di
 
 
 NODE = """
-import json, os, sys
+import ctypes, json, os, sys
 from rclpy.node import Node
 from mems_ilc_ros import node_common
 if {no_prctl}:
     node_common._die_with_parent = lambda parent: os.getppid() == parent
+def death_signal():  # prctl(PR_GET_PDEATHSIG): what the kernel sends this process when its parent dies
+    sig = ctypes.c_int(-1)
+    ctypes.CDLL(None).prctl(2, ctypes.byref(sig), 0, 0, 0)
+    return sig.value
 class Probe(Node):
     def __init__(self):
         super().__init__("probe")
         open({ready!r}, "w").close()
     def safe_stop(self, ack_timeout_s):
-        open({stopped!r}, "w").write(json.dumps([self.context.ok(), ack_timeout_s]))
+        open({stopped!r}, "w").write(json.dumps([self.context.ok(), ack_timeout_s, death_signal()]))
 sys.exit(node_common.run_node(Probe))
 """
 PARENT = """
@@ -445,8 +449,10 @@ def test_a_node_stops_safely_when_its_parent_is_killed(tmp_path, how):
     for c in alive:
         c.kill()
     assert not alive
-    ok, ack_timeout_s = json.loads(open(stopped).read())
+    ok, ack_timeout_s, death_signal = json.loads(open(stopped).read())
     assert ok is True  # safe_stop ran with rclpy still up (it can still publish)
+    # the kernel's death signal is set (the parent watch alone would also give the short wait)
+    assert death_signal == (0 if how == "parent_watch" else int(signal.SIGRTMIN))
     assert ack_timeout_s == pytest.approx(FLUSH_S if how == "sigterm" else ORPHAN_FLUSH_S, abs=0.02)
 
 

@@ -134,23 +134,31 @@ def test_plot_streams_are_off_by_default(tmp_path):
     assert heard["arrays"] > 0  # the graph ran and was heard
 
 
-def test_the_distro_line_replaced_in_place_is_the_yaml_round_trips_text(with_plots):
-    """metadata.yaml and the MCAP's copy: rosbags' texts (ros_distro: rosbags, as its writer puts it)
-    come out of _with_distro's one-line replacement as out of its YAML round trip, byte for byte."""
-    from mcap.reader import make_reader
-    from mems_ilc_ros.trial_recorder import _DISTRO_LINE, _with_distro, _with_distro_yaml
-    bag = with_plots[0] / "bag"
-    final = (bag / "metadata.yaml").read_text()
-    with open(next(bag.glob("*.mcap")), "rb") as fh:
-        block = next(m for m in make_reader(fh).iter_metadata() if m.name == "rosbag2").metadata["serialized_metadata"]
-    texts = [final.replace("ros_distro: jazzy", "ros_distro: rosbags"),
-             block.replace("ros_distro: jazzy", "ros_distro: rosbags").strip()]  # rosbags strips this one
-    assert texts[0].count("\n") > 100 and "topics_with_message_count" in texts[1]
-    for text, written in zip(texts, (final, block)):
-        assert len(_DISTRO_LINE.findall(text)) == 1  # the one-line path is the one taken
-        assert _with_distro(text) == _with_distro_yaml(text) == written
-    other = texts[0].replace("ros_distro: rosbags", "ros_distro: 'rosbags'")  # not rosbags' line: the round trip
-    assert _with_distro(other) == _with_distro_yaml(other) == final
+def test_the_distro_line_replaced_in_place_is_the_yaml_round_trips_text(tmp_path, monkeypatch):
+    """The texts rosbags hands the recorder's writer at a bag's close (metadata.yaml and the MCAP's
+    copy, every topic with its QoS) come out of _with_distro's one-line replacement as out of its
+    YAML round trip, byte for byte, and the bag holds that text."""
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.typesys import Stores, get_typestore
+    from mems_ilc_ros import trial_recorder
+    from mems_ilc_ros.trial_recorder import _DISTRO_LINE, _with_distro, _with_distro_yaml, bag_qos
+    seen = []
+    monkeypatch.setattr(trial_recorder, "_with_distro", lambda text: seen.append(text) or _with_distro(text))
+    store = get_typestore(Stores.ROS2_JAZZY)
+    w = trial_recorder.JazzyWriter(tmp_path / "bag", version=9, storage_plugin=StoragePlugin.MCAP)
+    w.open()
+    for i, (name, topic) in enumerate(sorted(wire.TOPICS.items())):
+        msgtype = topic.type.__module__.split(".")[0] + "/msg/" + topic.type.__name__
+        conn = w.add_connection("/" + name, msgtype, typestore=store, offered_qos_profiles=[bag_qos(topic.qos)])
+        w.write(conn, 1_000_000_000 + i, bytes([i]) * 16)
+    w.close()
+    assert len(seen) == 2 and all("type_description_hash" in t for t in seen)  # the MCAP's copy, the file
+    for text in seen:
+        assert len(_DISTRO_LINE.findall(text)) == 1  # rosbags' line: the one-line path is the one taken
+        assert _with_distro(text) == _with_distro_yaml(text)
+    assert (tmp_path / "bag" / "metadata.yaml").read_text() == _with_distro_yaml(seen[1])
+    other = seen[1].replace("ros_distro: rosbags", "ros_distro: 'rosbags'")  # not rosbags' line: the round trip
+    assert _with_distro(other) == _with_distro_yaml(other)
 
 
 def test_bag_metadata_is_what_rosbag2_on_jazzy_writes(with_plots):
