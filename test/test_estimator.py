@@ -210,3 +210,28 @@ def test_row_means_are_np_means_numbers_bit_for_bit():
     for n in (1, 2, 3, 7, 8, 9, 21, 128, 129, 2000, 6001):
         a = rng.standard_normal((3, n)) * 10.0 ** rng.integers(-6, 6, size=(3, 1))
         assert np.array_equal(_mean_rows(a).view(np.uint64), a.mean(axis=1).view(np.uint64)), n
+
+
+@pytest.mark.parametrize("stages", [1, 2, 4, 16])
+def test_the_beta_searchs_rows_built_in_place_are_the_stacked_rows_bit_for_bit(stages):
+    """_mean_residual_terms builds the rows [y; 0] - [free; -s] in place: the same a and b, bit for bit, as
+    the two stacked arrays subtracted (np.vstack), whose layout (column-major for more than one stage)
+    decides the order of the row sums and of the recursion's product; frames at 10 Hz, some missing."""
+    from mems_ilc_ros.core.estimator import _frame_recursion, _mean_residual_terms, _mean_rows
+    rng = np.random.default_rng(stages)
+    est = Estimator(_params(use_first_frame=False))
+    t = np.arange(2000) * 1e-3
+    for case in range(20):
+        u = 4.4 + 0.6 * np.sin(2 * np.pi * 4 * t)[None, :] + rng.normal(0, 0.2, (stages, 1))
+        s = est.open_loop_unit(u)
+        mask = np.zeros(2001, bool)
+        mask[100::100] = rng.random(20) > 0.1
+        y = np.where(mask, s * rng.uniform(0.8, 1.2, (stages, 1)) + rng.normal(0, 0.3, s.shape), 0.0)
+        G = est.gains_for(mask)
+        free = est.params.x0_um * G.a_pow
+        y_m = y[:, G.meas]
+        res, _ = _frame_recursion(G, np.vstack([y_m, np.zeros_like(y_m)]),
+                                  np.vstack([np.broadcast_to(free[G.meas], y_m.shape), -s[:, G.meas]]))
+        expect = _mean_rows(res)
+        a, b = _mean_residual_terms(G, y, s, free)
+        assert np.concatenate([a, b]).tobytes() == expect.tobytes(), case

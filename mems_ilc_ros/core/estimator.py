@@ -199,7 +199,11 @@ class FilterPass:
 
 def _frame_recursion(G: Gains, y_meas, p_meas):
     """D_i = A^{m_i - m_{i-1}} D_{i-1} + F (y - p - A^{..} D_{i-1}); returns residuals (eq. 20) and D."""
-    w = y_meas - p_meas
+    return _innovations(G, y_meas - p_meas)
+
+
+def _innovations(G: Gains, w):
+    """_frame_recursion for w = y - p at the frames (overwritten with the residuals)."""
     D = G.fwd.solve(w * G.F_meas)
     res = w
     if w.shape[1] > 1:
@@ -232,6 +236,24 @@ def smooth(G: Gains, fp: FilterPass) -> np.ndarray:
     delta = np.zeros_like(x_filt)
     delta[:, :-1] = G.S * e[:, 1:]                  # eq. 19
     return x_filt + delta
+
+
+def _mean_residual_terms(G: Gains, y, s, free):
+    """(a, b) of the mean residual (eq. 20), which is affine in beta: ybar(beta) = a - b beta, per stage.
+
+    One recursion for both: the rows y - free give a, the rows s give b. Its input w = y - p of the
+    rows [y; 0] - [free; -s] is built in place (0 - (-s) is s + 0 exactly: IEEE negation and addition)
+    in the layout the stacked rows had, column-major for more than one stage (s[:, meas] of several
+    rows comes out so), which decides the order of the row sums and of the recursion's product: the
+    stacked rows' numbers, bit for bit (tested).
+    """
+    meas, g = G.meas, len(y)
+    w = np.empty((2 * g, len(meas)), order="F" if g > 1 else "C")
+    np.subtract(y[:, meas], free[meas], out=w[:g])
+    np.add(s[:, meas], 0.0, out=w[g:])
+    res, _ = _innovations(G, w)
+    ab = _mean_rows(res)
+    return ab[:g], ab[g:]
 
 
 @dataclass
@@ -328,7 +350,7 @@ class Estimator:
                                                                                   beta[idx])
             else:
                 g_notes = None
-            for j, note in zip(np.arange(n)[idx], g_notes or ()):
+            for j, note in zip(range(n) if isinstance(idx, slice) else idx, g_notes or ()):
                 notes[j] = note
             p_open = free + beta[idx, None] * s[idx]
             if affine:
@@ -381,14 +403,7 @@ class Estimator:
         notes = [""] * g_cnt
         if len(G.meas) == 0:
             return beta, np.zeros(g_cnt, int), ["no measurements: beta kept"] * g_cnt, np.zeros(g_cnt, bool)
-        meas = G.meas
-        y_m = y[:, meas]
-        # residual is affine in beta: ybar(beta) = a - b beta (two recursions give a and b)
-        # one recursion for both: rows of (y - free) give a, rows of s give b
-        p_m = np.vstack([np.broadcast_to(free[meas], y_m.shape), -s[:, meas]])
-        res, _ = _frame_recursion(G, np.vstack([y_m, np.zeros_like(y_m)]), p_m)
-        ab = _mean_rows(res)
-        a, b = ab[:g_cnt], ab[g_cnt:]
+        a, b = _mean_residual_terms(G, y, s, free)
         u_avg = _mean_rows(u)
         # one stage: np.polyval's Horner steps on a Python float, the same numbers without its set-up
         g_avg = np.array([self.model.gain_at(float(u_avg[0]))]) if g_cnt == 1 else self.model.gain(u_avg)

@@ -124,8 +124,8 @@ def simulate_first_order(v, a_d, b_d, x0=0.0):
             return x
     from scipy.signal import lfilter
 
-    if np.ndim(a_d) == 0 and np.ndim(b_d) == 0:  # one model for every stage: one filter call
-        if np.ndim(x0) == 0 and x0 == 0.0:  # from rest: lfilter's zero state, the same numbers without zi
+    if _scalar(a_d) and _scalar(b_d):  # one model for every stage: one filter call
+        if _scalar(x0) and x0 == 0.0:  # from rest: lfilter's zero state, the same numbers without zi
             x[:, 1:] = lfilter([float(b_d)], [1.0, -float(a_d)], v, axis=1)
         else:
             x[:, 1:], _ = lfilter([float(b_d)], [1.0, -float(a_d)], v, axis=1, zi=(float(a_d) * x[:, :1]))
@@ -135,6 +135,11 @@ def simulate_first_order(v, a_d, b_d, x0=0.0):
     for i in range(n):
         x[i, 1:], _ = lfilter([b_d[i]], [1.0, -a_d[i]], v[i], zi=[a_d[i] * x[i, 0]])
     return x
+
+
+def _scalar(z) -> bool:
+    """np.ndim(z) == 0, without np.ndim's array conversion for a Python number (1 us a call)."""
+    return isinstance(z, (float, int)) or np.ndim(z) == 0
 
 
 def _first_order_loop(x, v, a, b):
