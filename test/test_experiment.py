@@ -17,6 +17,23 @@ def test_same_seed_same_numbers_other_seed_other_numbers():
     assert a["final"]["rms_100hz_um"] != c["final"]["rms_100hz_um"]
 
 
+def test_a_core_run_plays_every_trial_at_the_same_stack_depth():
+    """The core runner plays a trial after the last one's events are handled, not inside them: the stack
+    does not grow with the trials (it grew 3 frames a trial, and a run of about 330 trials ended in a
+    RecursionError), and 400 trials end as a run."""
+    import sys
+    depths = []
+
+    def on_trial(_summary):
+        frame, n = sys._getframe(), 0
+        while frame is not None:
+            frame, n = frame.f_back, n + 1
+        depths.append(n)
+    s = run_core(small_params(trials=400, duration_s=0.1), on_trial=on_trial)
+    assert len(s["trials"]) == 400 and "error" not in s
+    assert max(depths) - min(depths) <= 2, (depths[:3], depths[-3:])
+
+
 def test_learning_reduces_the_error():
     s = run_core(small_params(trials=6))
     rms = [t["rms_100hz_um"] for t in s["trials"]]

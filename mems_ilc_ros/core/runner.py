@@ -7,6 +7,7 @@ the core runner and the graph compute the same numbers for a given seed.
 from __future__ import annotations
 
 import time
+from collections import deque
 
 import numpy as np
 
@@ -46,6 +47,7 @@ class _CoreGraph:
                                       bool(ep["beta_correction"]))
         self.now = 0.0
         self.summaries = []
+        self.sends = deque()  # feedforwards the cycle sent, played in turn by run()
         self.t0 = time.perf_counter()
 
     def feed(self, event):
@@ -53,8 +55,8 @@ class _CoreGraph:
             self.act(action)
 
     def act(self, a):
-        if isinstance(a, tc.Send):
-            self.play(a)
+        if isinstance(a, tc.Send):  # played by run() once this event's actions are done, as the stage
+            self.sends.append(a)    # plays it after ilc_node: a trial's end does not nest the next trial
         elif isinstance(a, tc.PublishMetrics):
             self.summaries.append(a.summary)
             if self.on_trial:
@@ -94,6 +96,8 @@ class _CoreGraph:
     def run(self) -> list:
         self.feed(tc.StageStatus(self.now, CORE_BOOT, "idle", limits=(0.0, self.sim.stage.v_max)))
         self.feed(tc.Start(self.now))
+        while self.sends:
+            self.play(self.sends.popleft())
         return self.summaries
 
 
