@@ -64,8 +64,11 @@ def _in_own_process(name: str, *args) -> list:
 
     code = (f"import json, sys; from mems_ilc_ros import bench; "
             f"sys.stdout.write('ROWS' + json.dumps(bench.{name}(*{list(args)!r})) + '\\n')")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    line = next(line for line in out.splitlines() if line.startswith("ROWS"))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if proc.returncode:  # what the section's process said last (its error), not the command line
+        said = [line for line in proc.stderr.splitlines() if line.strip() and not line.startswith("[INFO]")]
+        raise RuntimeError(f"{name}: exit {proc.returncode}: {said[-1] if said else 'no error text'}")
+    line = next(line for line in proc.stdout.splitlines() if line.startswith("ROWS"))
     return [tuple(r) for r in json.loads(line[4:])]
 
 
@@ -410,7 +413,7 @@ def main(argv=None):
         except Exception as exc:  # noqa: BLE001 - the other sections still run
             failed += 1
             what = f"{getattr(section, '__name__', 'a section')} failed: {type(exc).__name__}: {exc}"
-            rows = [(what[:width], 0.0, "", "")]
+            rows = [(what[:width], 0.0, "", what[width:])]  # the whole text: the note column holds the rest
         for name, value, unit, note in rows:
             print(f"{name:<{width}}  {value:10.3f} {unit:<3} {note}", flush=True)
     return 1 if failed else 0
