@@ -216,7 +216,7 @@ def test_row_means_are_np_means_numbers_bit_for_bit():
 def test_the_beta_searchs_rows_built_in_place_are_the_stacked_rows_bit_for_bit(stages):
     """_mean_residual_terms builds the rows [y; 0] - [free; -s] in place: the same a and b, bit for bit, as
     the two stacked arrays subtracted (np.vstack), whose layout (column-major for more than one stage)
-    decides the order of the row sums and of the recursion's product; frames at 10 Hz, some missing."""
+    decides the order of the row sums; frames at 10 Hz, some missing."""
     from mems_ilc_ros.core.estimator import _frame_recursion, _mean_residual_terms, _mean_rows
     rng = np.random.default_rng(stages)
     est = Estimator(_params(use_first_frame=False))

@@ -244,8 +244,8 @@ def _mean_residual_terms(G: Gains, y, s, free):
     One recursion for both: the rows y - free give a, the rows s give b. Its input w = y - p of the
     rows [y; 0] - [free; -s] is built in place (0 - (-s) is s + 0 exactly: IEEE negation and addition)
     in the layout the stacked rows had, column-major for more than one stage (s[:, meas] of several
-    rows comes out so), which decides the order of the row sums and of the recursion's product: the
-    stacked rows' numbers, bit for bit (tested).
+    rows comes out so), which decides the order of the row sums (numpy sums a contiguous row pairwise,
+    a column-major one element by element): the stacked rows' numbers, bit for bit (tested).
     """
     meas, g = G.meas, len(y)
     w = np.empty((2 * g, len(meas)), order="F" if g > 1 else "C")
