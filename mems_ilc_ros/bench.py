@@ -65,11 +65,23 @@ def _in_own_process(name: str, *args) -> list:
     code = (f"import json, sys; from mems_ilc_ros import bench; "
             f"sys.stdout.write('ROWS' + json.dumps(bench.{name}(*{list(args)!r})) + '\\n')")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    if proc.returncode:  # what the section's process said last (its error), not the command line
-        said = [line for line in proc.stderr.splitlines() if line.strip() and not line.startswith("[INFO]")]
-        raise RuntimeError(f"{name}: exit {proc.returncode}: {said[-1] if said else 'no error text'}")
-    line = next(line for line in proc.stdout.splitlines() if line.startswith("ROWS"))
+    line = next((line for line in proc.stdout.splitlines() if line.startswith("ROWS")), None)
+    if proc.returncode or line is None:  # what the section's process said, not the command line
+        raise RuntimeError(f"{name}: exit {proc.returncode}: {_error_of(proc.stderr)}")
     return [tuple(r) for r in json.loads(line[4:])]
+
+
+def _error_of(stderr: str) -> str:
+    """A failed process's error: the exception line of its last traceback (lines written after it, a
+    node's warnings at exit, say, are not it), else its last three lines."""
+    lines = stderr.splitlines()
+    starts = [i for i, line in enumerate(lines) if line.startswith("Traceback (most recent call last):")]
+    if starts:
+        tail = [line for line in lines[starts[-1] + 1:] if line.strip() and not line[0].isspace()]
+        if tail:
+            return tail[0]
+    said = [line for line in lines if line.strip()]
+    return " | ".join(said[-3:]) if said else "no error text"
 
 
 def _goal(ok: bool, text: str) -> str:
@@ -412,8 +424,8 @@ def main(argv=None):
             rows = section()
         except Exception as exc:  # noqa: BLE001 - the other sections still run
             failed += 1
-            what = f"{getattr(section, '__name__', 'a section')} failed: {type(exc).__name__}: {exc}"
-            rows = [(what[:width], 0.0, "", what[width:])]  # the whole text: the note column holds the rest
+            rows = [(f"{getattr(section, '__name__', 'a section')} failed"[:width], 0.0, "",
+                     f"{type(exc).__name__}: {exc}")]  # the whole error in the note column
         for name, value, unit, note in rows:
             print(f"{name:<{width}}  {value:10.3f} {unit:<3} {note}", flush=True)
     return 1 if failed else 0

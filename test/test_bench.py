@@ -12,13 +12,22 @@ def test_a_section_that_fails_in_its_own_process_says_its_error():
 
 
 def test_the_bench_prints_a_failed_sections_whole_error(capsys, monkeypatch):
-    """The row of a failed section holds its whole error text (the name column and then the note's)."""
+    """The row of a failed section names it and holds its whole error text in the note column."""
     def broken():
         raise RuntimeError("x" * 200)
     monkeypatch.setattr(bench, "bench_arrays", broken)
     for name in ("bench_array_run", "bench_trial_length", "bench_estimator"):
         monkeypatch.setattr(bench, name, lambda *a: [])
     assert bench.main(["--no-graph"]) == 1
-    out = capsys.readouterr().out
-    row = out.splitlines()[1]
-    assert row.startswith("broken failed: RuntimeError: x") and row.count("x") == 200  # cut at the name's width before
+    row = capsys.readouterr().out.splitlines()[1]
+    assert row.startswith("broken failed ") and row.endswith("RuntimeError: " + "x" * 200)
+
+
+def test_the_error_of_a_process_is_its_tracebacks_exception_line():
+    """What a process writes after its traceback (a node's warning at exit) is not its error; a process
+    without a traceback gives its last lines."""
+    err = ("[INFO] [1.0] [camera_node]: start\nTraceback (most recent call last):\n  File \"x.py\", line 1, in f\n"
+           "    g()\nAttributeError: no attribute 'g'\n[WARN] [1.0] [ilc_node]: context not shut down\n")
+    assert bench._error_of(err) == "AttributeError: no attribute 'g'"
+    assert bench._error_of("a\nb\nc\nd\n") == "b | c | d"
+    assert bench._error_of("") == "no error text"
