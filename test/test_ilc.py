@@ -138,3 +138,27 @@ def test_norm_optimal_ilc_converges_fast_on_the_model_and_q_filter_smooths():
     assert np.std(np.diff(q)) < 0.1 * np.std(np.diff(noisy))
     assert "monotonic" in ilc.norm_optimal_report(a, b, 0.1)
     assert "at the last sample" in ilc.norm_optimal_report(a, b, 0.1, "uniform")
+
+
+def test_a_snapshot_shares_the_trials_measured_rms_read_only(experiments_dir):
+    """snapshot() hands on the trials' measured RMS without copying each (three snapshots a trial made a
+    trial's cost grow with the trials before it), so they are read-only: neither the learner's nor a
+    snapshot's can be changed, and restore() and the state file take them as before."""
+    from mems_ilc_ros.core.learner import state_of_snapshot
+    from mems_ilc_ros.core.params import load_experiment
+    p = load_experiment(f"{experiments_dir}/paper_d_sine4hz_kf_beta.yaml")["ilc_node"]
+    learner = Learner.from_params(p)
+    frames = learner.rates.frame_steps
+    u = learner.first_input()
+    for shift in (0.5, 0.3, 0.2):
+        y = learner.reference[:, frames] + shift
+        learner.step(u, y, learner.reference + shift)
+    snap = learner.snapshot()
+    assert len(snap["measured"]) == 3 and all(a is b for a, b in zip(snap["measured"], learner.measured))
+    with pytest.raises(ValueError, match="read-only"):
+        snap["measured"][0][0] = 0.0
+    np.testing.assert_allclose([m[0] for m in snap["measured"]], [0.5, 0.3, 0.2])
+    again = Learner.from_params(p)
+    again.restore(state_of_snapshot(snap))
+    assert [m.tolist() for m in again.measured] == [m.tolist() for m in learner.measured]
+    assert not again.measured[0].flags.writeable

@@ -38,6 +38,13 @@ class TrialRecord:
         return out
 
 
+def _frozen_copy(values) -> np.ndarray:
+    """A read-only float copy: a trial's measured RMS, shared by the learner's snapshots."""
+    a = np.array(values, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
 def state_of_snapshot(snapshot: dict) -> dict:
     """Learner.snapshot() as JSON-able values: lists, None for a best RMS still infinite."""
     return {"best_rms": [None if not np.isfinite(b) else float(b) for b in snapshot["best_rms"]],
@@ -89,10 +96,12 @@ class Learner:
 
     def snapshot(self) -> dict:
         """What the learner has learnt, its arrays copied: quick to take at every step (at 64 devices the
-        best input alone is 128 000 numbers), and what restore() and state_of_snapshot() take."""
+        best input alone is 128 000 numbers), and what restore() and state_of_snapshot() take. The
+        trials' measured RMS are read-only arrays, shared: a copy of each, three times a trial, made a
+        trial's cost grow with the trials before it (3000 trials: 36 % of the run)."""
         return {"best_rms": np.array(self.best_rms, dtype=float),
                 "best_u": None if self.best_u is None else self.best_u.copy(),
-                "measured": [np.array(m, dtype=float) for m in self.measured], "frozen": list(self.frozen_stages)}
+                "measured": list(self.measured), "frozen": list(self.frozen_stages)}
 
     def state(self) -> dict:
         """What the learner has learnt, as JSON-able values (the ILC node's state file)."""
@@ -105,7 +114,7 @@ class Learner:
             raise ValueError(f"learner state holds {len(state['frozen'])} stages, the experiment has {n}")
         self.best_rms = np.array([np.inf if b is None else b for b in state["best_rms"]], dtype=float)
         self.best_u = None if state["best_u"] is None else np.array(state["best_u"], dtype=float)
-        self.measured = [np.array(m, dtype=float) for m in state["measured"]]
+        self.measured = [_frozen_copy(m) for m in state["measured"]]
         self.frozen_stages = list(state["frozen"])
 
     @classmethod
@@ -184,7 +193,7 @@ class Learner:
             self.best_u = u.copy()
         self.best_rms = np.where(better, rms, self.best_rms)
         self.best_u[better] = u[better]
-        self.measured.append(rms)
+        self.measured.append(_frozen_copy(rms))
         clamped = np.broadcast_to(np.asarray(beta_clamped, dtype=bool), rms.shape)
         n = self.divergence_trials
         for i in range(len(rms)):
