@@ -4,7 +4,8 @@
   against device by device), matching (near the prediction against the full window), how both scale
   with the number of devices, how far the two matchings' positions are apart, and a 64-device run
   of D in the core with and without the prediction
-* linear cost: the core's cost per simulated second for trials of 2 s to 600 s
+* linear cost: the core's cost per simulated second for trials of 2 s to 600 s, and its cost per trial
+  over 3000 trials (the last against the first)
 * estimator: KF + RTS smoother + beta search over one 2-s trial at 1 kHz against the floor of the
   same recursion with cached gains (open-loop filter, forward pass, smoother), and filterpy's forward pass
 * experiment D: the core, the graph in one process (with and without recording the bag, on the
@@ -213,6 +214,22 @@ def bench_trial_length(durations=(2.0, 30.0, 600.0)):
     return rows
 
 
+def bench_trial_count(trials=3000, duration_s=0.1, window=200):
+    """The core's CPU per trial over a long run of short trials: its last `window` trials against its first
+    (a trial's cost must not grow with the trials before it)."""
+    from .core.runner import run_core
+    from .core.params import load_experiment
+
+    marks = []
+    params = load_experiment(_d_path(), {"seed": 0, "trials": trials, "duration_s": duration_s})
+    run_core(params, on_trial=lambda _s: marks.append(time.process_time()))
+    per = np.diff(marks)
+    first, last = float(np.median(per[:window])), float(np.median(per[-window:]))
+    return [(f"core, {trials} trials of {duration_s:g} s: CPU per trial, trials 2-{window + 1}", first * 1e3, "ms", ""),
+            (f"  the last {window} against the first", last / first, "x",
+             f"{last * 1e3:.2f} ms a trial {_goal(last <= 1.5 * first, 'flat within 1.5x')}")]
+
+
 # ---------------------------------------------------------------- estimator
 def bench_estimator():
     from filterpy.kalman import KalmanFilter
@@ -409,7 +426,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="trials of 2 s to 120 s for the linear cost (not 600 s)")
     ns = ap.parse_args(argv)
     sections = [bench_arrays, bench_array_run,
-                lambda: bench_trial_length((2.0, 30.0, 120.0) if ns.quick else (2.0, 30.0, 600.0)), bench_estimator]
+                lambda: bench_trial_length((2.0, 30.0, 120.0) if ns.quick else (2.0, 30.0, 600.0)),
+                lambda: bench_trial_count(600 if ns.quick else 3000), bench_estimator]
     if not ns.no_graph:
         # the graph's sections each in a process of its own (_in_own_process); the whole process's runs
         # are processes of their own anyway

@@ -16,7 +16,7 @@ def test_the_bench_prints_a_failed_sections_whole_error(capsys, monkeypatch):
     def broken():
         raise RuntimeError("x" * 200)
     monkeypatch.setattr(bench, "bench_arrays", broken)
-    for name in ("bench_array_run", "bench_trial_length", "bench_estimator"):
+    for name in ("bench_array_run", "bench_trial_length", "bench_trial_count", "bench_estimator"):
         monkeypatch.setattr(bench, name, lambda *a: [])
     assert bench.main(["--no-graph"]) == 1
     row = capsys.readouterr().out.splitlines()[1]
