@@ -30,6 +30,7 @@ class TrialLedger:
         self._have = {}       # key -> {"frames": set, "truth": {start: m}, "applied": {start: m}, ...}
         self._need = {}       # key -> {need: count} once its ilc/metrics arrived
         self.complete = []    # keys wholly in the bag, in the order they became so
+        self._completed = set()  # the same keys, for the look-up at each trial's metrics
 
     def _entry(self, key):
         if key not in self._have:
@@ -51,7 +52,7 @@ class TrialLedger:
             elif topic == "ilc/metrics":
                 v = wire.status_values(msg, key=self.key)
                 key = wire.metrics_key(v)
-                if key not in self._need and key not in self.complete:
+                if key not in self._need and key not in self._completed:
                     self._need[key] = {k: int(v.get(f"record_{k}", 0)) for k in NEEDS}
         except (wire.WireError, ValueError, KeyError):
             pass  # malformed (say, an injected bad feedforward's copy): it belongs to no trial
@@ -73,6 +74,7 @@ class TrialLedger:
                 del self._need[key]
                 self._have.pop(key, None)
                 self.complete.append(key)
+                self._completed.add(key)
         return out
 
     def waiting(self) -> dict:
