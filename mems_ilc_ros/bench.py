@@ -427,7 +427,7 @@ def main(argv=None):
     ns = ap.parse_args(argv)
     sections = [bench_arrays, bench_array_run,
                 lambda: bench_trial_length((2.0, 30.0, 120.0) if ns.quick else (2.0, 30.0, 600.0)),
-                lambda: bench_trial_count(600 if ns.quick else 3000), bench_estimator]
+                bench_trial_count, bench_estimator]  # 3000 trials in --quick too: 600 hid a 1.26x growth
     if not ns.no_graph:
         # the graph's sections each in a process of its own (_in_own_process); the whole process's runs
         # are processes of their own anyway

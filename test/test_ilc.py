@@ -162,3 +162,24 @@ def test_a_snapshot_shares_the_trials_measured_rms_read_only(experiments_dir):
     again.restore(state_of_snapshot(snap))
     assert [m.tolist() for m in again.measured] == [m.tolist() for m in learner.measured]
     assert not again.measured[0].flags.writeable
+
+
+def test_the_oscillation_guards_best_before_is_the_whole_historys_minimum(experiments_dir):
+    """_best_before keeps the least RMS of the trials before the guard's window from call to call (the whole
+    history was scanned every trial): the same minimum as a scan, per stage, as the trials grow, for a
+    window moved back, and after restore() replaced the history."""
+    from mems_ilc_ros.core.learner import _frozen_copy
+    from mems_ilc_ros.core.params import load_experiment
+    p = load_experiment(f"{experiments_dir}/array_d_4stages_beta.yaml")["ilc_node"]
+    learner = Learner.from_params(p)
+    rng = np.random.default_rng(3)
+    for count in range(1, 300):
+        learner.measured.append(_frozen_copy(rng.uniform(0.1, 10.0, 4)))
+        c = int(rng.integers(1, count + 1)) if count % 7 == 0 else count  # now and then a window further back
+        expect = np.min(np.array(learner.measured[:c]), axis=0)
+        assert np.array_equal(learner._best_before(c), expect), count
+    state = learner.state()
+    learner._best_before(299)
+    state["measured"] = [list(rng.uniform(5.0, 6.0, 4)) for _ in range(400)]  # another, longer history, higher
+    learner.restore(state)
+    assert np.array_equal(learner._best_before(350), np.min(np.array(learner.measured[:350]), axis=0))

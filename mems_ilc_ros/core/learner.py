@@ -78,6 +78,7 @@ class Learner:
     best_rms: np.ndarray | None = None   # (n,) measured RMS of each stage's best trial so far
     best_u: np.ndarray | None = None     # (n, K) the input of that trial
     measured: list = field(default_factory=list)        # per trial: (n,) measured RMS
+    _before: tuple = field(default=(0, None), init=False, repr=False, compare=False)  # _best_before's
 
     def __post_init__(self):
         n = self.reference.shape[0]
@@ -115,6 +116,7 @@ class Learner:
         self.best_rms = np.array([np.inf if b is None else b for b in state["best_rms"]], dtype=float)
         self.best_u = None if state["best_u"] is None else np.array(state["best_u"], dtype=float)
         self.measured = [_frozen_copy(m) for m in state["measured"]]
+        self._before = (0, None)
         self.frozen_stages = list(state["frozen"])
 
     @classmethod
@@ -208,7 +210,7 @@ class Learner:
                   and rms[i] > self.divergence_factor * past[-n - 1]):
                 self.frozen_stages[i] = (f"measured RMS grew for {n} trials in a row, "
                                          f"{rms[i] / past[-n - 1]:.1f}x over them")
-            elif n and len(self.measured) > 2 * n and self._oscillates([m[i] for m in self.measured]):
+            elif n and len(self.measured) > 2 * n and self._oscillates(i):
                 self.frozen_stages[i] = (f"measured RMS swung up and down by more than "
                                          f"{np.sqrt(self.divergence_factor):.2g}x in each of the last {2 * n} trials "
                                          "without improving by 10 % (oscillation)")
@@ -220,19 +222,29 @@ class Learner:
             upd.u_next[stopped] = self.best_u[stopped]
         return upd
 
-    def _oscillates(self, history) -> bool:
+    def _oscillates(self, i: int) -> bool:
         """An oscillation (say period 2, gamma beyond the bound) never grows n trials in a row: over the
-        last 2n trials the error went up and down in turn, each step by more than sqrt(divergence_factor),
-        and their best improved on the best before them by less than 10 %. A converging run improves
-        (an alternating one too); noise at its floor almost never swings that far 2n - 1 times in a row."""
+        last 2n trials stage i's error went up and down in turn, each step by more than
+        sqrt(divergence_factor), and their best improved on the best before them by less than 10 %. A
+        converging run improves (an alternating one too); noise at its floor almost never swings that far
+        2n - 1 times in a row."""
         n = self.divergence_trials
-        w, before = np.asarray(history[-2 * n:], dtype=float), history[:-2 * n]
-        if not before:
-            return False
+        w = np.array([m[i] for m in self.measured[-2 * n:]], dtype=float)
         d = np.diff(w)
         lo, hi = np.minimum(w[:-1], w[1:]), np.maximum(w[:-1], w[1:])
         return bool(np.all(d[:-1] * d[1:] < 0) and np.all(hi > np.sqrt(self.divergence_factor) * lo)
-                    and w.min() >= 0.9 * min(before))
+                    and w.min() >= 0.9 * self._best_before(len(self.measured) - 2 * n)[i])
+
+    def _best_before(self, count: int) -> np.ndarray:
+        """Per stage, the least measured RMS of the first count trials (count > 0), kept from call to call
+        as `measured` grows (restore() starts it again): the history is not scanned every trial."""
+        done, best = self._before
+        if best is None or done > count:
+            done, best = 0, np.full(len(self.frozen_stages), np.inf)
+        for m in self.measured[done:count]:
+            best = np.minimum(best, m)
+        self._before = (count, best)
+        return best
 
     def score(self, x_true, y_frames, x_est):
         return trial_metrics(self.reference, x_true, y_frames, self.rates.n_per_frame,
