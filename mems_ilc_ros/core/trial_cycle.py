@@ -189,8 +189,9 @@ class Status:
 
 @dataclass
 class SaveState:
-    """The cycle's state after a step, for a state file: snapshot holds copies of its arrays (quick to
-    take); state, its JSON-able form, is made when it is asked for (only a node with a state file does)."""
+    """The cycle's state after a step, for a state file: snapshot holds copies of its arrays, or read-only
+    ones (the trials' measured RMS) shared with the learner (quick to take); state, its JSON-able form,
+    is made when it is asked for (only a node with a state file does)."""
     snapshot: dict
 
     @property
@@ -659,7 +660,8 @@ class TrialCycle:
 
     # ---- state kept across a crash
     def snapshot(self, pending_metrics=None, pending_record=None) -> dict:
-        """state()'s values with the arrays copied, not yet lists (SaveState)."""
+        """state()'s values with the arrays copied (the learner's read-only ones shared), not yet lists
+        (SaveState)."""
         return {"version": STATE_VERSION, "kind": STATE_KIND, "run": self.run, "phase": self.phase.value,
                 "trial": self.trial, "attempt": self.attempt, "u": None if self.u is None else self.u.copy(),
                 "records": len(self.records), "pending_metrics": pending_metrics, "pending_record": pending_record,
