@@ -98,6 +98,7 @@ def process_age_s() -> float | None:
 
 def write_param_file(params: dict, path: str) -> str:
     """The effective parameters as a ROS 2 parameter file (one block per node, sim time on)."""
+    from .bag_yaml import DUMPER  # here, not at import: a core run never loads the recorder's YAML
     doc = {}
     for node in NODES:
         values = dict(params[node])
@@ -105,8 +106,8 @@ def write_param_file(params: dict, path: str) -> str:
         doc[f"/**/{node}"] = {"ros__parameters": values}  # any namespace the node runs in
     with open(path, "w") as fh:
         fh.write("# Effective parameters of this run (mems-ilc writes them; ros2 run can load them).\n")
-        # libyaml's emitter: yaml.safe_dump's text (tested) in a fifth of its time
-        yaml.dump(doc, fh, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper), sort_keys=False)
+        # libyaml's emitter (bag_yaml's): yaml.safe_dump's text (tested) in a fifth of its time
+        yaml.dump(doc, fh, Dumper=DUMPER, sort_keys=False)
     return path
 
 

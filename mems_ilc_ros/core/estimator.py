@@ -336,8 +336,9 @@ class Estimator:
                 groups.setdefault(masks[i].tobytes(), []).append(i)
         y0 = np.where(masks, y, 0.0)
         for idx in groups.values():
+            stages = range(n)  # the stage numbers of the group
             if not isinstance(idx, slice):
-                idx = np.array(idx)
+                stages = idx = np.array(idx)
             G = self.gains_for(masks[idx][0])
             if free is None:
                 free = p.x0_um * G.a_pow  # eq. 8: the initial estimate's free decay
@@ -350,7 +351,7 @@ class Estimator:
                                                                                   beta[idx])
             else:
                 g_notes = None
-            for j, note in zip(range(n) if isinstance(idx, slice) else idx, g_notes or ()):
+            for j, note in zip(stages, g_notes or ()):
                 notes[j] = note
             p_open = free + beta[idx, None] * s[idx]
             if affine:
@@ -360,7 +361,7 @@ class Estimator:
             xs[idx] = smooth(G, fp)
             mean_res[idx] = _mean_rows(fp.residual) if len(G.meas) else np.nan
             if len(G.meas) == 0:
-                for j in np.arange(n)[idx]:
+                for j in stages:
                     notes[j] = "no measurements: open-loop estimate"
         if affine:
             return EstimateResult(xs, xf, beta, mean_res, passes, notes, clamped, slope, (acc_n, acc_q))
