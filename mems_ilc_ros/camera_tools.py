@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 
 from .core.vision import CutTemplate, VisionError, calibrate_um_per_px, cut_template, gray_frame, locate_px
-from .wire import IMAGE_TYPE
 
 
 def read_png(path: str) -> np.ndarray:
@@ -33,6 +32,8 @@ def read_bag_frame(path: str, topic: str | None = None, index: int = 0) -> tuple
     """(gray, 'topic[index]') of the index-th frame on an image topic of the bag at path."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
+
+    from .wire import IMAGE_TYPE  # here: the wire module loads rclpy, which `mems-ilc run --backend core` never needs
     with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         images = [c for c in reader.connections if c.msgtype == IMAGE_TYPE]
         names = sorted({c.topic for c in images})

@@ -19,6 +19,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from . import paper as paper_mod  # noqa: E402 - after the BLAS setting
 from .core.params import ParamError, load_experiment  # noqa: E402
 from .process_exit import exit_process  # noqa: E402
+from .run_errors import one_line  # noqa: E402
 
 
 class RunFailed(RuntimeError):
@@ -139,12 +140,11 @@ def _runner(params, backend, processes, out, progress, domain_id=None, record=No
 
 def _execute(runner, rec: RunRecord) -> tuple[dict, int, str]:
     """Run, then write summary.json whatever happened: (summary, exit code, the one line to show)."""
-    from .graph import GraphInterrupted, one_line
     summary, signum, error = None, None, None
     with rec.stderr_to_log():
         try:
             summary = runner.run()
-        except (GraphInterrupted, KeyboardInterrupt) as exc:
+        except KeyboardInterrupt as exc:  # graph.GraphInterrupted is one (with .signum)
             signum = getattr(exc, "signum", signal.SIGINT)
         except Exception as exc:  # noqa: BLE001 - every way a run ends gets its record
             error = one_line(exc)
@@ -207,7 +207,6 @@ def cmd_run(ns) -> int:
     except FileExistsError:
         raise ValueError(f"{ns.out} exists: choose a new --out directory (a run directory is never reused)") from None
     except OSError as exc:
-        from .graph import one_line
         print(f"mems-ilc: error: cannot make the run directory {ns.out}: {one_line(exc)}", file=sys.stderr)
         return 1
     finally:
@@ -403,7 +402,6 @@ def _identify_graph(ns, params, tests, progress):
         ident, _run = identify_graph(params, tests, ns.out, ns.attach_key_file, progress)
         return ident
     except (idf.IdentifyError, GraphInterrupted, ValueError, OSError, RuntimeError) as exc:
-        from .graph import one_line
         run = getattr(exc, "run", None)
         done = [{"trial": r.test.trial, "test": r.test.kind, "offset_v": r.test.offset_v,
                  "frequency_hz": r.test.frequency_hz} for r in (run.records if run else [])]

@@ -28,6 +28,7 @@ from .core.auth import create_key_file, load_key
 from .core.params import GRAPH_NODES, NODES
 from .wire import summary_from_metrics
 from .node_common import EXECUTORS, PARENT_PID_ENV, SliceSpinner, make_executor
+from .run_errors import GraphError, one_line  # noqa: F401 - graph.GraphError / graph.one_line for its users
 
 DISCOVERY_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 PEERS_ENV = "ROS_STATIC_PEERS"
@@ -45,10 +46,6 @@ def _connections() -> dict:
 
 
 CONNECTIONS = _connections()
-
-
-class GraphError(RuntimeError):
-    """The graph could not run the experiment; the message says what was missing."""
 
 
 class GraphInterrupted(KeyboardInterrupt):
@@ -307,12 +304,6 @@ class GraphHandle:
     executor: object  # node_common.make_executor's
     kill: Callable[[str], None]
     restart: Callable[[str], None]
-
-
-def one_line(exc: BaseException) -> str:
-    """An exception as one line of text: its type where the message alone would not say what it is."""
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text if isinstance(exc, (GraphError, ValueError)) else f"{type(exc).__name__}: {text}"
 
 
 class GraphRun:

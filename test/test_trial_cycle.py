@@ -318,3 +318,19 @@ def test_the_cycle_and_the_core_runner_import_no_rclpy():
     code = ("import sys; import mems_ilc_ros.core.trial_cycle, mems_ilc_ros.core.runner; "
             "sys.exit(1 if any(m.split('.')[0] == 'rclpy' for m in sys.modules) else 0)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_a_core_run_of_the_command_line_loads_no_rclpy(tmp_path):
+    """`mems-ilc run --backend core` end to end (its error reporting and its camera commands' parser
+    too) without ROS: it loaded rclpy and the message packages, 0.1 s of its 0.9 s."""
+    import os
+    import subprocess
+    from mems_ilc_ros.paper import config_dir
+    cfg = os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")
+    code = ("import sys; from mems_ilc_ros import cli; "
+            f"code = cli.main(['run', {cfg!r}, '--out', {str(tmp_path / 'run')!r}, '--backend', 'core']); "
+            "ros = sorted({m.split('.')[0] for m in sys.modules} & {'rclpy', 'rosidl_parser', 'diagnostic_msgs', "
+            "'sensor_msgs', 'std_msgs'}); print(ros); sys.exit(code or (1 if ros else 0))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert (tmp_path / "run" / "summary.json").exists()
