@@ -524,3 +524,39 @@ def test_ilc_node_takes_the_graph_is_matched_from_each_start_anew(ros):
         ilc._command(msg, 0.0)
         said.append(ilc.graph_matched)
     assert said == [True, True, False]
+
+
+def test_a_nodes_logger_writes_what_rclpys_writes_with_the_same_caller():
+    """node_common.NodeLogger (every experiment node's) against rclpy's RcutilsLogger: the same line for
+    the same call, severity, name, function, file and line number included; filtered calls and
+    levels below the logger's as rclpy has them."""
+    import subprocess
+    import sys
+    code = (
+        "import rclpy.logging\n"
+        "from rclpy.impl.rcutils_logger import RcutilsLogger\n"
+        "from mems_ilc_ros.node_common import NodeLogger\n"
+        "def say(lg):\n"
+        "    lg.info('a line'); lg.warning('a warning'); lg.warn('warn'); lg.error('an error'); lg.debug('no')\n"
+        "    lg.log('by log', rclpy.logging.LoggingSeverity.INFO)\n"
+        "    for _ in range(2): lg.info('only once', once=True)\n"
+        "for cls in (RcutilsLogger, NodeLogger):\n"
+        "    say(cls('mems_ilc_test'))\n")
+    env = dict(os.environ, RCUTILS_CONSOLE_OUTPUT_FORMAT="[{severity}] [{name}] {function_name} {file_name}:"
+               "{line_number}: {message}", RCUTILS_COLORIZED_OUTPUT="0")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert res.returncode == 0, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("[")]
+    assert len(lines) == 12, lines
+    ours, rclpys = lines[6:], lines[:6]
+    assert ours == rclpys
+    assert rclpys[0] == f"[INFO] [mems_ilc_test] say {os.path.abspath('<string>')}:5: a line"
+    assert [ln.split(": ", 1)[1] for ln in ours] == ["a line", "a warning", "warn", "an error", "by log", "only once"]
+
+
+def test_the_experiment_nodes_log_through_node_logger(ros):
+    from mems_ilc_ros.estimator_node import EstimatorNode
+    from mems_ilc_ros.node_common import NodeLogger
+    from mems_ilc_ros.stage_node import StageNode
+    for cls in (EstimatorNode, StageNode):
+        assert isinstance(ros.add(cls(context=ros.context)).get_logger(), NodeLogger)
