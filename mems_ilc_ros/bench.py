@@ -332,6 +332,24 @@ def bench_experiment_d(processes: bool):
     return rows
 
 
+# the skeleton of the graph's process without its work: the graph's imports of ROS, one context, its six
+# nodes (each with its parameter services and /rosout), destroyed, and the exit mems-ilc takes (os._exit)
+ROS_ALONE = """
+import os, rclpy
+from rclpy.context import Context
+from rclpy.node import Node
+import diagnostic_msgs.msg, rosgraph_msgs.msg, sensor_msgs.msg, std_msgs.msg
+ctx = Context()
+rclpy.init(context=ctx, args=[])
+nodes = [Node(name, context=ctx) for name in ("mems_ilc_driver", "stage_node", "camera_node", "estimator_node",
+                                              "ilc_node", "trial_recorder")]
+for n in nodes:
+    n.destroy_node()
+rclpy.try_shutdown(context=ctx)
+os._exit(0)
+"""
+
+
 def bench_whole_process(repeat=3):
     """`mems-ilc run` of D from the command line to its exit, core and graph (recording), in turn; and
     the graph's cold start: the process's start to ilc/start, imports included. The package's bytecode
@@ -358,11 +376,22 @@ def bench_whole_process(repeat=3):
                 if kind == "graph":
                     with open(os.path.join(out, "summary.json")) as fh:
                         cold.append(json.load(fh)["wall_s"]["cold_start"])
+        for i in range(repeat):  # what ROS alone costs a process: python with numpy (which rclpy imports, as the
+            for kind, code in (("python", "import numpy"), ("ros", ROS_ALONE)):  # core does), the graph's skeleton
+                t0 = time.perf_counter()
+                subprocess.run([sys.executable, "-c", code], check=True, cwd=tmp,
+                               env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST"),  # as mems-ilc run's
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                walls.setdefault(kind, []).append(time.perf_counter() - t0)
     t_core, t_graph, t_blas = min(walls["core"]), min(walls["graph"]), min(walls["blas"])
+    t_py, t_ros = min(walls["python"]), min(walls["ros"])
     rows = [("mems-ilc run D, whole process, core backend", t_core, "s",
              f"best of {repeat}; with OpenBLAS on 2 threads {t_blas:.2f} s: {t_blas / t_core:.2f}x"),
             ("mems-ilc run D, whole process, graph recording the bag", t_graph, "s",
-             f"graph/core {t_graph / t_core:.2f} {_goal(t_graph / t_core <= 1.5, '<= 1.5')}; best of {repeat}")]
+             f"graph/core {t_graph / t_core:.2f} {_goal(t_graph / t_core <= 1.5, '<= 1.5')}; best of {repeat}"),
+            ("  a process of ROS alone: rclpy and the messages imported, the graph's 6 nodes made and gone", t_ros,
+             "s", f"python importing numpy {t_py:.2f} s; ROS alone {t_ros - t_py:.2f} s of the {0.5 * t_core:.2f} s over the "
+                  f"core the goal allows the graph (it takes {t_graph - t_core:.2f} s)")]
     if all(c is not None for c in cold):
         rows.append(("mems-ilc run D, graph: process start to ilc/start (cold start, bytecode compiled)", min(cold),
                      "s", f"worst {max(cold):.2f} s {_goal(min(cold) < 1.0, '< 1 s')}"))
