@@ -44,14 +44,14 @@ def _best(fn, repeat=5, number=1, clock=time.perf_counter):
     return min(times)
 
 
-def _best_side_by_side(fns: dict, repeat=5, number=1) -> dict:
+def _best_side_by_side(fns: dict, repeat=5, number=1, clock=time.perf_counter) -> dict:
     """_best of each of fns, timed in turns (one round of every fn, then the next round), so that a
     machine that speeds up or slows down during the bench moves every figure alike and their ratios
     stay fair."""
     best = {k: float("inf") for k in fns}
     for _ in range(repeat):
         for k, fn in fns.items():
-            best[k] = min(best[k], _best(fn, repeat=1, number=number))
+            best[k] = min(best[k], _best(fn, repeat=1, number=number, clock=clock))
     return best
 
 
@@ -201,12 +201,17 @@ def bench_trial_length(durations=(2.0, 30.0, 600.0)):
     from .core.params import load_experiment
 
     run_core(load_experiment(_d_path(), {"seed": 0, "trials": 2}))  # warm-up
+    params = {d: load_experiment(_d_path(), {"seed": 0, "trials": 2, "duration_s": d}) for d in durations}
+    # CPU time of the process: a run of minutes on a shared machine sees the load change in wall time. The
+    # short runs in turns, 5 rounds: timed 3 times in a row, the 2-s runs' best moved 12-22 ms a simulated
+    # second from process to process (both slow and fast patches lasted all three); the long ones once
+    short = [d for d in durations if d <= 30]
+    t = _best_side_by_side({d: (lambda d=d: run_core(params[d])) for d in short}, repeat=5, clock=time.process_time)
+    t.update({d: _best(lambda d=d: run_core(params[d]), repeat=1, clock=time.process_time)
+              for d in durations if d not in short})
     rows, per_s = [], {}
     for d in durations:
-        params = load_experiment(_d_path(), {"seed": 0, "trials": 2, "duration_s": d})
-        # CPU time of the process: a run of minutes on a shared machine sees the load change in wall time
-        t = _best(lambda: run_core(params), repeat=3 if d <= 30 else 1, clock=time.process_time)
-        per_s[d] = t / (2 * d)
+        per_s[d] = t[d] / (2 * d)
         rows.append((f"core, 2 trials of {d:g} s: CPU per simulated second", per_s[d] * 1e3, "ms", ""))
     ratio = max(per_s.values()) / min(per_s.values())
     rows.append((f"CPU per simulated second, {min(durations):g} s to {max(durations):g} s trials: max / min",
