@@ -12,9 +12,7 @@ import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.impl import rcutils_logger
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-from rclpy.impl.logging_severity import LoggingSeverity
 from rclpy.lifecycle import LifecycleNodeMixin
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
@@ -22,6 +20,7 @@ from rclpy.task import Future
 
 from .core import auth
 from .core.params import ParamError, is_ros_param, node_schema, read_only, read_only_reason, rules_reason
+from .node_logger import NodeLogger
 
 RCLError = _rclpy.RCLError
 
@@ -51,31 +50,6 @@ def count_refused(node, key: str, log, text: str):
     node.refused[key] += 1
     if node.refused[key] == 1:
         log(text)
-
-
-class NodeLogger(rcutils_logger.RcutilsLogger):
-    """rclpy's logger of a node, the same lines to the same places (console, /rosout, log file), with
-    the caller read from the frame. rclpy finds its caller through inspect.getframeinfo, whose module
-    lookup takes the real path of every module loaded since its last call: 33 ms for a node's first
-    line (0.03-0.3 s for the `stopping` line of a node whose parent was killed), 0.4 ms each after.
-    A call with rclpy's filters (throttle_duration_sec, once, skip_first) goes through rclpy's own."""
-
-    def log(self, message, severity, **kwargs):
-        if kwargs:
-            return super().log(message, severity, **kwargs)
-        severity = LoggingSeverity(severity)
-        if not self.is_enabled_for(severity):
-            return False
-        frame = sys._getframe(1)
-        while frame.f_code.co_filename == rcutils_logger.__file__:  # info() -> log(): the caller of info()
-            frame = frame.f_back
-        _rclpy.rclpy_logging_rcutils_log(severity, self.name, message, frame.f_code.co_name,
-                                         os.path.abspath(frame.f_code.co_filename), frame.f_lineno)
-        return True
-
-
-# rclpy's own lookup (the filtered calls) passes over this file as over its own (the list it keeps for that)
-rcutils_logger._internal_callers.append(os.path.realpath(__file__))
 
 
 class ExperimentNode(Node):

@@ -526,37 +526,68 @@ def test_ilc_node_takes_the_graph_is_matched_from_each_start_anew(ros):
     assert said == [True, True, False]
 
 
-def test_a_nodes_logger_writes_what_rclpys_writes_with_the_same_caller():
-    """node_common.NodeLogger (every experiment node's) against rclpy's RcutilsLogger: the same line for
-    the same call, severity, name, function, file and line number included; filtered calls and
-    levels below the logger's as rclpy has them."""
+def test_a_nodes_logger_writes_what_rclpys_writes_with_the_same_caller(tmp_path):
+    """node_logger.NodeLogger (every experiment node's) against rclpy's RcutilsLogger in a process that
+    never loads node_logger: the same line for the same call, severity, name, function, file and line
+    number included; filtered calls and levels below the logger's as rclpy has them; a child logger; a
+    helper in another file that logs for its caller, with and without a filter (rclpy must name the
+    helper on both paths: node_logger adds its own file, and only it, to rclpy's internal files)."""
     import subprocess
     import sys
+
+    from mems_ilc_ros import node_common
+    (tmp_path / "helper_mod.py").write_text("def relay(log, text):\n    log(text)\n")
     code = (
+        "import functools, sys\n"
         "import rclpy.logging\n"
-        "from rclpy.impl.rcutils_logger import RcutilsLogger\n"
-        "from mems_ilc_ros.node_common import NodeLogger\n"
+        "from helper_mod import relay\n"
+        "if sys.argv[1] == 'rclpy':\n"
+        "    from rclpy.impl.rcutils_logger import RcutilsLogger as Logger\n"
+        "else:\n"
+        "    from mems_ilc_ros.node_logger import NodeLogger as Logger\n"
         "def say(lg):\n"
         "    lg.info('a line'); lg.warning('a warning'); lg.warn('warn'); lg.error('an error'); lg.debug('no')\n"
         "    lg.log('by log', rclpy.logging.LoggingSeverity.INFO)\n"
         "    for _ in range(2): lg.info('only once', once=True)\n"
-        "for cls in (RcutilsLogger, NodeLogger):\n"
-        "    say(cls('mems_ilc_test'))\n")
+        "    relay(lg.warning, 'relayed'); relay(functools.partial(lg.warning, once=True), 'relayed once')\n"
+        "lg = Logger('mems_ilc_test')\n"
+        "say(lg); say(lg.get_child('child'))\n"
+        "print(type(lg.get_child('c')).__name__, 'mems_ilc_ros.node_logger' in sys.modules)\n"
+        "if sys.argv[1] == 'ours':  # a helper of node_common (beside which NodeLogger once lived) on both paths\n"
+        "    import collections\n"
+        "    from mems_ilc_ros import node_common\n"
+        "    node = type('N', (), {'refused': collections.Counter()})()\n"
+        "    node_common.count_refused(node, 'a', lg.warning, 'refused')\n"
+        "    node_common.count_refused(node, 'b', functools.partial(lg.warning, once=True), 'refused once')\n")
     env = dict(os.environ, RCUTILS_CONSOLE_OUTPUT_FORMAT="[{severity}] [{name}] {function_name} {file_name}:"
-               "{line_number}: {message}", RCUTILS_COLORIZED_OUTPUT="0")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
-    assert res.returncode == 0, res.stderr
-    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("[")]
-    assert len(lines) == 12, lines
-    ours, rclpys = lines[6:], lines[:6]
+               "{line_number}: {message}", RCUTILS_COLORIZED_OUTPUT="0",
+               PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    out = {}
+    for kind in ("rclpy", "ours"):
+        res = subprocess.run([sys.executable, "-c", code, kind], capture_output=True, text=True, env=env, timeout=60)
+        assert res.returncode == 0, res.stderr
+        out[kind] = ([ln for ln in res.stderr.splitlines() if ln.startswith("[")], res.stdout.split())
+    (rclpys, said_r), (ours, said_o) = out["rclpy"], out["ours"]
+    assert said_r == ["RcutilsLogger", "False"] and said_o == ["NodeLogger", "True"]
+    assert len(ours) == 18, ours
+    refused = ours[16:]
+    ours = ours[:16]
     assert ours == rclpys
-    assert rclpys[0] == f"[INFO] [mems_ilc_test] say {os.path.abspath('<string>')}:5: a line"
-    assert [ln.split(": ", 1)[1] for ln in ours] == ["a line", "a warning", "warn", "an error", "by log", "only once"]
+    line = next(i for i, ln in enumerate(open(node_common.__file__), 1) if ln.strip() == "log(text)")
+    assert refused == [f"[WARN] [mems_ilc_test] count_refused {node_common.__file__}:{line}: refused",
+                       f"[WARN] [mems_ilc_test] count_refused {node_common.__file__}:{line}: refused once"]
+    assert rclpys[0] == f"[INFO] [mems_ilc_test] say {os.path.abspath('<string>')}:9: a line"
+    helper = str(tmp_path / "helper_mod.py")
+    assert rclpys[6:8] == [f"[WARN] [mems_ilc_test] relay {helper}:2: relayed",
+                           f"[WARN] [mems_ilc_test] relay {helper}:2: relayed once"]
+    assert [ln.split(": ", 1)[1] for ln in ours[:8]] == ["a line", "a warning", "warn", "an error", "by log",
+                                                         "only once", "relayed", "relayed once"]
+    assert all(ln.split("] ")[1] == "[mems_ilc_test.child" for ln in ours[8:])
 
 
 def test_the_experiment_nodes_log_through_node_logger(ros):
     from mems_ilc_ros.estimator_node import EstimatorNode
-    from mems_ilc_ros.node_common import NodeLogger
+    from mems_ilc_ros.node_logger import NodeLogger
     from mems_ilc_ros.stage_node import StageNode
     for cls in (EstimatorNode, StageNode):
         assert isinstance(ros.add(cls(context=ros.context)).get_logger(), NodeLogger)
