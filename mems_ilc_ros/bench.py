@@ -343,9 +343,10 @@ ROS_ALONE = """
 import os, rclpy
 from rclpy.context import Context
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 import diagnostic_msgs.msg, rosgraph_msgs.msg, sensor_msgs.msg, std_msgs.msg
 ctx = Context()
-rclpy.init(context=ctx, args=[])
+rclpy.init(context=ctx, args=[], signal_handler_options=SignalHandlerOptions.NO)  # as the graph's
 nodes = [Node(name, context=ctx) for name in ("mems_ilc_driver", "stage_node", "camera_node", "estimator_node",
                                               "ilc_node", "trial_recorder")]
 for n in nodes:
@@ -367,36 +368,35 @@ def bench_whole_process(repeat=3):
     import tempfile
 
     compileall.compile_dir(os.path.dirname(os.path.abspath(__file__)), quiet=1)
-    walls, cold = {"core": [], "graph": [], "blas": []}, []
+    walls, cold = {"core": [], "graph": [], "blas": [], "python": [], "ros": []}, []
     with tempfile.TemporaryDirectory(prefix="mems_ilc_bench_") as tmp:
-        for i in range(repeat):
-            for kind in ("core", "graph", "blas"):  # blas: the core with OpenBLAS on 2 threads (its default here)
+        for i in range(repeat):  # every kind in each round, so that the differences below are side by side
+            for kind in walls:
                 out = os.path.join(tmp, f"{kind}{i}")
-                env = dict(os.environ, OPENBLAS_NUM_THREADS="2" if kind == "blas" else "1")
                 t0 = time.perf_counter()
-                subprocess.run([sys.executable, "-m", "mems_ilc_ros.cli", "run", _d_path(), "--out", out, "--backend",
-                                "graph" if kind == "graph" else "core"], check=True, env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                if kind in ("python", "ros"):  # what ROS alone costs a process: python with numpy (which rclpy
+                    # imports, as the core does), and the graph's skeleton
+                    subprocess.run([sys.executable, "-c", "import numpy" if kind == "python" else ROS_ALONE],
+                                   check=True, cwd=tmp, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                   env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST"))  # as mems-ilc run's
+                else:  # blas: the core with OpenBLAS on 2 threads (its default here)
+                    env = dict(os.environ, OPENBLAS_NUM_THREADS="2" if kind == "blas" else "1")
+                    subprocess.run([sys.executable, "-m", "mems_ilc_ros.cli", "run", _d_path(), "--out", out,
+                                    "--backend", "graph" if kind == "graph" else "core"], check=True, env=env,
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                 walls[kind].append(time.perf_counter() - t0)
                 if kind == "graph":
                     with open(os.path.join(out, "summary.json")) as fh:
                         cold.append(json.load(fh)["wall_s"]["cold_start"])
-        for i in range(repeat):  # what ROS alone costs a process: python with numpy (which rclpy imports, as the
-            for kind, code in (("python", "import numpy"), ("ros", ROS_ALONE)):  # core does), the graph's skeleton
-                t0 = time.perf_counter()
-                subprocess.run([sys.executable, "-c", code], check=True, cwd=tmp,
-                               env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST"),  # as mems-ilc run's
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-                walls.setdefault(kind, []).append(time.perf_counter() - t0)
     t_core, t_graph, t_blas = min(walls["core"]), min(walls["graph"]), min(walls["blas"])
     t_py, t_ros = min(walls["python"]), min(walls["ros"])
     rows = [("mems-ilc run D, whole process, core backend", t_core, "s",
              f"best of {repeat}; with OpenBLAS on 2 threads {t_blas:.2f} s: {t_blas / t_core:.2f}x"),
             ("mems-ilc run D, whole process, graph recording the bag", t_graph, "s",
              f"graph/core {t_graph / t_core:.2f} {_goal(t_graph / t_core <= 1.5, '<= 1.5')}; best of {repeat}"),
-            ("  a process of ROS alone: rclpy and the messages imported, the graph's 6 nodes made and gone", t_ros,
-             "s", f"python importing numpy {t_py:.2f} s; ROS alone {t_ros - t_py:.2f} s of the {0.5 * t_core:.2f} s over the "
-                  f"core the goal allows the graph (it takes {t_graph - t_core:.2f} s)")]
+            ("  a process of ROS alone: rclpy and the messages imported, the graph's 6 nodes made (bare) and gone",
+             t_ros, "s", f"python importing numpy {t_py:.2f} s; ROS alone at least {t_ros - t_py:.2f} s of the "
+                         f"{0.5 * t_core:.2f} s over the core the goal allows the graph (it takes {t_graph - t_core:.2f} s)")]
     if all(c is not None for c in cold):
         rows.append(("mems-ilc run D, graph: process start to ilc/start (cold start, bytecode compiled)", min(cold),
                      "s", f"worst {max(cold):.2f} s {_goal(min(cold) < 1.0, '< 1 s')}"))
