@@ -415,8 +415,8 @@ def run_node(node_cls, args=None) -> int:
             end = time.monotonic() + budget
             code = _safe_stop(node, budget) or code
             _flush(node, max(0.0, end - time.monotonic()))
-            if stop.why:  # after the safe stop and the flush: a process's first log call takes 0.03-0.3 s
-                node.get_logger().info(f"stopping: {stop.why}")  # (rclpy's caller lookup scans every module)
+            if stop.why:  # after the safe stop and the flush: a plain node's first log call (rclpy's logger,
+                node.get_logger().info(f"stopping: {stop.why}")  # not NodeLogger) takes 0.03-0.3 s
             node.destroy_node()
         rclpy.try_shutdown()
     return code
