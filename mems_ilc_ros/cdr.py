@@ -273,11 +273,17 @@ class _Reader:
         self.off += 8 * n
         return a if self.e == "<" else a.astype(float)
 
-    def done(self, msg, strict: bool):
-        spare = self.end - self.off
-        if strict and spare > 3:  # up to 3 bytes pad a message to 4 (what rosbags allows)
-            raise CdrError(f"{spare} bytes after the message's last field")
-        return msg
+    def done(self, msg):
+        """(msg, the bytes after its last field)."""
+        return msg, self.end - self.off
+
+
+def checked(decoded, strict: bool):
+    """The message of a (message, spare bytes) pair; with strict, CdrError for more than 3 spare bytes."""
+    msg, spare = decoded
+    if strict and spare > 3:  # up to 3 bytes pad a message to 4 (what rosbags allows)
+        raise CdrError(f"{spare} bytes after the message's last field")
+    return msg
 
 
 # per count of strings, the last sequence read (bytes, strings): a measurement's names are the same every
@@ -285,19 +291,19 @@ class _Reader:
 _READ_BLOCKS = {}
 
 
-def decode_header(data, strict: bool = False) -> Header:
+def header_spare(data):
+    """(Header, bytes after its last field): decode_header without the strict check."""
     r = _Reader(data)
-    return r.done(Header(r.stamp(), r.string("frame_id")), strict)
+    return r.done(Header(r.stamp(), r.string("frame_id")))
 
 
-def decode_joint_state(data, strict: bool = False) -> JointState:
+def joint_state_spare(data):
     r = _Reader(data)
     head = Header(r.stamp(), r.string("frame_id"))
-    return r.done(JointState(head, r.strings("name"), r.f64s("position"), r.f64s("velocity"), r.f64s("effort")),
-                  strict)
+    return r.done(JointState(head, r.strings("name"), r.f64s("position"), r.f64s("velocity"), r.f64s("effort")))
 
 
-def decode_float64_multi_array(data, strict: bool = False) -> Float64MultiArray:
+def float64_multi_array_spare(data):
     r = _Reader(data)
     n = r.u32("layout.dim")
     if n > MAX_DIMS:
@@ -312,4 +318,16 @@ def decode_float64_multi_array(data, strict: bool = False) -> Float64MultiArray:
         r.off += 8
         dims.append(MultiArrayDimension(label, size, stride))
     offset = r.u32("layout.data_offset")
-    return r.done(Float64MultiArray(MultiArrayLayout(dims, offset), r.f64s("data")), strict)
+    return r.done(Float64MultiArray(MultiArrayLayout(dims, offset), r.f64s("data")))
+
+
+def decode_header(data, strict: bool = False) -> Header:
+    return checked(header_spare(data), strict)
+
+
+def decode_joint_state(data, strict: bool = False) -> JointState:
+    return checked(joint_state_spare(data), strict)
+
+
+def decode_float64_multi_array(data, strict: bool = False) -> Float64MultiArray:
+    return checked(float64_multi_array_spare(data), strict)

@@ -266,8 +266,8 @@ class TrialRecorder(ExperimentNode):
         self._writer.write(self._connection(name, rel, cls), t_ns, raw)
         self.counts[name] += 1
         self._dirty = True
-        if rel in LEDGER_TOPICS:
-            self.ledger.add(rel, msg)
+        if rel in LEDGER_TOPICS:  # the bytes of a RAW_TYPES message: wire's parse of the same bytes by another reader
+            self.ledger.add(rel, raw if cls in wire.RAW_TYPES else msg)
         return True
 
     def _connection(self, name, rel, cls):

@@ -214,19 +214,21 @@ class AuthFailure(WireError):
 
 # the types whose CDR bytes cdr.py writes and reads: a camera frame's trigger, measurement and exposure,
 # and every series; the builders below give their bytes with raw=True, for a publisher to send as they are
-RAW_TYPES = {Header: cdr.decode_header, JointState: cdr.decode_joint_state,
-             Float64MultiArray: cdr.decode_float64_multi_array}
+RAW_TYPES = {Header: cdr.header_spare, JointState: cdr.joint_state_spare,
+             Float64MultiArray: cdr.float64_multi_array_spare}  # each: (message, bytes after its last field)
 _BYTES = (bytes, bytearray, memoryview)
 
 
 def decode(cls, data, strict: bool = False):
     """The message of type cls in CDR bytes data (a raw subscription's): for RAW_TYPES cdr.py's decoded
     message (strict: refusing spare bytes after it, as rosbags does), else rclpy's. WireError for bytes
-    that are no message of the type."""
+    that are no message of the type. A RAW_TYPES message of bytes is kept as the parses below keep
+    theirs, for the next reader of the same bytes (the recorder's strict check, a parse): read it, do not
+    change it."""
     read = RAW_TYPES.get(cls)
     if read is not None:
         try:
-            return read(data, strict)
+            return cdr.checked(_decoded(read, data) if type(data) is bytes else read(data), strict)
         except cdr.CdrError as exc:
             raise WireError(f"bytes that do not decode as {ros_type_name(cls)}: {exc}") from None
     try:
@@ -256,6 +258,39 @@ def _split_mac(text: str):
 def _check_tag(key, tag_hex, what, *parts):
     if key is not None and not auth.verify(key, tag_hex, *parts):
         raise AuthFailure(f"{what}: {'no' if not tag_hex else 'wrong'} tag (not from a node of this run)")
+
+
+# In one process (the graph's) the same bytes reach every reader of a topic: the estimator, the ILC and the
+# recorder each parse every frame's measurement, and two or three nodes each series. Bytes decoded, or
+# parsed under a key, give the same result every time, so the last few bytes are kept with their result,
+# whose arrays no reader can write (each parse's reader gets its own meta dict). Only bytes are kept (a raw
+# subscription's message, not a message object, which its holder may change), and what fails is not kept:
+# it fails again.
+_KEPT = 8  # a message's readers take it one after the other
+_parsed, _decodes = {}, {}
+
+
+def _kept(memo: dict, k, make):
+    got = memo.get(k)
+    if got is None:
+        got = make()
+        if len(memo) >= _KEPT:
+            memo.clear()
+        memo[k] = got
+    return got
+
+
+def _decoded(read, data: bytes):
+    """read(data): (message, spare bytes), kept."""
+    return _kept(_decodes, (read, data), lambda: read(data))
+
+
+def _memoized(parse):
+    def parse_bytes(msg, key):
+        if type(msg) is not bytes:
+            return parse(msg, key)
+        return _kept(_parsed, (parse, key, msg), lambda: parse(msg, key))
+    return parse_bytes
 
 
 def encode_meta(meta: dict) -> str:
@@ -338,6 +373,12 @@ def series_msg(meta: dict, values: np.ndarray, scale: float = 1.0, key: bytes | 
 def parse_series(msg, scale: float = 1.0, key: bytes | None = None):
     """(meta, values (n, K)) with values divided by scale, of a Float64MultiArray or its CDR bytes;
     WireError on a malformed layout, AuthFailure when key is given and the tag is missing or wrong."""
+    meta, values = _parse_series(msg, key)
+    return dict(meta), (values / scale if scale != 1.0 else values)
+
+
+def _series(msg, key):
+    """parse_series's (meta, values) in the message's own units; values not writeable."""
     msg = _message(msg, Float64MultiArray)
     dims = msg.layout.dim
     if len(dims) != 3 or dims[1].label != "stage" or dims[2].label != "sample" or dims[0].size != 1:
@@ -349,9 +390,11 @@ def parse_series(msg, scale: float = 1.0, key: bytes | None = None):
     label, tag_hex = _split_mac(dims[0].label)
     _check_tag(key, tag_hex, "series", label, f"{n}x{k}", data.tobytes())
     values = data.reshape(n, k)
-    if scale != 1.0:
-        values = values / scale
+    values.flags.writeable = False
     return decode_meta(label), values
+
+
+_parse_series = _memoized(_series)
 
 
 def exposure_frames(meta: dict, x, frames_per_trial: int | None = None) -> int:
@@ -419,7 +462,12 @@ def measurement_msg(meta: dict, t_ns: int, x_um, score, key: bytes | None = None
 
 def parse_measurement(msg, key: bytes | None = None):
     """(meta, t_ns, x_um (n,) NaN where rejected, score (n,)) of a JointState or its CDR bytes;
-    AuthFailure as parse_series."""
+    AuthFailure as parse_series. The arrays are not writeable."""
+    meta, t_ns, x, score = _parse_measurement(msg, key)
+    return dict(meta), t_ns, x, score
+
+
+def _measurement(msg, key):
     msg = _message(msg, JointState)
     x = np.frombuffer(msg.position, dtype=float) if len(msg.position) else np.zeros(0)
     score = np.frombuffer(msg.effort, dtype=float) if len(msg.effort) else np.zeros(0)
@@ -428,7 +476,13 @@ def parse_measurement(msg, key: bytes | None = None):
     text, tag_hex = _split_mac(msg.header.frame_id)
     t_ns = stamp_ns(msg.header.stamp)
     _check_tag(key, tag_hex, "measurement", text, str(t_ns), x.tobytes(), score.tobytes())
-    return decode_meta(text), t_ns, x / UM, score
+    x = x / UM
+    x.flags.writeable = False
+    score.flags.writeable = False
+    return decode_meta(text), t_ns, x, score
+
+
+_parse_measurement = _memoized(_measurement)
 
 
 def trigger_msg(meta: dict, t_ns: int, key: bytes | None = None, raw: bool = False):

@@ -147,3 +147,44 @@ def test_a_tick_s_exposures_go_as_runs_of_consecutive_frames_of_one_shape():
                     ({"frame": "8", "frames": "2"}, runs[0][2]), ({"frame": "-1", "frames": "1"}, a)):
         with pytest.raises(wire.WireError):
             wire.exposure_frames(meta, x, frames_per_trial=9)
+
+
+def test_the_same_bytes_are_decoded_and_parsed_once_for_every_reader_and_never_trusted_under_another_key(
+        monkeypatch):
+    """The graph's readers of a topic get the same bytes (the estimator, the ILC and the recorder each a frame's
+    measurement): wire keeps the last few decodes and parses of bytes. Each reader gets its own meta and
+    arrays nobody can write; a parse under another key, or of bytes one bit apart, is its own."""
+    reads = []
+    real = wire.RAW_TYPES[wire.JointState]
+    monkeypatch.setitem(wire.RAW_TYPES, wire.JointState, lambda data: reads.append(1) or real(data))
+    raw = wire.measurement_msg({"run": 1, "trial": 2, "frame": 3}, 5, [1.5], [0.9], key=KEY, raw=True)
+    assert wire.decode(wire.JointState, bytes(raw), strict=True).position.tolist() == [1.5e-6]  # the recorder's check
+    first = wire.parse_measurement(bytes(raw), key=KEY)     # copies of the bytes, as each subscription gets
+    second = wire.parse_measurement(bytes(raw), key=KEY)
+    assert len(reads) == 1  # decoded once for the check and both parses
+    assert first[0] == second[0] == {"run": "1", "trial": "2", "frame": "3"} and first[0] is not second[0]
+    first[0]["frame"] = "9"  # a reader changing its meta changes nobody else's
+    assert wire.parse_measurement(bytes(raw), key=KEY)[0]["frame"] == "3"
+    for a in first[2:]:
+        with pytest.raises(ValueError):
+            a[0] = 0.0  # the arrays are shared: no reader can write them
+    assert first[2].tolist() == [1.5]
+    with pytest.raises(wire.AuthFailure):
+        wire.parse_measurement(bytes(raw), key=bytes(32))  # parsed under the run's key: refused under another
+    with pytest.raises(wire.AuthFailure):
+        wire.parse_measurement(bytes(raw), key=bytes(32))  # and again: a failure is not kept
+    flipped = bytearray(raw)
+    flipped[-1] ^= 0x01  # the last score's lowest bit
+    with pytest.raises(wire.AuthFailure, match="wrong tag"):
+        wire.parse_measurement(bytes(flipped), key=KEY)
+    # the strict check of a decode kept from a lenient one: 4 spare bytes still refused, and a lenient decode
+    # after a refused strict one still reads the message
+    spare = bytes(raw) + bytes(4)
+    assert wire.decode(wire.JointState, spare).position.tolist() == [1.5e-6]
+    with pytest.raises(wire.WireError, match="4 bytes after"):
+        wire.decode(wire.JointState, spare, strict=True)
+    assert wire.parse_measurement(spare, key=KEY)[2].tolist() == [1.5]
+    # a series: kept in its own units, each scale applied per reader
+    s = bytes(wire.series_msg({"run": 1, "trial": 2}, np.array([[2e-6, 4e-6]]), key=KEY, raw=True))
+    assert wire.parse_series(s, wire.UM, key=KEY)[1].tolist() == [[2.0, 4.0]]
+    assert wire.parse_series(s, key=KEY)[1].tolist() == [[2e-6, 4e-6]]
