@@ -264,9 +264,11 @@ def _check_tag(key, tag_hex, what, *parts):
 # recorder each parse every frame's measurement, and two or three nodes each series. Bytes decoded, or
 # parsed under a key, give the same result every time, so the last few bytes are kept with their result,
 # whose arrays no reader can write (each parse's reader gets its own meta dict). Only bytes are kept (a raw
-# subscription's message, not a message object, which its holder may change), and what fails is not kept:
-# it fails again.
+# subscription's message, not a message object, which its holder may change), up to KEPT_BYTES (a frame's
+# messages are a few hundred bytes; a long trial's series of many stages, hundreds of MB, would be held
+# after its readers are done), and what fails is not kept: it fails again.
 _KEPT = 8  # a message's readers take it one after the other
+KEPT_BYTES = 1 << 20
 _parsed, _decodes = {}, {}
 
 
@@ -282,12 +284,12 @@ def _kept(memo: dict, k, make):
 
 def _decoded(read, data: bytes):
     """read(data): (message, spare bytes), kept."""
-    return _kept(_decodes, (read, data), lambda: read(data))
+    return _kept(_decodes, (read, data), lambda: read(data)) if len(data) <= KEPT_BYTES else read(data)
 
 
 def _memoized(parse):
     def parse_bytes(msg, key):
-        if type(msg) is not bytes:
+        if type(msg) is not bytes or len(msg) > KEPT_BYTES:
             return parse(msg, key)
         return _kept(_parsed, (parse, key, msg), lambda: parse(msg, key))
     return parse_bytes

@@ -188,3 +188,20 @@ def test_the_same_bytes_are_decoded_and_parsed_once_for_every_reader_and_never_t
     s = bytes(wire.series_msg({"run": 1, "trial": 2}, np.array([[2e-6, 4e-6]]), key=KEY, raw=True))
     assert wire.parse_series(s, wire.UM, key=KEY)[1].tolist() == [[2.0, 4.0]]
     assert wire.parse_series(s, key=KEY)[1].tolist() == [[2e-6, 4e-6]]
+
+
+def test_bytes_beyond_the_kept_size_are_parsed_each_time_and_never_held(monkeypatch):
+    """A long trial's series of many stages (1.2 GB for 256 stages over 600 s at 1 kHz) is not held after its
+    readers are done: only messages up to wire.KEPT_BYTES are kept."""
+    monkeypatch.setattr(wire, "KEPT_BYTES", 200)
+    reads = []
+    real = wire.RAW_TYPES[wire.Float64MultiArray]
+    monkeypatch.setitem(wire.RAW_TYPES, wire.Float64MultiArray, lambda data: reads.append(len(data)) or real(data))
+    small = bytes(wire.series_msg({"run": 1}, np.ones((1, 2)), key=KEY, raw=True))
+    big = bytes(wire.series_msg({"run": 1}, np.ones((1, 40)), key=KEY, raw=True))
+    assert len(small) <= 200 < len(big)
+    for _ in range(3):
+        wire.parse_series(small, key=KEY)
+        assert wire.parse_series(big, key=KEY)[1].shape == (1, 40)
+    assert reads.count(len(small)) == 1 and reads.count(len(big)) == 3
+    assert not any(big in k for memo in (wire._parsed, wire._decodes) for k in memo)
