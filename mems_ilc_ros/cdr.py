@@ -271,7 +271,11 @@ class _Reader:
             self._need(8 * n, what)
         a = np.frombuffer(self.buf, _F64[self.e], n, self.off)
         self.off += 8 * n
-        return a if self.e == "<" else a.astype(float)
+        if self.e == "<":
+            return a  # over the bytes: not writeable
+        a = a.astype(float)
+        a.flags.writeable = False  # as the little-endian array: a decoded message is read, not changed
+        return a
 
     def done(self, msg):
         """(msg, the bytes after its last field)."""

@@ -248,8 +248,8 @@ class TrialRecorder(ExperimentNode):
         """Write one message; returns False for bytes that are no message of the topic's type (every reader
         of the bag would fail on them) and for a copy of a trial's metrics already in the bag."""
         try:
-            if cls in wire.RAW_TYPES:  # cdr.py's reading, strict as the bag's readers are
-                msg = wire.decode(cls, raw, strict=True)
+            if cls in wire.RAW_TYPES:  # cdr.py's reading, strict as the bag's readers are (the ledger parses the bytes)
+                msg = wire.check_decodes(cls, raw)
             else:  # the bag's readers' own reading (rosbags): its message has the fields the ledger reads
                 msg = self._typestore.deserialize_cdr(bytes(raw), ros_type_name(cls))
             v = wire.status_values(msg) if rel == "ilc/metrics" else None

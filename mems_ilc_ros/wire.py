@@ -222,19 +222,30 @@ _BYTES = (bytes, bytearray, memoryview)
 def decode(cls, data, strict: bool = False):
     """The message of type cls in CDR bytes data (a raw subscription's): for RAW_TYPES cdr.py's decoded
     message (strict: refusing spare bytes after it, as rosbags does), else rclpy's. WireError for bytes
-    that are no message of the type. A RAW_TYPES message of bytes is kept as the parses below keep
-    theirs, for the next reader of the same bytes (the recorder's strict check, a parse): read it, do not
-    change it."""
+    that are no message of the type."""
     read = RAW_TYPES.get(cls)
     if read is not None:
-        try:
-            return cdr.checked(_decoded(read, data) if type(data) is bytes else read(data), strict)
-        except cdr.CdrError as exc:
-            raise WireError(f"bytes that do not decode as {ros_type_name(cls)}: {exc}") from None
+        return _raw(cls, lambda: read(data), strict)
     try:
         return deserialize_message(bytes(data), cls)
     except Exception as exc:  # noqa: BLE001 - bytes from any peer: rclpy's errors name no one type
         raise WireError(f"bytes that do not decode as {ros_type_name(cls)}: {exc}") from None
+
+
+def _raw(cls, make, strict: bool):
+    """The message of make()'s (message, spare bytes); WireError as decode."""
+    try:
+        return cdr.checked(make(), strict)
+    except cdr.CdrError as exc:
+        raise WireError(f"bytes that do not decode as {ros_type_name(cls)}: {exc}") from None
+
+
+def check_decodes(cls, data: bytes) -> None:
+    """decode(cls, data, strict=True) without the message: WireError for bytes that are no message of a
+    RAW_TYPES type, or hold more than 3 bytes after it. The decode is kept for the parses of the same
+    bytes (below): the recorder checks what the other nodes parse."""
+    read = RAW_TYPES[cls]
+    _raw(cls, lambda: _decoded(read, data) if type(data) is bytes else read(data), True)
 
 
 def ros_type_name(cls) -> str:
@@ -243,7 +254,11 @@ def ros_type_name(cls) -> str:
 
 
 def _message(msg, cls):
-    """msg itself, or the message its CDR bytes hold."""
+    """msg itself, or the message its CDR bytes hold (for the parses below, which only read it: the message
+    of bytes is kept for their next reader)."""
+    if type(msg) is bytes:
+        read = RAW_TYPES[cls]
+        return _raw(cls, lambda: _decoded(read, msg), False)
     return decode(cls, msg) if isinstance(msg, _BYTES) else msg
 
 
@@ -263,10 +278,12 @@ def _check_tag(key, tag_hex, what, *parts):
 # In one process (the graph's) the same bytes reach every reader of a topic: the estimator, the ILC and the
 # recorder each parse every frame's measurement, and two or three nodes each series. Bytes decoded, or
 # parsed under a key, give the same result every time, so the last few bytes are kept with their result,
-# whose arrays no reader can write (each parse's reader gets its own meta dict). Only bytes are kept (a raw
-# subscription's message, not a message object, which its holder may change), up to KEPT_BYTES (a frame's
-# messages are a few hundred bytes; a long trial's series of many stages, hundreds of MB, would be held
-# after its readers are done), and what fails is not kept: it fails again.
+# whose arrays no reader can write (unless it asks for another scale: its own array; each reader gets its
+# own meta dict, and a decoded message never leaves this module). Only bytes are kept (a raw subscription's
+# message, not a message object, which its holder may change), up to KEPT_BYTES each (a frame's messages
+# are 0.2 KB for one stage, 1.9 KB for 64; a long trial's series of many stages, hundreds of MB, would be
+# held after its readers are done): at most about 24 MB in all, the kept parses holding the bytes of their
+# own keys and of the decode they read. What fails is not kept: it fails again.
 _KEPT = 8  # a message's readers take it one after the other
 KEPT_BYTES = 1 << 20
 _parsed, _decodes = {}, {}
@@ -289,7 +306,7 @@ def _decoded(read, data: bytes):
 
 def _memoized(parse):
     def parse_bytes(msg, key):
-        if type(msg) is not bytes or len(msg) > KEPT_BYTES:
+        if type(msg) is not bytes or len(msg) > KEPT_BYTES or not (key is None or type(key) is bytes):
             return parse(msg, key)
         return _kept(_parsed, (parse, key, msg), lambda: parse(msg, key))
     return parse_bytes

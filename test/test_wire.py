@@ -154,36 +154,44 @@ def test_the_same_bytes_are_decoded_and_parsed_once_for_every_reader_and_never_t
     """The graph's readers of a topic get the same bytes (the estimator, the ILC and the recorder each a frame's
     measurement): wire keeps the last few decodes and parses of bytes. Each reader gets its own meta and
     arrays nobody can write; a parse under another key, or of bytes one bit apart, is its own."""
+    wire._parsed.clear(), wire._decodes.clear()  # another test's parse of the same bytes would count here
     reads = []
     real = wire.RAW_TYPES[wire.JointState]
     monkeypatch.setitem(wire.RAW_TYPES, wire.JointState, lambda data: reads.append(1) or real(data))
     raw = wire.measurement_msg({"run": 1, "trial": 2, "frame": 3}, 5, [1.5], [0.9], key=KEY, raw=True)
-    assert wire.decode(wire.JointState, bytes(raw), strict=True).position.tolist() == [1.5e-6]  # the recorder's check
+    wire.check_decodes(wire.JointState, bytes(raw))         # the recorder's strict check
     first = wire.parse_measurement(bytes(raw), key=KEY)     # copies of the bytes, as each subscription gets
     second = wire.parse_measurement(bytes(raw), key=KEY)
     assert len(reads) == 1  # decoded once for the check and both parses
     assert first[0] == second[0] == {"run": "1", "trial": "2", "frame": "3"} and first[0] is not second[0]
     first[0]["frame"] = "9"  # a reader changing its meta changes nobody else's
     assert wire.parse_measurement(bytes(raw), key=KEY)[0]["frame"] == "3"
-    for a in first[2:]:
-        with pytest.raises(ValueError):
-            a[0] = 0.0  # the arrays are shared: no reader can write them
+    with pytest.raises(ValueError):
+        first[2][0] = 0.0  # the positions are shared: no reader can write them
     assert first[2].tolist() == [1.5]
+    # decode() hands out a message of its own (a caller may change it): never the kept one
+    mine = wire.decode(wire.JointState, bytes(raw))
+    mine.header.frame_id = "run=9"
+    assert wire.decode(wire.JointState, bytes(raw)).header.frame_id.startswith("run=1 ") and len(reads) == 3
     with pytest.raises(wire.AuthFailure):
         wire.parse_measurement(bytes(raw), key=bytes(32))  # parsed under the run's key: refused under another
     with pytest.raises(wire.AuthFailure):
         wire.parse_measurement(bytes(raw), key=bytes(32))  # and again: a failure is not kept
+    assert wire.parse_measurement(bytes(raw), key=bytearray(KEY))[2].tolist() == [1.5]  # a key of any bytes type
     flipped = bytearray(raw)
-    flipped[-1] ^= 0x01  # the last score's lowest bit
+    flipped[-8] ^= 0x01  # the lowest bit of the last score (little-endian: its first byte)
     with pytest.raises(wire.AuthFailure, match="wrong tag"):
         wire.parse_measurement(bytes(flipped), key=KEY)
-    # the strict check of a decode kept from a lenient one: 4 spare bytes still refused, and a lenient decode
-    # after a refused strict one still reads the message
+    # the strict check of a decode kept from a lenient one: 4 spare bytes still refused, and a lenient parse
+    # after a refused check still reads the message
     spare = bytes(raw) + bytes(4)
-    assert wire.decode(wire.JointState, spare).position.tolist() == [1.5e-6]
-    with pytest.raises(wire.WireError, match="4 bytes after"):
-        wire.decode(wire.JointState, spare, strict=True)
     assert wire.parse_measurement(spare, key=KEY)[2].tolist() == [1.5]
+    with pytest.raises(wire.WireError, match="4 bytes after"):
+        wire.check_decodes(wire.JointState, spare)
+    with pytest.raises(wire.WireError, match="5 bytes after"):
+        wire.check_decodes(wire.JointState, bytes(raw) + bytes(5))
+    assert wire.parse_measurement(bytes(raw) + bytes(5), key=KEY)[2].tolist() == [1.5]
+    wire.check_decodes(wire.JointState, bytes(raw) + bytes(3))  # up to 3: padding, as rosbags takes it
     # a series: kept in its own units, each scale applied per reader
     s = bytes(wire.series_msg({"run": 1, "trial": 2}, np.array([[2e-6, 4e-6]]), key=KEY, raw=True))
     assert wire.parse_series(s, wire.UM, key=KEY)[1].tolist() == [[2.0, 4.0]]
@@ -194,6 +202,7 @@ def test_bytes_beyond_the_kept_size_are_parsed_each_time_and_never_held(monkeypa
     """A long trial's series of many stages (1.2 GB for 256 stages over 600 s at 1 kHz) is not held after its
     readers are done: only messages up to wire.KEPT_BYTES are kept."""
     monkeypatch.setattr(wire, "KEPT_BYTES", 200)
+    wire._parsed.clear(), wire._decodes.clear()
     reads = []
     real = wire.RAW_TYPES[wire.Float64MultiArray]
     monkeypatch.setitem(wire.RAW_TYPES, wire.Float64MultiArray, lambda data: reads.append(len(data)) or real(data))
