@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import os
 import shutil
@@ -175,12 +176,20 @@ def _execute(runner, rec: RunRecord) -> tuple[dict, int, str]:
 
 def _run_one(config: str, seed: int | None, backend: str, processes: bool, out: str, progress=None,
              domain_id: int | None = None, record: bool | None = None, network: bool = False,
-             live_port: int | None = None):
-    """One run into the new directory `out`: (summary, exit code, the line to show when it failed)."""
+             live_port: int | None = None, last: bool = False):
+    """One run into the new directory `out`: (summary, exit code, the line to show when it failed).
+
+    last: the process's only run (`mems-ilc run`). What its imports made is then frozen out of the garbage
+    collector's sight (gc.freeze: never garbage, and the process ends after the run): exit_process's
+    collection, which destroys a node left in a cycle, looks at the run's objects alone (D's graph: 10
+    ms, against 25 ms over every object)."""
     params = load_experiment(config, {"seed": seed} if seed is not None else None)
     rec = RunRecord(out, config, seed)
     rec.create(params)
-    return _execute(_runner(params, backend, processes, out, progress, domain_id, record, network, live_port), rec)
+    runner = _runner(params, backend, processes, out, progress, domain_id, record, network, live_port)
+    if last:
+        gc.freeze()
+    return _execute(runner, rec)
 
 
 def _job(args):
@@ -203,7 +212,7 @@ def cmd_run(ns) -> int:
     try:
         summary, code, line = _run_one(ns.config, ns.seed, ns.backend, ns.processes, ns.out, progress,
                                        record=False if ns.no_record else None, network=ns.network,
-                                       live_port=ns.live)
+                                       live_port=ns.live, last=True)
     except FileExistsError:
         raise ValueError(f"{ns.out} exists: choose a new --out directory (a run directory is never reused)") from None
     except OSError as exc:

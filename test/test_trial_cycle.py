@@ -327,10 +327,12 @@ def test_a_core_run_of_the_command_line_loads_no_rclpy(tmp_path):
     import subprocess
     from mems_ilc_ros.paper import config_dir
     cfg = os.path.join(config_dir(), "paper_d_sine4hz_kf_beta.yaml")
-    code = ("import sys; from mems_ilc_ros import cli; "
+    code = ("import gc, sys; from mems_ilc_ros import cli; "
             f"code = cli.main(['run', {cfg!r}, '--out', {str(tmp_path / 'run')!r}, '--backend', 'core']); "
             "ros = sorted({m.split('.')[0] for m in sys.modules} & {'rclpy', 'rosidl_parser', 'diagnostic_msgs', "
-            "'sensor_msgs', 'std_msgs'}); print(ros); sys.exit(code or (1 if ros else 0))")
+            "'sensor_msgs', 'std_msgs'}); print(ros, gc.get_freeze_count()); sys.exit(code or (1 if ros else 0))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
     assert (tmp_path / "run" / "summary.json").exists()
+    # the one run of the process: its imports' objects left out of the exit's garbage collection
+    assert int(res.stdout.split()[-1]) > 10000, res.stdout
