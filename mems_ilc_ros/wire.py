@@ -244,6 +244,8 @@ def check_decodes(cls, data: bytes) -> None:
     """decode(cls, data, strict=True) without the message: WireError for bytes that are no message of a
     RAW_TYPES type, or hold more than 3 bytes after it. The decode is kept for the parses of the same
     bytes (below): the recorder checks what the other nodes parse."""
+    if (cls, data) in _own:  # bytes a writer of this process made: cdr.py's message of cls, no byte after it
+        return
     read = RAW_TYPES[cls]
     _raw(cls, lambda: _decoded(read, data) if type(data) is bytes else read(data), True)
 
@@ -277,26 +279,41 @@ def _check_tag(key, tag_hex, what, *parts):
 
 # In one process (the graph's) the same bytes reach every reader of a topic: the estimator, the ILC and the
 # recorder each parse every frame's measurement, and two or three nodes each series. Bytes decoded, or
-# parsed under a key, give the same result every time, so the last few bytes are kept with their result,
+# parsed under a key, give the same result every time, so the last bytes are kept with their result,
 # whose arrays no reader can write (unless it asks for another scale: its own array; each reader gets its
-# own meta dict, and a decoded message never leaves this module). Only bytes are kept (a raw subscription's
-# message, not a message object, which its holder may change), up to KEPT_BYTES each (a frame's messages
-# are 0.2 KB for one stage, 1.9 KB for 64; a long trial's series of many stages, hundreds of MB, would be
-# held after its readers are done): at most about 24 MB in all, the kept parses holding the bytes of their
-# own keys and of the decode they read. What fails is not kept: it fails again.
-_KEPT = 8  # a message's readers take it one after the other
-KEPT_BYTES = 1 << 20
-_parsed, _decodes = {}, {}
+# own meta dict, and a decoded message never leaves this module); a writer keeps the parse of its own
+# bytes (_seed). Only bytes are kept (a raw subscription's message, not a message object, which its holder
+# may change), up to KEPT_BYTES each (a frame's messages are 0.2 KB for one stage, 1.9 KB for 64; a long
+# trial's series of many stages, hundreds of MB, would be held after its readers are done), the last
+# _KEPT of each kind (a tick's frames are all measured, and sent, before the first is read): at most
+# about 48 MB in all, a kept parse holding the bytes of its own key and of the decode it read. What fails
+# is not kept: it fails again.
+_KEPT = 64
+KEPT_BYTES = 1 << 18
+_parsed, _decodes, _own = {}, {}, {}
+
+
+def _keep(memo: dict, k, v):
+    if len(memo) >= _KEPT:
+        del memo[next(iter(memo))]  # the oldest
+    memo[k] = v
+    return v
 
 
 def _kept(memo: dict, k, make):
     got = memo.get(k)
-    if got is None:
-        got = make()
-        if len(memo) >= _KEPT:
-            memo.clear()
-        memo[k] = got
-    return got
+    return _keep(memo, k, make()) if got is None else got
+
+
+def _seed(parse, key, data: bytes, result, cls) -> bytes:
+    """data, with what parse(data, key) gives kept for its readers in this process: a writer's own bytes
+    (raw=True) of a message of type cls, whose parse it knows without decoding them or checking their tag
+    (it made both), the same result, bit for bit (tested against the parse of the bytes); and that they
+    are cdr.py's bytes of a cls message, for check_decodes."""
+    if type(key) is bytes and len(data) <= KEPT_BYTES:
+        _keep(_parsed, (parse, key, data), result())
+        _keep(_own, (cls, data), True)
+    return data
 
 
 def _decoded(read, data: bytes):
@@ -381,7 +398,8 @@ def series_msg(meta: dict, values: np.ndarray, scale: float = 1.0, key: bytes | 
         label += f" {MAC}={auth.tag(key, label, f'{n}x{k}', data)}"
     dims = ((label, 1, n * k), ("stage", n, k), ("sample", k, 1))
     if raw:
-        return cdr.float64_multi_array(dims, data)
+        return _seed(_series, key, cdr.float64_multi_array(dims, data), lambda: _series_of(label, n, k, data),
+                     Float64MultiArray)
     msg = Float64MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=a, size=b, stride=c) for a, b, c in dims]
     msg.layout.data_offset = 0
@@ -411,6 +429,13 @@ def _series(msg, key):
     values = data.reshape(n, k)
     values.flags.writeable = False
     return decode_meta(label), values
+
+
+def _series_of(label: str, n: int, k: int, data: bytes):
+    """_series's result for the bytes series_msg made of label (tagged), n x k values and their bytes."""
+    values = (np.frombuffer(data, dtype=float) if data else np.zeros(0)).reshape(n, k)
+    values.flags.writeable = False
+    return decode_meta(_split_mac(label)[0]), values
 
 
 _parse_series = _memoized(_series)
@@ -469,7 +494,10 @@ def measurement_msg(meta: dict, t_ns: int, x_um, score, key: bytes | None = None
         text += f" {MAC}={auth.tag(key, text, str(int(t_ns)), pos, eff)}"
     names = [f"stage{i}" for i in range(len(x_um))]
     if raw:
-        return cdr.joint_state(t_ns, text, names, pos, b"", eff)
+        data = cdr.joint_state(t_ns, text, names, pos, b"", eff)
+        if len(names) * 8 != len(pos) or len(eff) != len(pos):  # what the parse refuses: nothing kept
+            return data
+        return _seed(_measurement, key, data, lambda: _measurement_of(text, int(t_ns), pos, eff), JointState)
     msg = JointState()
     set_stamp(msg.header.stamp, t_ns)
     msg.header.frame_id = text
@@ -501,6 +529,16 @@ def _measurement(msg, key):
     return decode_meta(text), t_ns, x, score
 
 
+def _measurement_of(text: str, t_ns: int, pos: bytes, eff: bytes):
+    """_measurement's result for the bytes measurement_msg made of text (tagged), t_ns, and the positions'
+    and scores' bytes."""
+    x = (np.frombuffer(pos, dtype=float) if pos else np.zeros(0)) / UM
+    score = np.frombuffer(eff, dtype=float) if eff else np.zeros(0)
+    x.flags.writeable = False
+    score.flags.writeable = False
+    return decode_meta(_split_mac(text)[0]), t_ns, x, score
+
+
 _parse_measurement = _memoized(_measurement)
 
 
@@ -511,7 +549,8 @@ def trigger_msg(meta: dict, t_ns: int, key: bytes | None = None, raw: bool = Fal
     if key is not None:
         text += f" {MAC}={auth.tag(key, text, str(int(t_ns)))}"
     if raw:
-        return cdr.header(t_ns, text)
+        return _seed(_trigger, key, cdr.header(t_ns, text), lambda: (decode_meta(_split_mac(text)[0]), int(t_ns)),
+                     Header)
     hdr = Header(frame_id=text)
     set_stamp(hdr.stamp, t_ns)
     return hdr
@@ -519,11 +558,19 @@ def trigger_msg(meta: dict, t_ns: int, key: bytes | None = None, raw: bool = Fal
 
 def parse_trigger(msg, key: bytes | None = None):
     """(meta, t_ns) of a camera trigger or its CDR bytes; AuthFailure as parse_series."""
+    meta, t_ns = _parse_trigger(msg, key)
+    return dict(meta), t_ns
+
+
+def _trigger(msg, key):
     msg = _message(msg, Header)
     text, tag_hex = _split_mac(msg.frame_id)
     t_ns = stamp_ns(msg.stamp)
     _check_tag(key, tag_hex, "camera trigger", text, str(t_ns))
     return decode_meta(text), t_ns
+
+
+_parse_trigger = _memoized(_trigger)
 
 
 def _status_parts(msg: DiagnosticStatus, kvs) -> list:

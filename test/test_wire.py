@@ -159,6 +159,7 @@ def test_the_same_bytes_are_decoded_and_parsed_once_for_every_reader_and_never_t
     real = wire.RAW_TYPES[wire.JointState]
     monkeypatch.setitem(wire.RAW_TYPES, wire.JointState, lambda data: reads.append(1) or real(data))
     raw = wire.measurement_msg({"run": 1, "trial": 2, "frame": 3}, 5, [1.5], [0.9], key=KEY, raw=True)
+    wire._parsed.clear(), wire._own.clear()  # what the writer kept (the test after the next): bytes from a peer
     wire.check_decodes(wire.JointState, bytes(raw))         # the recorder's strict check
     first = wire.parse_measurement(bytes(raw), key=KEY)     # copies of the bytes, as each subscription gets
     second = wire.parse_measurement(bytes(raw), key=KEY)
@@ -209,8 +210,70 @@ def test_bytes_beyond_the_kept_size_are_parsed_each_time_and_never_held(monkeypa
     small = bytes(wire.series_msg({"run": 1}, np.ones((1, 2)), key=KEY, raw=True))
     big = bytes(wire.series_msg({"run": 1}, np.ones((1, 40)), key=KEY, raw=True))
     assert len(small) <= 200 < len(big)
+    wire._parsed.clear(), wire._own.clear()  # the writer's own parse of small, kept (the next test)
     for _ in range(3):
         wire.parse_series(small, key=KEY)
         assert wire.parse_series(big, key=KEY)[1].shape == (1, 40)
     assert reads.count(len(small)) == 1 and reads.count(len(big)) == 3
     assert not any(big in k for memo in (wire._parsed, wire._decodes) for k in memo)
+
+
+def test_a_writers_own_bytes_are_kept_with_the_parse_they_give_bit_for_bit():
+    """measurement_msg and series_msg (raw, tagged) keep for their readers in the process what the parse of
+    their bytes gives, made from what they wrote: the same meta, stamp and arrays, bit for bit, as a
+    fresh parse (positions NaN, -0.0, tiny and huge, 0 to 64 stages, any meta, both scales)."""
+    rng = np.random.default_rng(7)
+    specials = np.array([np.nan, -0.0, 0.0, 5e-324, 1.7e308, -1.5, 1e-300])
+    for case in range(300):
+        n = int(rng.choice([0, 1, 2, 4, 64]))
+        x = rng.choice(specials, n) if case % 3 == 0 else rng.normal(0, 30, n)
+        score = rng.uniform(-1, 1, n)
+        meta = {} if case % 7 == 0 else {"run": int(rng.integers(1, 9)), "trial": case, "frame": int(rng.integers(21)),
+                                         "mac": "x" if case % 11 == 0 else "y", "k": "a=b"}
+        t_ns = int(rng.integers(-2 ** 40, 2 ** 40))
+        k = int(rng.integers(0, 50))
+        u = rng.normal(0, 3, (max(n, 1), k))
+        for make, parse in (
+                (lambda: wire.measurement_msg(meta, t_ns, x, score, key=KEY, raw=True),
+                 lambda b: wire.parse_measurement(b, key=KEY)),
+                (lambda: wire.series_msg(meta, u, wire.UM if case % 2 else 1.0, key=KEY, raw=True),
+                 lambda b: wire.parse_series(b, wire.UM if case % 2 else 1.0, key=KEY))):
+            wire._parsed.clear(), wire._decodes.clear()
+            data = make()
+            assert wire._parsed, "nothing kept"
+            kept = parse(bytes(data))
+            assert not wire._decodes, "the kept parse was not used"
+            wire._parsed.clear()
+            fresh = parse(bytes(data))
+            assert len(kept) == len(fresh) and kept[0] == fresh[0]
+            for a, b in zip(kept[1:], fresh[1:]):
+                if isinstance(a, np.ndarray):
+                    assert a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+                    assert a.flags.writeable == b.flags.writeable
+                else:
+                    assert a == b and type(a) is type(b)
+    # the recorder's strict check of a writer's own bytes decodes nothing; of the same bytes as another type
+    # (a peer's raw bytes on another topic) it decodes them, and refuses them
+    reads = []
+    real = wire.RAW_TYPES[wire.Header]
+    wire._decodes.clear()
+    data = wire.trigger_msg({"run": 1, "frame": 2}, 7, key=KEY, raw=True)
+    meas = wire.measurement_msg({"run": 1, "frame": 2}, 7, [1.0, 2.0], [0.5, 0.5], key=KEY, raw=True)
+    try:
+        wire.RAW_TYPES[wire.Header] = lambda b: reads.append(1) or real(b)
+        wire.check_decodes(wire.Header, bytes(data))
+        assert wire.parse_trigger(bytes(data), key=KEY) == ({"run": "1", "frame": "2"}, 7) and not reads
+        with pytest.raises(wire.WireError, match="after the message's last field"):
+            wire.check_decodes(wire.Header, bytes(meas))
+        assert reads
+    finally:
+        wire.RAW_TYPES[wire.Header] = real
+    # nothing kept without a key, for a measurement the parse refuses, or past the kept size
+    wire._parsed.clear()
+    wire.measurement_msg({"run": 1}, 5, [1.0], [0.9], raw=True)
+    wire.series_msg({"run": 1}, np.ones((1, 3)), raw=True)
+    bad = wire.measurement_msg({"run": 1}, 5, [1.0, 2.0], [0.9], key=KEY, raw=True)
+    with pytest.raises(wire.WireError, match="one score per stage"):
+        wire.parse_measurement(bad, key=KEY)
+    wire.series_msg({"run": 1}, np.ones((1, wire.KEPT_BYTES // 8)), key=KEY, raw=True)
+    assert not wire._parsed
