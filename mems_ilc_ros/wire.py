@@ -244,7 +244,7 @@ def check_decodes(cls, data: bytes) -> None:
     """decode(cls, data, strict=True) without the message: WireError for bytes that are no message of a
     RAW_TYPES type, or hold more than 3 bytes after it. The decode is kept for the parses of the same
     bytes (below): the recorder checks what the other nodes parse."""
-    if (cls, data) in _own:  # bytes a writer of this process made: cdr.py's message of cls, no byte after it
+    if type(data) is bytes and (cls, data) in _own:  # a writer of this process made them: cdr.py's cls, no byte after
         return
     read = RAW_TYPES[cls]
     _raw(cls, lambda: _decoded(read, data) if type(data) is bytes else read(data), True)
@@ -286,15 +286,15 @@ def _check_tag(key, tag_hex, what, *parts):
 # may change), up to KEPT_BYTES each (a frame's messages are 0.2 KB for one stage, 1.9 KB for 64; a long
 # trial's series of many stages, hundreds of MB, would be held after its readers are done), the last
 # _KEPT of each kind (a tick's frames are all measured, and sent, before the first is read): at most
-# about 48 MB in all, a kept parse holding the bytes of its own key and of the decode it read. What fails
-# is not kept: it fails again.
+# about 64 MB in all (a kept parse holds the bytes of its own key and of the decode it read or its writer's
+# copy, and the writers' bytes are kept apart). What fails is not kept: it fails again.
 _KEPT = 64
 KEPT_BYTES = 1 << 18
 _parsed, _decodes, _own = {}, {}, {}
 
 
 def _keep(memo: dict, k, v):
-    if len(memo) >= _KEPT:
+    if k not in memo and len(memo) >= _KEPT:
         del memo[next(iter(memo))]  # the oldest
     memo[k] = v
     return v
@@ -311,7 +311,11 @@ def _seed(parse, key, data: bytes, result, cls) -> bytes:
     (it made both), the same result, bit for bit (tested against the parse of the bytes); and that they
     are cdr.py's bytes of a cls message, for check_decodes."""
     if type(key) is bytes and len(data) <= KEPT_BYTES:
-        _keep(_parsed, (parse, key, data), result())
+        try:
+            got = result()
+        except WireError:  # a meta the parse refuses (say, a tab in a value): its readers refuse it, nothing kept
+            return data
+        _keep(_parsed, (parse, key, data), got)
         _keep(_own, (cls, data), True)
     return data
 
@@ -514,6 +518,11 @@ def parse_measurement(msg, key: bytes | None = None):
     return dict(meta), t_ns, x, score
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """a's values over bytes: not writeable, and no reader can make it so (an array that owns its data can)."""
+    return np.frombuffer(a.tobytes(), dtype=a.dtype).reshape(a.shape)
+
+
 def _measurement(msg, key):
     msg = _message(msg, JointState)
     x = np.frombuffer(msg.position, dtype=float) if len(msg.position) else np.zeros(0)
@@ -523,8 +532,7 @@ def _measurement(msg, key):
     text, tag_hex = _split_mac(msg.header.frame_id)
     t_ns = stamp_ns(msg.header.stamp)
     _check_tag(key, tag_hex, "measurement", text, str(t_ns), x.tobytes(), score.tobytes())
-    x = x / UM
-    x.flags.writeable = False
+    x = _frozen(x / UM)
     score.flags.writeable = False
     return decode_meta(text), t_ns, x, score
 
@@ -532,9 +540,8 @@ def _measurement(msg, key):
 def _measurement_of(text: str, t_ns: int, pos: bytes, eff: bytes):
     """_measurement's result for the bytes measurement_msg made of text (tagged), t_ns, and the positions'
     and scores' bytes."""
-    x = (np.frombuffer(pos, dtype=float) if pos else np.zeros(0)) / UM
+    x = _frozen((np.frombuffer(pos, dtype=float) if pos else np.zeros(0)) / UM)
     score = np.frombuffer(eff, dtype=float) if eff else np.zeros(0)
-    x.flags.writeable = False
     score.flags.writeable = False
     return decode_meta(_split_mac(text)[0]), t_ns, x, score
 

@@ -231,13 +231,15 @@ def test_a_writers_own_bytes_are_kept_with_the_parse_they_give_bit_for_bit():
         meta = {} if case % 7 == 0 else {"run": int(rng.integers(1, 9)), "trial": case, "frame": int(rng.integers(21)),
                                          "mac": "x" if case % 11 == 0 else "y", "k": "a=b"}
         t_ns = int(rng.integers(-2 ** 40, 2 ** 40))
+        t_ns = (t_ns, float(t_ns) + 0.75, np.int64(t_ns), t_ns)[case % 4]  # the stamp the parse gives is an int
         k = int(rng.integers(0, 50))
         u = rng.normal(0, 3, (max(n, 1), k))
         for make, parse in (
                 (lambda: wire.measurement_msg(meta, t_ns, x, score, key=KEY, raw=True),
                  lambda b: wire.parse_measurement(b, key=KEY)),
                 (lambda: wire.series_msg(meta, u, wire.UM if case % 2 else 1.0, key=KEY, raw=True),
-                 lambda b: wire.parse_series(b, wire.UM if case % 2 else 1.0, key=KEY))):
+                 lambda b: wire.parse_series(b, wire.UM if case % 2 else 1.0, key=KEY)),
+                (lambda: wire.trigger_msg(meta, t_ns, key=KEY, raw=True), lambda b: wire.parse_trigger(b, key=KEY))):
             wire._parsed.clear(), wire._decodes.clear()
             data = make()
             assert wire._parsed, "nothing kept"
@@ -249,7 +251,10 @@ def test_a_writers_own_bytes_are_kept_with_the_parse_they_give_bit_for_bit():
             for a, b in zip(kept[1:], fresh[1:]):
                 if isinstance(a, np.ndarray):
                     assert a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
-                    assert a.flags.writeable == b.flags.writeable
+                    assert a.flags.writeable == b.flags.writeable  # a scaled series: each reader's own array
+                    if a.size and not a.flags.writeable:  # (an empty one has nothing to write)
+                        with pytest.raises(ValueError):
+                            a.flags.writeable = True  # nor can a reader make it so: the next reader's array
                 else:
                     assert a == b and type(a) is type(b)
     # the recorder's strict check of a writer's own bytes decodes nothing; of the same bytes as another type
@@ -268,8 +273,12 @@ def test_a_writers_own_bytes_are_kept_with_the_parse_they_give_bit_for_bit():
         assert reads
     finally:
         wire.RAW_TYPES[wire.Header] = real
-    # nothing kept without a key, for a measurement the parse refuses, or past the kept size
+    # nothing kept without a key, for a measurement or a meta the parse refuses, or past the kept size; a meta
+    # that encodes but does not parse (a tab in a value) still makes bytes, which every reader refuses
     wire._parsed.clear()
+    tab = wire.trigger_msg({"t": "a\tb"}, 5, key=KEY, raw=True)
+    with pytest.raises(wire.WireError):
+        wire.parse_trigger(tab, key=KEY)
     wire.measurement_msg({"run": 1}, 5, [1.0], [0.9], raw=True)
     wire.series_msg({"run": 1}, np.ones((1, 3)), raw=True)
     bad = wire.measurement_msg({"run": 1}, 5, [1.0, 2.0], [0.9], key=KEY, raw=True)
