@@ -248,8 +248,9 @@ class TrialRecorder(ExperimentNode):
         """Write one message; returns False for bytes that are no message of the topic's type (every reader
         of the bag would fail on them) and for a copy of a trial's metrics already in the bag."""
         try:
-            if cls in wire.RAW_TYPES:  # cdr.py's reading, strict as the bag's readers are (the ledger parses the bytes)
-                msg = wire.check_decodes(cls, raw)
+            if cls in wire.RAW_TYPES:  # cdr.py's reading, strict as the bag's readers are
+                wire.check_decodes(cls, raw)
+                msg = raw  # the ledger parses the bytes: wire keeps the parse for all their readers
             else:  # the bag's readers' own reading (rosbags): its message has the fields the ledger reads
                 msg = self._typestore.deserialize_cdr(bytes(raw), ros_type_name(cls))
             v = wire.status_values(msg) if rel == "ilc/metrics" else None
@@ -266,8 +267,8 @@ class TrialRecorder(ExperimentNode):
         self._writer.write(self._connection(name, rel, cls), t_ns, raw)
         self.counts[name] += 1
         self._dirty = True
-        if rel in LEDGER_TOPICS:  # the bytes of a RAW_TYPES message: wire's parse of the same bytes by another reader
-            self.ledger.add(rel, raw if cls in wire.RAW_TYPES else msg)
+        if rel in LEDGER_TOPICS:
+            self.ledger.add(rel, msg)
         return True
 
     def _connection(self, name, rel, cls):

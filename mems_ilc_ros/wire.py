@@ -402,7 +402,8 @@ def series_msg(meta: dict, values: np.ndarray, scale: float = 1.0, key: bytes | 
         label += f" {MAC}={auth.tag(key, label, f'{n}x{k}', data)}"
     dims = ((label, 1, n * k), ("stage", n, k), ("sample", k, 1))
     if raw:
-        return _seed(_series, key, cdr.float64_multi_array(dims, data), lambda: _series_of(label, n, k, data),
+        return _seed(_series, key, cdr.float64_multi_array(dims, data),
+                     lambda: _series_result(_split_mac(label)[0], np.frombuffer(data, dtype=float), n, k),
                      Float64MultiArray)
     msg = Float64MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=a, size=b, stride=c) for a, b, c in dims]
@@ -430,16 +431,14 @@ def _series(msg, key):
         raise WireError(f"series holds {data.size} values, layout says {n} x {k}")
     label, tag_hex = _split_mac(dims[0].label)
     _check_tag(key, tag_hex, "series", label, f"{n}x{k}", data.tobytes())
+    return _series_result(label, data, n, k)
+
+
+def _series_result(label: str, data: np.ndarray, n: int, k: int):
+    """_series's result from the label without its tag and the values read (series_msg's seed too)."""
     values = data.reshape(n, k)
     values.flags.writeable = False
     return decode_meta(label), values
-
-
-def _series_of(label: str, n: int, k: int, data: bytes):
-    """_series's result for the bytes series_msg made of label (tagged), n x k values and their bytes."""
-    values = (np.frombuffer(data, dtype=float) if data else np.zeros(0)).reshape(n, k)
-    values.flags.writeable = False
-    return decode_meta(_split_mac(label)[0]), values
 
 
 _parse_series = _memoized(_series)
@@ -501,7 +500,8 @@ def measurement_msg(meta: dict, t_ns: int, x_um, score, key: bytes | None = None
         data = cdr.joint_state(t_ns, text, names, pos, b"", eff)
         if len(names) * 8 != len(pos) or len(eff) != len(pos):  # what the parse refuses: nothing kept
             return data
-        return _seed(_measurement, key, data, lambda: _measurement_of(text, int(t_ns), pos, eff), JointState)
+        return _seed(_measurement, key, data, lambda: _measurement_result(
+            _split_mac(text)[0], int(t_ns), np.frombuffer(pos, dtype=float), np.frombuffer(eff, dtype=float)), JointState)
     msg = JointState()
     set_stamp(msg.header.stamp, t_ns)
     msg.header.frame_id = text
@@ -532,18 +532,14 @@ def _measurement(msg, key):
     text, tag_hex = _split_mac(msg.header.frame_id)
     t_ns = stamp_ns(msg.header.stamp)
     _check_tag(key, tag_hex, "measurement", text, str(t_ns), x.tobytes(), score.tobytes())
-    x = _frozen(x / UM)
-    score.flags.writeable = False
-    return decode_meta(text), t_ns, x, score
+    return _measurement_result(text, t_ns, x, score)
 
 
-def _measurement_of(text: str, t_ns: int, pos: bytes, eff: bytes):
-    """_measurement's result for the bytes measurement_msg made of text (tagged), t_ns, and the positions'
-    and scores' bytes."""
-    x = _frozen((np.frombuffer(pos, dtype=float) if pos else np.zeros(0)) / UM)
-    score = np.frombuffer(eff, dtype=float) if eff else np.zeros(0)
+def _measurement_result(text: str, t_ns: int, x: np.ndarray, score: np.ndarray):
+    """_measurement's result from the text without its tag, the stamp and the values read (in metres; the
+    seed of measurement_msg too)."""
     score.flags.writeable = False
-    return decode_meta(_split_mac(text)[0]), t_ns, x, score
+    return decode_meta(text), t_ns, _frozen(x / UM), score
 
 
 _parse_measurement = _memoized(_measurement)
@@ -574,7 +570,7 @@ def _trigger(msg, key):
     text, tag_hex = _split_mac(msg.frame_id)
     t_ns = stamp_ns(msg.stamp)
     _check_tag(key, tag_hex, "camera trigger", text, str(t_ns))
-    return decode_meta(text), t_ns
+    return decode_meta(text), t_ns  # trigger_msg's seed: the same of its text and stamp
 
 
 _parse_trigger = _memoized(_trigger)
