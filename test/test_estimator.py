@@ -235,3 +235,24 @@ def test_the_beta_searchs_rows_built_in_place_are_the_stacked_rows_bit_for_bit(s
         expect = _mean_rows(res)
         a, b = _mean_residual_terms(G, y, s, free)
         assert np.concatenate([a, b]).tobytes() == expect.tobytes(), case
+
+
+@pytest.mark.parametrize("correction", [False, True])
+def test_only_the_frames_measurements_are_read(correction):
+    """The estimate reads y at its frames only: with use_first_frame off, the exposure at k = 0 is no
+    frame, and another value there (or at two stages of different patterns) changes nothing."""
+    rng = np.random.default_rng(3)
+    est = Estimator(_params(use_first_frame=False, beta_correction=correction))
+    u = rng.uniform(2, 6, (2, 300))
+    y = np.full((2, 301), np.nan)
+    y[:, ::10] = rng.normal(20, 3, (2, 31))
+    y[1, 50] = np.nan                      # two sampling patterns
+    base = est.run(u, y, 1.1)
+    y2 = y.copy()
+    y2[:, 0] = [1e6, -3.0]
+    other = est.run(u, y2, 1.1)
+    for field in ("x_smooth", "x_filt", "beta", "mean_residual"):
+        assert getattr(base, field).tobytes() == getattr(other, field).tobytes(), field
+    y3 = y.copy()
+    y3[0, 10] += 1.0                       # a frame's value is read
+    assert not np.array_equal(est.run(u, y3, 1.1).x_smooth, base.x_smooth)

@@ -181,6 +181,13 @@ def gains(mask: np.ndarray, a_d: float, q: float, r: float, p0: float) -> Gains:
     return _gains_cached(len(mask) - 1, mask.tobytes(), float(a_d), float(q), float(r), float(p0))
 
 
+def _float_2d(a) -> np.ndarray:
+    """np.atleast_2d(np.asarray(a, dtype=float)), at once for what it returns unchanged."""
+    if type(a) is np.ndarray and a.ndim == 2 and a.dtype == np.float64:
+        return a
+    return np.atleast_2d(np.asarray(a, dtype=float))
+
+
 def _mean_rows(a: np.ndarray) -> np.ndarray:
     """a.mean(axis=1), the same numbers (the same pairwise sum, divided by the count) without
     np.mean's set-up, which on a trial's 20 frames took longer than the sum."""
@@ -189,9 +196,9 @@ def _mean_rows(a: np.ndarray) -> np.ndarray:
 
 @dataclass
 class FilterPass:
-    """One forward pass: priors x(k|k-1), posteriors x(k|k) and the residuals of eq. 20."""
+    """One forward pass: posteriors x(k|k) and the residuals of eq. 20 (the priors x(k|k-1) are
+    x(k|k) but at the frames; nothing reads them, so they are not formed)."""
 
-    x_prior: np.ndarray     # (g, K+1)
     x_filt: np.ndarray      # (g, K+1)
     residual: np.ndarray    # (g, n_meas) y(k) - x(k|k-1) at the measurements
     correction: np.ndarray  # (g, n_meas) D_i = x(m_i|m_i) - p(m_i)
@@ -212,30 +219,28 @@ def _innovations(G: Gains, w):
 
 
 def forward(G: Gains, p: np.ndarray, y: np.ndarray) -> FilterPass:
-    """Kalman filter (eq. 10-16) for open-loop prediction p (g, K+1) and measurements y (g, K+1)."""
+    """Kalman filter (eq. 10-16) for open-loop prediction p (g, K+1) and measurements y (g, K+1), of
+    which only the frames' columns (G.meas) are read."""
     meas = G.meas
     res, D = _frame_recursion(G, y[:, meas], p[:, meas])
-    corr = D[:, G.corr_idx] * G.corr_pow if len(meas) else np.zeros_like(p)
-    x_filt = p + corr
-    x_prior = p.copy()
-    x_prior[:, 1:] += corr[:, :-1] * G.a_pow[1]          # eq. 10 on the correction: A_d d(k-1)
-    return FilterPass(x_prior, x_filt, res, D)
+    x_filt = p + D[:, G.corr_idx] * G.corr_pow if len(meas) else p + np.zeros_like(p)
+    return FilterPass(x_filt, res, D)
 
 
 def smooth(G: Gains, fp: FilterPass) -> np.ndarray:
     """RTS smoother (eq. 18-19) with the stored priors: x(k|kf), shape (g, K+1)."""
     x_filt = fp.x_filt
-    g = x_filt.shape[0]
     n = len(G.meas)
-    c = fp.residual * G.F[G.meas]                  # x(m|m) - x(m|m-1) at each frame
-    E = np.zeros((g, n + 1))                       # E_i = x(m_i|kf) - x(m_i|m_i - 1); E_n = 0
+    c = fp.residual * G.F_meas                     # x(m|m) - x(m|m-1) at each frame
+    E = np.zeros((x_filt.shape[0], n + 1))         # E_i = x(m_i|kf) - x(m_i|m_i - 1); E_n = 0
     E[:, :n] = G.bwd.solve(c)
     # e(k) = x(k|kf) - x(k|k-1): P(k) E_next between frames (0 after the last), E_i at frame i
     e = G.P_ext * E[:, G.next_ext]
     e[:, G.meas] = E[:, :n]
-    delta = np.zeros_like(x_filt)
-    delta[:, :-1] = G.S * e[:, 1:]                  # eq. 19
-    return x_filt + delta
+    out = np.empty_like(x_filt)
+    np.add(x_filt[:, :-1], G.S * e[:, 1:], out=out[:, :-1])   # eq. 19
+    out[:, -1] = x_filt[:, -1] + 0.0                          # the last step has no successor: + 0
+    return out
 
 
 def _mean_residual_terms(G: Gains, y, s, free):
@@ -275,6 +280,10 @@ def _clamped_note(p: EstimatorParams, beta) -> str:
     return f"beta {beta:.4g} left [{p.beta_min}, {p.beta_max}]: clamped, search stopped"
 
 
+def _skipped_note(p: EstimatorParams, g_avg) -> str:
+    return f"beta search skipped: |g(u_avg)| = {abs(g_avg):.3g} < {p.g_min_um_per_v} um/V"
+
+
 def _passes_note(p: EstimatorParams, ybar) -> str:
     return f"beta search hit {p.beta_max_passes} passes, |mean residual| = {abs(ybar):.4g} um"
 
@@ -287,6 +296,7 @@ class Estimator:
         self.dt = 1.0 / params.control_rate_hz
         self.model = params.model
         self.a_d, self.b_unit = self.model.discretize(self.dt)
+        self._free = None   # (gains, their free decay), _free_decay
 
     def gains_for(self, mask):
         p = self.params
@@ -302,8 +312,7 @@ class Estimator:
         beta_model affine also takes and returns the slope and the accumulated equations (acc).
         """
         p = self.params
-        u = np.atleast_2d(np.asarray(u, dtype=float))
-        y = np.atleast_2d(np.asarray(y, dtype=float))
+        u, y = _float_2d(u), _float_2d(y)
         n, steps = u.shape
         if y.shape != (n, steps + 1):
             raise EstimatorError(f"measurements have shape {y.shape}, expected {(n, steps + 1)}")
@@ -318,31 +327,28 @@ class Estimator:
             acc_n = np.zeros((n, 2, 2)) if acc is None else np.array(acc[0], dtype=float)
             acc_q = np.zeros((n, 2)) if acc is None else np.array(acc[1], dtype=float)
             s1 = simulate_first_order(self.model.static_map(u) * (u - p.beta_pivot_v), self.a_d, self.b_unit, 0.0)
-        free = None
-        xs = np.empty((n, steps + 1))
-        xf = np.empty((n, steps + 1))
-        mean_res = np.zeros(n)
-        passes = np.zeros(n, int)
-        notes = [""] * n
-        clamped = np.zeros(n, bool)
         masks = np.isfinite(y)
         if not p.use_first_frame:
             masks[:, 0] = False  # x(0) comes from eq. 8-9 (the stage starts at rest)
         if n == 1 or (masks == masks[0]).all():
-            groups = {None: slice(None)}  # one sampling pattern for every stage
+            groups = [slice(None)]  # one sampling pattern for every stage
+            xs = xf = None          # the group's own arrays are the result
         else:
-            groups = {}
+            rows = {}
             for i in range(n):
-                groups.setdefault(masks[i].tobytes(), []).append(i)
-        y0 = np.where(masks, y, 0.0)
-        for idx in groups.values():
-            stages = range(n)  # the stage numbers of the group
-            if not isinstance(idx, slice):
-                stages = idx = np.array(idx)
+                rows.setdefault(masks[i].tobytes(), []).append(i)
+            groups = [np.array(idx) for idx in rows.values()]
+            xs = np.empty((n, steps + 1))
+            xf = np.empty((n, steps + 1))
+        mean_res = np.zeros(n)
+        passes = np.zeros(n, int)
+        notes = [""] * n
+        clamped = np.zeros(n, bool)
+        for idx in groups:
+            stages = range(n) if isinstance(idx, slice) else idx  # the stage numbers of the group
             G = self.gains_for(masks[idx][0])
-            if free is None:
-                free = p.x0_um * G.a_pow  # eq. 8: the initial estimate's free decay
-            yy = y0[idx]
+            free = self._free_decay(G)
+            yy = y[idx]  # NaN off the frames: only the frames' columns (G.meas) are read
             if p.beta_correction and affine:
                 beta[idx], slope[idx], acc_n[idx], acc_q[idx], g_notes, clamped[idx] = self._beta_affine(
                     G, yy, s[idx], s1[idx], free, beta[idx], slope[idx], acc_n[idx], acc_q[idx])
@@ -353,12 +359,16 @@ class Estimator:
                 g_notes = None
             for j, note in zip(stages, g_notes or ()):
                 notes[j] = note
-            p_open = free + beta[idx, None] * s[idx]
+            p_open = beta[idx, None] * s[idx]
+            p_open += free   # free + beta s: IEEE addition commutes, bit for bit
             if affine:
                 p_open = p_open + slope[idx, None] * s1[idx]
             fp = forward(G, p_open, yy)
-            xf[idx] = fp.x_filt
-            xs[idx] = smooth(G, fp)
+            if xs is None:
+                xf, xs = fp.x_filt, smooth(G, fp)
+            else:
+                xf[idx] = fp.x_filt
+                xs[idx] = smooth(G, fp)
             mean_res[idx] = _mean_rows(fp.residual) if len(G.meas) else np.nan
             if len(G.meas) == 0:
                 for j in stages:
@@ -366,6 +376,15 @@ class Estimator:
         if affine:
             return EstimateResult(xs, xf, beta, mean_res, passes, notes, clamped, slope, (acc_n, acc_q))
         return EstimateResult(xs, xf, beta, mean_res, passes, notes, clamped)
+
+    def _free_decay(self, G: Gains) -> np.ndarray:
+        """eq. 8: the initial estimate's free decay x0 A_d^k over G's steps (the last one kept: it is read-only)."""
+        kept = self._free
+        if kept is None or kept[0] is not G:
+            free = self.params.x0_um * G.a_pow
+            free.setflags(write=False)
+            kept = self._free = (G, free)
+        return kept[1]
 
     def _beta_affine(self, G: Gains, y, s0, s1, free, beta, slope, acc_n, acc_q):
         """beta(u) = beta + slope (u - pivot), fitted to the residuals (eq. 20) of this and earlier trials.
@@ -405,19 +424,26 @@ class Estimator:
         if len(G.meas) == 0:
             return beta, np.zeros(g_cnt, int), ["no measurements: beta kept"] * g_cnt, np.zeros(g_cnt, bool)
         a, b = _mean_residual_terms(G, y, s, free)
-        u_avg = _mean_rows(u)
-        # one stage: np.polyval's Horner steps on a Python float, the same numbers without its set-up
-        g_avg = np.array([self.model.gain_at(float(u_avg[0]))]) if g_cnt == 1 else self.model.gain(u_avg)
-        active = np.abs(g_avg) >= p.g_min_um_per_v
-        if not active.all():
-            for i in np.flatnonzero(~active):
-                notes[i] = f"beta search skipped: |g(u_avg)| = {abs(g_avg[i]):.3g} < {p.g_min_um_per_v} um/V"
         paper = p.beta_update == "paper"
         # eq. 21 divides by g(u_avg); "newton" divides by the exact slope b of the mean residual
-        denom = g_avg if paper else np.where(b != 0, b, np.inf)
-        if g_cnt == 1 and denom[0] != 0:  # one stage: the same operations on Python floats, a tenth of the time
-            return self._passes_one(float(a[0]), float(b[0]), float(denom[0]), float(beta[0]), bool(active[0]), notes)
-        return self._passes(a, b, denom, beta, active, notes)
+        if g_cnt == 1:
+            # one stage: _mean_rows of its row, np.polyval's Horner steps (gain_at) and the passes on
+            # Python floats, the same IEEE operations in the same order, a tenth of the time
+            g_one = self.model.gain_at(float(np.add.reduce(u[0]) / u.shape[1]))
+            b_one = float(b[0])
+            denom = g_one if paper else (b_one if b_one != 0 else np.inf)
+            if abs(g_one) < p.g_min_um_per_v:
+                notes[0] = _skipped_note(p, g_one)
+            if denom != 0:
+                return self._passes_one(float(a[0]), b_one, denom, float(beta[0]), abs(g_one) >= p.g_min_um_per_v,
+                                        notes)
+            g_avg = np.array([g_one])
+        else:
+            g_avg = self.model.gain(_mean_rows(u))
+        active = np.abs(g_avg) >= p.g_min_um_per_v
+        for i in np.flatnonzero(~active):
+            notes[i] = _skipped_note(p, g_avg[i])
+        return self._passes(a, b, g_avg if paper else np.where(b != 0, b, np.inf), beta, active, notes)
 
     def _passes(self, a, b, denom, beta, active, notes):
         """eq. 21's passes for every stage at once: ybar = a - b beta, beta += alpha ybar / denom."""
