@@ -256,3 +256,15 @@ def test_only_the_frames_measurements_are_read(correction):
     y3 = y.copy()
     y3[0, 10] += 1.0                       # a frame's value is read
     assert not np.array_equal(est.run(u, y3, 1.1).x_smooth, base.x_smooth)
+
+
+def test_one_stage_and_several_note_a_skipped_search_alike_for_a_nan_gain():
+    """A mean input whose gain g(u_avg) is NaN (1e308 V overflows the polynomial) skips the search with
+    its note, for one stage (the float passes) as for each of several (the arrays)."""
+    est = Estimator(_params(beta_correction=True))
+    y = np.array([[np.nan, 1.0, 2.0]])
+    with np.errstate(all="ignore"):
+        one = est.run(np.array([[1e308, 1e308]]), y, 1.0)
+        two = est.run(np.array([[1e308, 1e308], [1e308, 1e308]]), np.vstack([y, y]), 1.0)
+    assert one.notes[0].startswith("beta search skipped") and one.notes[0] == two.notes[0] == two.notes[1]
+    assert one.beta[0] == 1.0 and one.passes[0] == 0

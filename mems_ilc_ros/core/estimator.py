@@ -296,7 +296,7 @@ class Estimator:
         self.dt = 1.0 / params.control_rate_hz
         self.model = params.model
         self.a_d, self.b_unit = self.model.discretize(self.dt)
-        self._free = None   # (gains, their free decay), _free_decay
+        self._free = None   # (gains, x0, their free decay): _free_decay
 
     def gains_for(self, mask):
         p = self.params
@@ -360,7 +360,7 @@ class Estimator:
             for j, note in zip(stages, g_notes or ()):
                 notes[j] = note
             p_open = beta[idx, None] * s[idx]
-            p_open += free   # free + beta s: IEEE addition commutes, bit for bit
+            np.add(free, p_open, out=p_open)   # free + beta s, in the product's array
             if affine:
                 p_open = p_open + slope[idx, None] * s1[idx]
             fp = forward(G, p_open, yy)
@@ -378,13 +378,14 @@ class Estimator:
         return EstimateResult(xs, xf, beta, mean_res, passes, notes, clamped)
 
     def _free_decay(self, G: Gains) -> np.ndarray:
-        """eq. 8: the initial estimate's free decay x0 A_d^k over G's steps (the last one kept: it is read-only)."""
-        kept = self._free
-        if kept is None or kept[0] is not G:
-            free = self.params.x0_um * G.a_pow
+        """eq. 8: the initial estimate's free decay x0 A_d^k over G's steps (the last one kept, for its gains
+        and x0: it is read-only)."""
+        x0, kept = self.params.x0_um, self._free
+        if kept is None or kept[0] is not G or kept[1] != x0:
+            free = x0 * G.a_pow
             free.setflags(write=False)
-            kept = self._free = (G, free)
-        return kept[1]
+            kept = self._free = (G, x0, free)
+        return kept[2]
 
     def _beta_affine(self, G: Gains, y, s0, s1, free, beta, slope, acc_n, acc_q):
         """beta(u) = beta + slope (u - pivot), fitted to the residuals (eq. 20) of this and earlier trials.
@@ -432,11 +433,11 @@ class Estimator:
             g_one = self.model.gain_at(float(np.add.reduce(u[0]) / u.shape[1]))
             b_one = float(b[0])
             denom = g_one if paper else (b_one if b_one != 0 else np.inf)
-            if abs(g_one) < p.g_min_um_per_v:
+            active = abs(g_one) >= p.g_min_um_per_v   # False for a NaN gain too, as the arrays' test
+            if not active:
                 notes[0] = _skipped_note(p, g_one)
             if denom != 0:
-                return self._passes_one(float(a[0]), b_one, denom, float(beta[0]), abs(g_one) >= p.g_min_um_per_v,
-                                        notes)
+                return self._passes_one(float(a[0]), b_one, denom, float(beta[0]), active, notes)
             g_avg = np.array([g_one])
         else:
             g_avg = self.model.gain(_mean_rows(u))
