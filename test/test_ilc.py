@@ -157,6 +157,8 @@ def test_a_snapshot_shares_the_trials_measured_rms_read_only(experiments_dir):
     assert len(snap["measured"]) == 3 and all(a is b for a, b in zip(snap["measured"], learner.measured))
     with pytest.raises(ValueError, match="read-only"):
         snap["measured"][0][0] = 0.0
+    with pytest.raises(ValueError):  # nor made writeable by a holder of a snapshot
+        snap["measured"][0].setflags(write=True)
     np.testing.assert_allclose([m[0] for m in snap["measured"]], [0.5, 0.3, 0.2])
     again = Learner.from_params(p)
     again.restore(state_of_snapshot(snap))

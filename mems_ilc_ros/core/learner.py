@@ -39,10 +39,10 @@ class TrialRecord:
 
 
 def _frozen_copy(values) -> np.ndarray:
-    """A read-only float copy: a trial's measured RMS, shared by the learner's snapshots."""
-    a = np.array(values, dtype=float)
-    a.setflags(write=False)
-    return a
+    """A read-only float copy: a trial's measured RMS, shared by the learner's snapshots. Its values lie
+    over bytes, so no holder can make it writeable again (an array owning its data can)."""
+    a = np.asarray(values, dtype=float)
+    return np.frombuffer(a.tobytes(), dtype=float).reshape(a.shape)
 
 
 def state_of_snapshot(snapshot: dict) -> dict:
