@@ -296,7 +296,7 @@ class Estimator:
         self.dt = 1.0 / params.control_rate_hz
         self.model = params.model
         self.a_d, self.b_unit = self.model.discretize(self.dt)
-        self._free = None   # (gains, x0, their free decay): _free_decay
+        self._free = None   # (steps, x0, the free decay over them): _free_decay
 
     def gains_for(self, mask):
         p = self.params
@@ -378,13 +378,14 @@ class Estimator:
         return EstimateResult(xs, xf, beta, mean_res, passes, notes, clamped)
 
     def _free_decay(self, G: Gains) -> np.ndarray:
-        """eq. 8: the initial estimate's free decay x0 A_d^k over G's steps (the last one kept, for its gains
-        and x0: it is read-only)."""
-        x0, kept = self.params.x0_um, self._free
-        if kept is None or kept[0] is not G or kept[1] != x0:
+        """eq. 8: the initial estimate's free decay x0 A_d^k over G's steps. Every pattern's gains have the
+        same A_d^k for a number of steps (this estimator's A_d), so the last one is kept for the steps and x0
+        (read-only): stages of several patterns share it, as one trial's groups did."""
+        x0, steps, kept = self.params.x0_um, len(G.a_pow), self._free
+        if kept is None or kept[0] != steps or kept[1] != x0:
             free = x0 * G.a_pow
             free.setflags(write=False)
-            kept = self._free = (G, x0, free)
+            kept = self._free = (steps, x0, free)
         return kept[2]
 
     def _beta_affine(self, G: Gains, y, s0, s1, free, beta, slope, acc_n, acc_q):
