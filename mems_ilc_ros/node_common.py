@@ -396,6 +396,8 @@ def run_node(node_cls, args=None) -> int:
     if parent is not None and not _die_with_parent(parent):
         return 0  # mems-ilc ended before this node got going
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    from . import wire
+    wire.keep_own_parses(False)  # one node in this process: none of its messages reaches a reader here
     node = None
     code = 0
     try:

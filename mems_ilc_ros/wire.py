@@ -291,6 +291,16 @@ def _check_tag(key, tag_hex, what, *parts):
 _KEPT = 64
 KEPT_BYTES = 1 << 18
 _parsed, _decodes, _own = {}, {}, {}
+_seeding = [True]  # the writers keep their parse (_seed): keep_own_parses
+
+
+def keep_own_parses(on: bool) -> None:
+    """Whether the writers keep the parse of their own bytes for readers in this process (on by default).
+    run_node turns it off in a process of one node, where no reader takes the node's own messages from it:
+    each kept parse costs its writer about 5 us for nobody. The readers' memo is kept either way."""
+    _seeding[0] = bool(on)
+    if not on:
+        _parsed.clear(), _own.clear()
 
 
 def _keep(memo: dict, k, v):
@@ -310,7 +320,7 @@ def _seed(parse, key, data: bytes, result, cls) -> bytes:
     (raw=True) of a message of type cls, whose parse it knows without decoding them or checking their tag
     (it made both), the same result, bit for bit (tested against the parse of the bytes); and that they
     are cdr.py's bytes of a cls message, for check_decodes."""
-    if type(key) is bytes and len(data) <= KEPT_BYTES:
+    if type(key) is bytes and len(data) <= KEPT_BYTES and _seeding[0]:
         try:
             got = result()
         except WireError:  # a meta the parse refuses (say, a tab in a value): its readers refuse it, nothing kept

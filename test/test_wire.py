@@ -286,3 +286,51 @@ def test_a_writers_own_bytes_are_kept_with_the_parse_they_give_bit_for_bit():
         wire.parse_measurement(bad, key=KEY)
     wire.series_msg({"run": 1}, np.ones((1, wire.KEPT_BYTES // 8)), key=KEY, raw=True)
     assert not wire._parsed
+
+
+def test_a_process_of_one_node_keeps_no_writers_parse_and_its_readers_parse_the_same(monkeypatch):
+    """keep_own_parses(False) (run_node, one node a process): a writer keeps nothing, and the parse of its
+    bytes is the kept parse's, bit for bit; on again, the writers keep theirs."""
+    monkeypatch.setattr(wire, "_seeding", [True])
+    x, score = [1.5, -0.0, np.nan], [0.9, 0.8, 0.7]
+    wire._parsed.clear(), wire._own.clear()
+    kept = wire.measurement_msg({"run": 1, "frame": 3}, 5, x, score, key=KEY, raw=True)
+    assert wire._parsed and wire._own
+    seeded = wire.parse_measurement(bytes(kept), key=KEY)
+    wire.keep_own_parses(False)
+    assert not wire._parsed and not wire._own  # what the writers kept is dropped with it
+    data = wire.measurement_msg({"run": 1, "frame": 3}, 5, x, score, key=KEY, raw=True)
+    wire.series_msg({"run": 1}, np.ones((1, 3)), key=KEY, raw=True)
+    wire.trigger_msg({"run": 1}, 7, key=KEY, raw=True)
+    assert data == kept and not wire._parsed and not wire._own
+    got = wire.parse_measurement(bytes(data), key=KEY)
+    assert got[0] == seeded[0] and got[1] == seeded[1]
+    assert all(a.tobytes() == b.tobytes() for a, b in zip(got[2:], seeded[2:]))
+    wire.keep_own_parses(True)
+    wire._parsed.clear()
+    wire.trigger_msg({"run": 1}, 7, key=KEY, raw=True)
+    assert wire._parsed
+
+
+def test_run_node_turns_the_writers_parse_off_in_its_process(tmp_path):
+    """run_node (what `ros2 run` of each node calls) holds one node: its writers keep no parse."""
+    import subprocess
+    import sys
+    out = tmp_path / "seeding.txt"
+    code = f"""
+import os, signal
+from rclpy.node import Node
+from mems_ilc_ros import node_common, wire
+class Probe(Node):
+    def __init__(self):
+        super().__init__("probe_seeding")
+        wire.trigger_msg({{"run": 1}}, 7, key=bytes(32), raw=True)
+        open({str(out)!r}, "w").write(f"{{wire._seeding[0]}} {{len(wire._parsed)}}")
+        os.kill(os.getpid(), signal.SIGINT)  # run_node's own handler: a clean stop, exit code 0
+raise SystemExit(node_common.run_node(Probe))
+"""
+    assert "True" in repr(wire._seeding)  # this process (the tests', a graph's) keeps them
+    r = subprocess.run([sys.executable, "-c", code], timeout=60, capture_output=True, text=True,
+                       env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert out.read_text() == "False 0"
