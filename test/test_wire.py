@@ -329,7 +329,7 @@ class Probe(Node):
         os.kill(os.getpid(), signal.SIGINT)  # run_node's own handler: a clean stop, exit code 0
 raise SystemExit(node_common.run_node(Probe))
 """
-    assert "True" in repr(wire._seeding)  # this process (the tests', a graph's) keeps them
+    assert wire._seeding[0] is True  # this process (the tests', a graph's) keeps them
     r = subprocess.run([sys.executable, "-c", code], timeout=60, capture_output=True, text=True,
                        env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST"))
     assert r.returncode == 0, r.stderr[-2000:]
