@@ -297,7 +297,8 @@ _seeding = [True]  # the writers keep their parse (_seed): keep_own_parses
 def keep_own_parses(on: bool) -> None:
     """Whether the writers keep the parse of their own bytes for readers in this process (on by default).
     run_node turns it off in a process of one node, where no reader takes the node's own messages from it:
-    each kept parse cost its writer 2-11 us (a trigger, a measurement) for nobody. The readers' memo is kept either way."""
+    each kept parse cost its writer 2-11 us (a trigger, a measurement) for nobody. The readers' memo is
+    kept either way."""
     _seeding[0] = bool(on)
     if not on:
         _parsed.clear(), _own.clear()
