@@ -73,7 +73,7 @@ class CameraNode(ExperimentNode):
         bad = any(v for k, v in values.items() if k.startswith("refused_") or k in (
             "pair_frames_unpaired", "pair_frames_doubled", "pair_triggers_without_frame"))
         self.pub_status.publish(wire.status_msg("camera_node", wire.WARN if bad else wire.OK,
-                                                self.p["frame_source"], values, key=self.key))
+                                                self.p["frame_source"], values, key=self.key, raw=True))
 
     def params_changed(self):
         self.camera = camera_from_params(self.p)

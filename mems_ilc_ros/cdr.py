@@ -1,6 +1,7 @@
-"""The CDR bytes of the graph's three most frequent message types, written and read without rclpy.
+"""The CDR bytes of the graph's most frequent message types, written and read without rclpy.
 
-std_msgs/Header, sensor_msgs/JointState and std_msgs/Float64MultiArray as ROS 2 serializes them
+std_msgs/Header, sensor_msgs/JointState, std_msgs/Float64MultiArray and diagnostic_msgs/DiagnosticStatus
+as ROS 2 serializes them
 (rmw_fastrtps: plain CDR, an encapsulation header, then the fields aligned to their size from its
 end). A publisher given these bytes sends them as they are (`Publisher.publish(bytes)`), and a raw
 subscription hands them over undecoded: the message objects rclpy would build and convert field by
@@ -21,6 +22,7 @@ from __future__ import annotations
 import functools
 import struct
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -33,6 +35,7 @@ _SIZE_STRIDE = {"<": struct.Struct("<II"), ">": struct.Struct(">II")}
 _F64 = {"<": np.dtype("<f8"), ">": np.dtype(">f8")}
 MAX_NAMES = 4096  # names of a JointState: one per stage (n_stages is at most 256)
 MAX_DIMS = 16     # dimensions of a Float64MultiArray layout (a series has 3)
+MAX_VALUES = 1 << 16  # key values of a DiagnosticStatus (a 256-stage trial's metrics have about 1800)
 
 
 class CdrError(ValueError):
@@ -86,6 +89,21 @@ class Float64MultiArray:
 
 
 # ---- writing
+# a status is read by every node that takes it, from one decode in the process: tuples, nothing of it can
+# change (and a tuple is made faster than a frozen dataclass)
+class KeyValue(NamedTuple):
+    key: str
+    value: str
+
+
+class DiagnosticStatus(NamedTuple):
+    level: bytes      # one byte, as rclpy gives a byte field
+    name: str
+    message: str
+    hardware_id: str
+    values: tuple     # of KeyValue
+
+
 class _Writer:
     def __init__(self):
         self.parts = [_HEADER]
@@ -189,6 +207,32 @@ def float64_multi_array(dims, data: bytes, data_offset: int = 0) -> bytes:
     w.u32(data_offset)
     w.f64s(data)
     return w.bytes()
+
+
+def diagnostic_status(level: int, name: str, message: str, hardware_id: str, values) -> bytes:
+    """values: [(key, value)] of strings. The strings in one loop (a status has about 45), as _Writer.string
+    writes each."""
+    if len(values) > MAX_VALUES:
+        raise CdrError(f"{len(values)} key values: more than {MAX_VALUES} (no reader takes them)")
+    texts = [name, message, hardware_id]
+    texts += [t for kv in values for t in kv]
+    parts, n = [_HEADER, bytes([level])], 1
+    pack = _U32["<"].pack
+    for i, text in enumerate(texts):
+        if i == 3:  # the values' count, between hardware_id and the first key
+            pad = -n % 4
+            parts.append(_PAD_U32[pad] + pack(len(values)))
+            n += pad + 4
+        b = text.encode()
+        if b"\x00" in b:
+            raise CdrError(f"string {text!r} holds a NUL")
+        pad = -n % 4
+        parts.append(_PAD_U32[pad] + pack(len(b) + 1) + b + b"\x00")
+        n += pad + 5 + len(b)
+    if len(texts) == 3:
+        pad = -n % 4
+        parts.append(_PAD_U32[pad] + pack(0))
+    return b"".join(parts)
 
 
 # ---- reading
@@ -325,6 +369,42 @@ def float64_multi_array_spare(data):
     return r.done(Float64MultiArray(MultiArrayLayout(dims, offset), r.f64s("data")))
 
 
+def diagnostic_status_spare(data):
+    """(DiagnosticStatus, bytes after its last field); its strings read in one loop, as _Reader.string reads each."""
+    r = _Reader(data)
+    r._need(1, "the level")
+    buf, end, e = r.buf, r.end, r.e
+    level = buf[r.off:r.off + 1]
+    r.off += 1
+    head = [r.string("name"), r.string("message"), r.string("hardware_id")]
+    n = r.u32("values")
+    if n > MAX_VALUES:
+        raise CdrError(f"{n} key values: more than {MAX_VALUES}")
+    r._need(10 * n, "values")  # each at least two lengths and two NULs
+    off, unpack, texts = r.off, _U32[e].unpack_from, []
+    for _ in range(2 * n):
+        off += -(off - 4) % 4
+        if off + 4 > end:
+            raise CdrError("message cut short in a key value")
+        size = unpack(buf, off)[0]
+        off += 4
+        if off + size > end:
+            raise CdrError("message cut short in a key value")
+        if size == 0 or buf[off + size - 1] != 0:
+            raise CdrError("a key value is not NUL-terminated")
+        raw = buf[off:off + size - 1]
+        if b"\x00" in raw:
+            raise CdrError("a key value holds a NUL")
+        try:
+            texts.append(raw.decode())
+        except UnicodeDecodeError:
+            raise CdrError("a key value is not UTF-8") from None
+        off += size
+    r.off = off
+    it = iter(texts)
+    return r.done(DiagnosticStatus(level, *head, tuple(map(KeyValue, it, it))))
+
+
 def decode_header(data, strict: bool = False) -> Header:
     return checked(header_spare(data), strict)
 
@@ -335,3 +415,7 @@ def decode_joint_state(data, strict: bool = False) -> JointState:
 
 def decode_float64_multi_array(data, strict: bool = False) -> Float64MultiArray:
     return checked(float64_multi_array_spare(data), strict)
+
+
+def decode_diagnostic_status(data, strict: bool = False) -> DiagnosticStatus:
+    return checked(diagnostic_status_spare(data), strict)

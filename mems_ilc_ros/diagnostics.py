@@ -136,6 +136,7 @@ class _Watched:
 
     def publish(self, msg):
         self._pub.publish(msg)
+        msg = wire.status_of(msg)  # bytes (wire.status_msg raw): the decode kept for it, made from what it wrote
         values = wire.status_values(msg)
         if self._state:
             self._diag.update(wire.level_of(msg), msg.message, values)

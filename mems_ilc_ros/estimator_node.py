@@ -109,7 +109,8 @@ class EstimatorNode(ExperimentNode):
     def _fail(self, key, reason):
         self.get_logger().error(f"trial {key.trial}: {reason}")
         self.pub_status.publish(wire.status_msg("estimator_node", wire.ERROR, reason,
-                                                {"run": key.run, "trial": key.trial}, key=self.key))
+                                                {"run": key.run, "trial": key.trial}, key=self.key,
+                                                raw=True))
 
     def _estimate(self, key, buf: TrialBuffer):
         if buf.frames_received < buf.frames_expected:
@@ -129,7 +130,7 @@ class EstimatorNode(ExperimentNode):
             "estimator_node", level, notes or f"trial {key.trial} estimated",
             {"run": key.run, "trial": key.trial, "frames": buf.frames_received, "frames_expected": buf.frames_expected,
              "beta_mean": float(np.mean(beta)), "beta_passes": int(res.passes.max()), "clamped": int(res.clamped.any()),
-             **{f"refused_{k}": v for k, v in sorted(self.refused.items())}}, key=self.key))
+             **{f"refused_{k}": v for k, v in sorted(self.refused.items())}}, key=self.key, raw=True))
 
 
 def main(args=None):

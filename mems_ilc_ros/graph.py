@@ -206,7 +206,7 @@ class Driver(Node):
         values = {"command": command, "seq": seq}
         if command == "start" and self.nodes and not self.unmatched():
             values["matched"] = 1
-        self.command.publish(wire.status_msg("mems_ilc_driver", wire.OK, command, values, key=self.key))
+        self.command.publish(wire.status_msg("mems_ilc_driver", wire.OK, command, values, key=self.key, raw=True))
         return seq
 
     def _on_status(self, msg):

@@ -150,7 +150,8 @@ class IdentifyDriver(Node):
                   **record_counts(buf.frames_received, len(self.rates.truth_steps), self.rates.steps, 0, 0),
                   **test.meta(), "frames_missing": buf.frames_expected - buf.frames_received,
                   **self.tests.as_values(), **self.chain.as_values()}
-        self.pub_metrics.publish(wire.status_msg(DRIVER, wire.OK, f"test {test.trial}", values, key=self.key))
+        self.pub_metrics.publish(wire.status_msg(DRIVER, wire.OK, f"test {test.trial}", values, key=self.key,
+                                                 raw=True))
         self.current = None
         return record
 

@@ -145,7 +145,7 @@ class IlcNode(ExperimentNode):
             self.pub["ilc/status"].publish(wire.status_msg("ilc_node", wire.OK if reply.success else wire.WARN,
                                                            reply.message, {"reply": v["seq"],
                                                                            "success": int(reply.success)},
-                                                           key=self.key))
+                                                           key=self.key, raw=True))
         return None
 
     def _tick(self):
@@ -176,11 +176,12 @@ class IlcNode(ExperimentNode):
                 self.pub["ilc/feedforward"].publish(wire.series_msg(meta, a.u, key=self.key, raw=True))
                 self.plots.trial_reference(a.key, self.cycle.learner.reference, self.p)
             elif isinstance(a, tc.PublishMetrics):
-                self.pub["ilc/metrics"].publish(wire.metrics_msg(a.run, a.summary, a.used, key=self.key))
+                self.pub["ilc/metrics"].publish(wire.metrics_msg(a.run, a.summary, a.used, key=self.key, raw=True))
             elif isinstance(a, tc.PublishReference):
                 self._publish_reference(a)
             elif isinstance(a, tc.Status):
-                self.pub["ilc/status"].publish(wire.status_msg("ilc_node", a.level, a.text, a.values, key=self.key))
+                self.pub["ilc/status"].publish(wire.status_msg("ilc_node", a.level, a.text, a.values, key=self.key,
+                                                                           raw=True))
             elif isinstance(a, tc.SaveState) and self.state_file is not None:
                 self.state_file.save(a.state)
             elif isinstance(a, tc.Log):

@@ -252,7 +252,7 @@ class StageNode(ManagedExperimentNode):
                       driver=self.p["driver"], held_for_readers=self.held_for_readers, v_min_v=0.0,
                       v_max_v=float(self.p["v_max_v"]), interlock_policy=self.p["interlock_policy"],
                       **{f"refused_{k}": v for k, v in sorted(self.refused.items())})
-        self.pub_status.publish(wire.status_msg("stage_node", level, message, values, key=self.key))
+        self.pub_status.publish(wire.status_msg("stage_node", level, message, values, key=self.key, raw=True))
 
     def _reject(self, code: str, reason: str, meta: dict | None):
         """Refuse a feedforward: counted by code; meta names the trial only for a message of this run."""
@@ -462,7 +462,7 @@ class StageNode(ManagedExperimentNode):
                       clipped_nonfinite=rep["nonfinite"], clipped_below=rep["below_zero"],
                       clipped_above=rep["above_v_max"])
         self.pub_done.publish(wire.status_msg("stage_node", wire.OK, f"trial {tr['trial']} done", values,
-                                              key=self.key))
+                                              key=self.key, raw=True))
         self._trial = None
         self._status(wire.OK, "idle", "idle", {"run": tr["run"], "last_trial": tr["trial"]})
 

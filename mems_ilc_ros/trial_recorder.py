@@ -389,7 +389,7 @@ class TrialRecorder(ExperimentNode):
             "messages": sum(self.counts.values()), "recorded": format_keys(keys),
             "complete": format_keys(self.ledger.complete) if message == "recording" else "",
             "incomplete": format_keys(incomplete),
-            **{f"refused_{k}": n for k, n in sorted(self.refused.items())}}, key=self.key))
+            **{f"refused_{k}": n for k, n in sorted(self.refused.items())}}, key=self.key, raw=True))
 
     def close(self):
         """Write metadata.yaml and the MCAP summary; safe to call twice."""

@@ -20,6 +20,7 @@ written with repr, so they read back exactly).
 from __future__ import annotations
 
 from array import array
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -152,8 +153,32 @@ def subscribe(node, name: str, callback, topic: str | None = None, qos: QoSProfi
     A topic of a type in RAW_TYPES hands its callback the message's CDR bytes, which the parse
     functions below read (cdr.py): rclpy does not build its message object."""
     t = TOPICS[name]
+    if t.type is DiagnosticStatus:
+        callback = _status_reader(node, name, callback)
     return node.create_subscription(t.type, topic or name, callback, qos or t.sub_qos,
                                     event_callbacks=match_events(node, "sub"), raw=t.type in RAW_TYPES)
+
+
+def _status_reader(node, name: str, callback):
+    """callback of a status topic, handed the status its CDR bytes hold (cdr.DiagnosticStatus: the fields
+    and values of rclpy's, read-only; one decode in the process for all its readers, none for a status
+    the process wrote). Bytes that are no status are dropped (where rclpy dropped them unseen): logged the
+    first time, and counted in the node's refused counts (malformed_<topic>) where it keeps them by name."""
+    dropped = [0]
+
+    def on_bytes(data):
+        try:
+            msg = status_of(data)
+        except WireError as exc:
+            dropped[0] += 1
+            refused = getattr(node, "refused", None)
+            if isinstance(refused, Counter):
+                refused[f"malformed_{name}"] += 1
+            if dropped[0] == 1:
+                node.get_logger().warn(f"{name}: {exc}: dropped (later ones are counted only)")
+            return
+        return callback(msg)
+    return on_bytes
 
 
 # A node's match report (in its /diagnostics values): for each of its publishers of a graph topic the
@@ -213,9 +238,11 @@ class AuthFailure(WireError):
 
 
 # the types whose CDR bytes cdr.py writes and reads: a camera frame's trigger, measurement and exposure,
-# and every series; the builders below give their bytes with raw=True, for a publisher to send as they are
+# every series, and every status (a status topic's reader is handed the decoded status: _status_reader);
+# the builders below give their bytes with raw=True, for a publisher to send as they are
 RAW_TYPES = {Header: cdr.header_spare, JointState: cdr.joint_state_spare,
-             Float64MultiArray: cdr.float64_multi_array_spare}  # each: (message, bytes after its last field)
+             Float64MultiArray: cdr.float64_multi_array_spare,
+             DiagnosticStatus: cdr.diagnostic_status_spare}  # each: (message, bytes after its last field)
 _BYTES = (bytes, bytearray, memoryview)
 
 
@@ -591,7 +618,28 @@ def _status_parts(msg: DiagnosticStatus, kvs) -> list:
     return [msg.name, str(level_of(msg)), msg.message] + [f"{kv.key}={kv.value}" for kv in kvs]
 
 
-def status_msg(name: str, level: int, message: str, values: dict, key: bytes | None = None) -> DiagnosticStatus:
+def status_msg(name: str, level: int, message: str, values: dict, key: bytes | None = None, raw: bool = False):
+    """A status: rclpy's DiagnosticStatus, or with raw its CDR bytes (cdr.py), whose decode is kept for its
+    readers in the process (the publisher's own /diagnostics among them), made from what was written."""
+    if raw:
+        lv = level if isinstance(level, int) else level[0]
+        kvs = [(str(k), repr(float(v)) if isinstance(v, (float, np.floating)) else str(v)) for k, v in values.items()]
+        if "\x00" in name or "\x00" in message or any("\x00" in k or "\x00" in v for k, v in kvs):
+            # rclpy's message sends a string up to its first NUL: so do these bytes, and the tag covers them
+            name, message = _c_string(name), _c_string(message)
+            kvs = [(_c_string(k), _c_string(v)) for k, v in kvs]
+        if key is not None:
+            kvs.append((MAC, auth.tag(key, name, str(lv), message, *(f"{k}={v}" for k, v in kvs))))
+        try:
+            data = cdr.diagnostic_status(lv, name, message, "mems_ilc_ros", kvs)
+        except cdr.CdrError as exc:
+            raise WireError(f"status {name!r}: {exc}") from None
+        if len(data) <= KEPT_BYTES:
+            status = cdr.DiagnosticStatus(bytes([lv]), name, message, "mems_ilc_ros",
+                                          tuple(cdr.KeyValue(*kv) for kv in kvs))
+            _keep(_decodes, (RAW_TYPES[DiagnosticStatus], data), (status, 0))
+            _keep(_own, (DiagnosticStatus, data), True)
+        return data
     msg = DiagnosticStatus()
     msg.level = bytes([level]) if isinstance(level, int) else level
     msg.name = name
@@ -605,8 +653,20 @@ def status_msg(name: str, level: int, message: str, values: dict, key: bytes | N
     return msg
 
 
-def status_values(msg: DiagnosticStatus, key: bytes | None = None) -> dict:
-    """The key values (without the tag); AuthFailure when key is given and the tag is missing or wrong."""
+def _c_string(text: str) -> str:
+    return text.split("\x00", 1)[0]
+
+
+def status_of(msg):
+    """The status msg is (rclpy's, or cdr.py's) or its CDR bytes hold (cdr.DiagnosticStatus); WireError for
+    bytes that are no status."""
+    return _message(msg, DiagnosticStatus) if isinstance(msg, _BYTES) else msg
+
+
+def status_values(msg, key: bytes | None = None) -> dict:
+    """The key values (without the tag) of a status or its bytes; AuthFailure when key is given and the tag
+    is missing or wrong."""
+    msg = status_of(msg)
     kvs = list(msg.values)
     tag_hex = None
     if kvs and kvs[-1].key == MAC:
@@ -698,7 +758,7 @@ def parse_beta(msg, key: bytes | None = None):
 
 
 # ---- per-trial metrics (ilc/metrics): the summary of a trial in SI key values
-def metrics_msg(run: int, summary: dict, record: dict | None = None, key: bytes | None = None) -> DiagnosticStatus:
+def metrics_msg(run: int, summary: dict, record: dict | None = None, key: bytes | None = None, raw: bool = False):
     """A trial's summary (um) as SI key/values: <metric>_m, beta, s<i>/<metric>_m per stage, the cycle's
     refused_* counts, and record: what the trial's learning used (record_* counts, for the recorder)."""
     values = {"run": run, "trial": summary["trial"], "attempts": summary["attempts"], "learning": summary["learning"],
@@ -714,7 +774,7 @@ def metrics_msg(run: int, summary: dict, record: dict | None = None, key: bytes 
     put("", summary)
     for i, st in enumerate(summary.get("stages", [])):
         put(f"s{i}/", st)
-    return status_msg("ilc_node", OK, f"trial {summary['trial']}", values, key=key)
+    return status_msg("ilc_node", OK, f"trial {summary['trial']}", values, key=key, raw=raw)
 
 
 def summary_from_metrics(msg: DiagnosticStatus, key: bytes | None = None) -> dict:

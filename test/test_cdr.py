@@ -189,3 +189,45 @@ def test_names_read_and_written_again_are_the_same_only_for_the_same_bytes():
             d.name.append("changed")  # the caller's list: the next reading is not touched
     assert cdr.decode_joint_state(cdr.joint_state(1, "", ["stage0", "stage1"], b"", b"", b"")).name == \
         ["stage0", "stage1"]
+
+
+def test_a_status_written_and_read_as_rclpy_writes_and_reads_it():
+    """diagnostic_msgs/DiagnosticStatus: ours read by rclpy as the same fields, rclpy's (padding as its buffer
+    held) read by ours the same, of the same length; every prefix, a NUL and bad UTF-8 in a value refused."""
+    from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+    rng = random.Random(11)
+    for _ in range(600):
+        level = rng.randrange(256)
+        name, message, hw = _text(rng), _text(rng), _text(rng)
+        kvs = [(_text(rng), _text(rng)) for _ in range(rng.randrange(0, 9))]
+        ours = cdr.diagnostic_status(level, name, message, hw, kvs)
+        back = deserialize_message(ours, DiagnosticStatus)
+        assert (back.level, back.name, back.message, back.hardware_id) == (bytes([level]), name, message, hw)
+        assert [(kv.key, kv.value) for kv in back.values] == kvs
+        theirs = bytes(serialize_message(back))
+        assert len(theirs) == len(ours)
+        for data in (ours, theirs):
+            d = cdr.decode_diagnostic_status(data, strict=True)
+            assert (d.level, d.name, d.message, d.hardware_id) == (bytes([level]), name, message, hw)
+            assert [(kv.key, kv.value) for kv in d.values] == kvs
+    data = cdr.diagnostic_status(1, "stage_node", "idle", "mems_ilc_ros", [("trial", "34"), ("mac", "ab")])
+    for cut in range(len(data)):
+        with pytest.raises(cdr.CdrError):
+            cdr.decode_diagnostic_status(data[:cut])
+    i = data.index(b"34\x00")
+    assert cdr.decode_diagnostic_status(data[:i] + b"5" + data[i + 1:]).values[0].value == "54"
+    for bad, what in ((b"\x00", "NUL"), (b"\xff", "UTF-8")):  # in place of the value's "3"
+        with pytest.raises(cdr.CdrError, match=what):
+            cdr.decode_diagnostic_status(data[:i] + bad + data[i + 1:])
+    count_at = data.index(b"\x06\x00\x00\x00trial") - 4  # the values' count, before the first key
+    assert data[count_at:count_at + 4] == struct.pack("<I", 2)
+    with pytest.raises(cdr.CdrError, match="cut short"):  # a count of values far beyond the bytes there are
+        cdr.decode_diagnostic_status(data[:count_at] + struct.pack("<I", 2 ** 16) + data[count_at + 4:])
+    with pytest.raises(cdr.CdrError, match="more than"):
+        cdr.decode_diagnostic_status(data[:count_at] + struct.pack("<I", 2 ** 32 - 1) + data[count_at + 4:])
+    with pytest.raises(cdr.CdrError, match="NUL"):
+        cdr.diagnostic_status(0, "a\x00b", "", "", [])
+    with pytest.raises(cdr.CdrError, match="spare|bytes after"):
+        cdr.decode_diagnostic_status(data + bytes(4), strict=True)
+    with pytest.raises(TypeError):  # what every reader shares cannot be changed by one of them
+        cdr.decode_diagnostic_status(data).values[0] = cdr.KeyValue("trial", "4")

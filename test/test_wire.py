@@ -334,3 +334,69 @@ raise SystemExit(node_common.run_node(Probe))
                        env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST"))
     assert r.returncode == 0, r.stderr[-2000:]
     assert out.read_text() == "False 0"
+
+
+def test_a_status_as_bytes_reads_as_the_message_does_and_its_kept_decode_is_a_fresh_ones():
+    """status_msg(raw=True): the CDR of rclpy's status, field for field; its values, level and message read the
+    same from the bytes, the message and rclpy's bytes; the tag covers the bytes; the decode kept for the
+    process's readers is the fresh decode's; a status that fails to encode says so in one line."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    values = {"state": "playing", "trial": 3, "beta": 0.97125, "x": np.float64(1e-7), "path": "a b=c"}
+    msg = wire.status_msg("stage_node", wire.WARN, "playing trial 3", values, key=KEY)
+    wire._decodes.clear()
+    raw = wire.status_msg("stage_node", wire.WARN, "playing trial 3", values, key=KEY, raw=True)
+    assert isinstance(raw, bytes) and len(wire._decodes) == 1
+    kept = wire.status_of(raw)
+    assert repr(deserialize_message(raw, wire.DiagnosticStatus)) == repr(msg)
+    want = wire.status_values(msg, key=KEY)
+    for m in (raw, kept, serialize_message(msg), msg):
+        assert wire.status_values(m, key=KEY) == want
+        assert wire.level_of(wire.status_of(m)) == wire.WARN[0] and wire.status_of(m).message == "playing trial 3"
+    wire._decodes.clear()
+    fresh = wire.status_of(bytes(raw))
+    assert fresh is not kept and fresh == kept and type(fresh.values[0]) is type(kept.values[0])
+    for at in (raw.index(b"playing"), raw.index(b"0.97125"), len(raw) - 3):  # message, a value, the tag
+        with pytest.raises(wire.AuthFailure):
+            wire.status_values(raw[:at] + bytes([raw[at] ^ 1]) + raw[at + 1:], key=KEY)
+    with pytest.raises(wire.WireError, match="do not decode as diagnostic_msgs/msg/DiagnosticStatus"):
+        wire.status_values(raw[:-9])
+    # a NUL in a string: rclpy's message sends the string up to it, and so do the bytes, under their tag
+    nul = wire.status_msg("stage_node", wire.OK, "a\x00b", {"k\x00x": "v\x00y"}, key=KEY, raw=True)
+    assert wire.status_of(nul).message == "a" and wire.status_values(nul, key=KEY) == {"k": "v"}
+    obj = wire.status_msg("stage_node", wire.OK, "a\x00b", {"k\x00x": "v\x00y"}, key=KEY)
+    assert deserialize_message(serialize_message(obj), wire.DiagnosticStatus).message == "a"
+
+
+def test_a_status_topics_reader_is_handed_the_status_and_drops_bytes_that_are_none():
+    """wire.subscribe of a status topic: the callback gets the status (fields as rclpy's); bytes that are no
+    status are dropped, counted in the node's refused (malformed_<topic>) and logged once."""
+    from collections import Counter
+
+    class FakeNode:
+        def __init__(self):
+            self.refused, self.logged, self.subs = Counter(), [], []
+
+        def create_subscription(self, cls, topic, callback, qos, event_callbacks=None, raw=False):
+            self.subs.append((cls, topic, raw))
+            self.callback = callback
+
+        def get_logger(self):
+            return type("L", (), {"warn": lambda _s, text: self.logged.append(text)})()
+
+    node, got = FakeNode(), []
+    wire.subscribe(node, "stage/status", got.append)
+    assert node.subs == [(wire.DiagnosticStatus, "stage/status", True)]
+    raw = wire.status_msg("stage_node", wire.OK, "idle", {"state": "idle"}, key=KEY, raw=True)
+    node.callback(raw)
+    assert len(got) == 1 and got[0].name == "stage_node" and wire.status_values(got[0], key=KEY) == {"state": "idle"}
+    for _ in range(3):
+        node.callback(raw[:-7])
+    assert len(got) == 1 and node.refused["malformed_stage/status"] == 3 and len(node.logged) == 1
+    assert "stage/status" in node.logged[0] and "\n" not in node.logged[0]
+    for refused in (0, None):  # a node that counts otherwise (the live view's int) or not at all: logged once
+        other = FakeNode()
+        other.refused = refused
+        wire.subscribe(other, "ilc/status", got.append)
+        for _ in range(3):
+            other.callback(b"\x00\x01\x00\x00\x07")
+        assert other.refused == refused and len(other.logged) == 1 and len(got) == 1
