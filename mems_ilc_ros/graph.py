@@ -181,6 +181,10 @@ class Driver(Node):
     def _on_clock(self, msg):
         self.clock_ns = wire.stamp_ns(msg.clock)  # shown, never acted on: /clock carries no tag
 
+    def malformed_status(self, _topic):
+        """wire.subscribe: bytes on a status topic that are no status: counted with the forged ones."""
+        self.forged += 1
+
     def _tagged(self, handler):
         def on_message(msg):
             try:

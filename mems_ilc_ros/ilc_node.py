@@ -75,6 +75,10 @@ class IlcNode(ExperimentNode):
                 self._do(self.cycle.handle(event))
         return on_message
 
+    def malformed_status(self, topic):
+        """wire.subscribe: bytes on a status topic that are no status, counted as a malformed message is."""
+        self._do(self.cycle.handle(tc.Forged(time.monotonic(), topic, "malformed")))
+
     def _truth(self, msg, now):
         meta, x = wire.parse_series(msg, wire.UM, key=self.key)
         return tc.Truth(now, wire.trial_key(meta), wire.meta_int(meta, "start"), x)

@@ -248,7 +248,9 @@ class TrialRecorder(ExperimentNode):
         """Write one message; returns False for bytes that are no message of the topic's type (every reader
         of the bag would fail on them) and for a copy of a trial's metrics already in the bag."""
         try:
-            if cls in wire.RAW_TYPES:  # cdr.py's reading, strict as the bag's readers are
+            if cls is wire.DiagnosticStatus:  # its values read below, and by the ledger: one decode
+                msg = wire.decode_checked(cls, raw)
+            elif cls in wire.RAW_TYPES:  # cdr.py's reading, strict as the bag's readers are
                 wire.check_decodes(cls, raw)
                 msg = raw  # the ledger parses the bytes: wire keeps the parse for all their readers
             else:  # the bag's readers' own reading (rosbags): its message has the fields the ledger reads

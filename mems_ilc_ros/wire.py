@@ -162,8 +162,11 @@ def subscribe(node, name: str, callback, topic: str | None = None, qos: QoSProfi
 def _status_reader(node, name: str, callback):
     """callback of a status topic, handed the status its CDR bytes hold (cdr.DiagnosticStatus: the fields
     and values of rclpy's, read-only; one decode in the process for all its readers, none for a status
-    the process wrote). Bytes that are no status are dropped (where rclpy dropped them unseen): logged the
-    first time, and counted in the node's refused counts (malformed_<topic>) where it keeps them by name."""
+    the process wrote). Bytes that are no status (rclpy would drop them, or hand over a string cut at a NUL
+    or with its bad bytes replaced, whose tag then fails) are not handed over: a node with a
+    malformed_status(topic) method is told (the ILC counts them as its cycle counts refused messages),
+    else they are counted in the node's refused counts (malformed_<topic>) where it keeps them by name;
+    logged the first time."""
     dropped = [0]
 
     def on_bytes(data):
@@ -171,8 +174,11 @@ def _status_reader(node, name: str, callback):
             msg = status_of(data)
         except WireError as exc:
             dropped[0] += 1
+            told = getattr(node, "malformed_status", None)
             refused = getattr(node, "refused", None)
-            if isinstance(refused, Counter):
+            if callable(told):
+                told(name)
+            elif isinstance(refused, Counter):
                 refused[f"malformed_{name}"] += 1
             if dropped[0] == 1:
                 node.get_logger().warn(f"{name}: {exc}: dropped (later ones are counted only)")
@@ -277,6 +283,15 @@ def check_decodes(cls, data: bytes) -> None:
     _raw(cls, lambda: _decoded(read, data) if type(data) is bytes else read(data), True)
 
 
+def decode_checked(cls, data: bytes):
+    """check_decodes(cls, data) and the message: one decode (none for a writer's own bytes, whose decode is
+    kept), for the recorder, which reads a status's values after it checks it."""
+    if type(data) is bytes and (cls, data) in _own:
+        return _message(data, cls)
+    read = RAW_TYPES[cls]
+    return _raw(cls, lambda: _decoded(read, data) if type(data) is bytes else read(data), True)
+
+
 def ros_type_name(cls) -> str:
     """'std_msgs/msg/Float64MultiArray' for std_msgs.msg.Float64MultiArray."""
     return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
@@ -314,9 +329,13 @@ def _check_tag(key, tag_hex, what, *parts):
 # trial's series of many stages, hundreds of MB, would be held after its readers are done), the last
 # _KEPT of each kind (a tick's frames are all measured, and sent, before the first is read): at most
 # about 64 MB in all (a kept parse holds the bytes of its own key and of the decode it read or its writer's
-# copy, and the writers' bytes are kept apart). What fails is not kept: it fails again.
+# copy, and the writers' bytes are kept apart). A status's decode is its strings, one Python object each,
+# about ten times its bytes for short ones: a status's is kept up to STATUS_KEPT_BYTES (a run's statuses are
+# 0.2-2 KB; a 256-stage trial's metrics about 60 KB), a peer's 64 of them about 25 MB. What fails is not
+# kept: it fails again.
 _KEPT = 64
 KEPT_BYTES = 1 << 18
+STATUS_KEPT_BYTES = 1 << 14
 _parsed, _decodes, _own = {}, {}, {}
 _seeding = [True]  # the writers keep their parse (_seed): keep_own_parses
 
@@ -325,7 +344,7 @@ def keep_own_parses(on: bool) -> None:
     """Whether the writers keep the parse of their own bytes for readers in this process (on by default).
     run_node turns it off in a process of one node, where no reader takes the node's own messages from it:
     each kept parse cost its writer 2-11 us (a trigger, a measurement) for nobody. The readers' memo is
-    kept either way."""
+    kept either way, and so is a status's decode (status_msg): the node's own /diagnostics reads it."""
     _seeding[0] = bool(on)
     if not on:
         _parsed.clear(), _own.clear()
@@ -360,7 +379,8 @@ def _seed(parse, key, data: bytes, result, cls) -> bytes:
 
 def _decoded(read, data: bytes):
     """read(data): (message, spare bytes), kept."""
-    return _kept(_decodes, (read, data), lambda: read(data)) if len(data) <= KEPT_BYTES else read(data)
+    limit = STATUS_KEPT_BYTES if read is cdr.diagnostic_status_spare else KEPT_BYTES
+    return _kept(_decodes, (read, data), lambda: read(data)) if len(data) <= limit else read(data)
 
 
 def _memoized(parse):

@@ -400,3 +400,42 @@ def test_a_status_topics_reader_is_handed_the_status_and_drops_bytes_that_are_no
         for _ in range(3):
             other.callback(b"\x00\x01\x00\x00\x07")
         assert other.refused == refused and len(other.logged) == 1 and len(got) == 1
+    told = FakeNode()  # a node that counts them its own way (the ILC's cycle, the driver) is told instead
+    told.malformed_status = lambda topic: told.logged.append(("told", topic))
+    wire.subscribe(told, "ilc/command", got.append)
+    told.callback(b"\x00\x01\x00\x00\x07")
+    told.callback(b"\x00\x01\x00\x00\x07")
+    assert told.logged.count(("told", "ilc/command")) == 2 and not told.refused and len(got) == 1
+
+
+def test_a_peers_big_status_is_decoded_each_time_and_not_kept_the_recorders_check_decodes_once(monkeypatch):
+    """A status's decode (its strings, ten times its bytes for short ones) is kept up to STATUS_KEPT_BYTES: a
+    peer's larger ones are decoded for each reader and never held; the recorder's checked decode of a status
+    decodes it once, none for the process's own."""
+    import collections
+    from mems_ilc_ros import cdr
+    calls = collections.Counter()
+    real = cdr.diagnostic_status_spare
+
+    def counting(data):
+        calls[len(data)] += 1
+        return real(data)
+    monkeypatch.setattr(cdr, "diagnostic_status_spare", counting)
+    monkeypatch.setitem(wire.RAW_TYPES, wire.DiagnosticStatus, counting)
+    wire._decodes.clear(), wire._own.clear()
+    small = cdr.diagnostic_status(0, "peer", "x", "hw", [("k", "v")] * 10)
+    big = cdr.diagnostic_status(0, "peer", "x", "hw", [("k", "v")] * 2000)
+    assert len(small) < wire.STATUS_KEPT_BYTES < len(big) < wire.KEPT_BYTES
+    for data in (small, big):
+        for _ in range(3):
+            wire.status_values(data)
+    assert calls[len(small)] == 1 and calls[len(big)] == 3
+    assert not any(big in k for k in wire._decodes)
+    calls.clear()
+    m = wire.decode_checked(wire.DiagnosticStatus, big)
+    assert calls[len(big)] == 1 and len(m.values) == 2000
+    with pytest.raises(wire.WireError, match="after the message's last field"):
+        wire.decode_checked(wire.DiagnosticStatus, small + bytes(4))
+    own = wire.status_msg("stage_node", wire.OK, "idle", {"state": "idle"}, raw=True)
+    calls.clear()
+    assert wire.decode_checked(wire.DiagnosticStatus, own).values[0].value == "idle" and not calls
