@@ -273,23 +273,29 @@ def _raw(cls, make, strict: bool):
         raise WireError(f"bytes that do not decode as {ros_type_name(cls)}: {exc}") from None
 
 
+def _is_own(cls, data) -> bool:
+    """A writer of this process made data: cdr.py's bytes of a cls message, no byte after."""
+    return type(data) is bytes and (cls, data) in _own
+
+
+def _strict(cls, data):
+    """The message of a RAW_TYPES type in data, refusing more than 3 bytes after it (WireError); kept."""
+    read = RAW_TYPES[cls]
+    return _raw(cls, lambda: _decoded(read, data) if type(data) is bytes else read(data), True)
+
+
 def check_decodes(cls, data: bytes) -> None:
     """decode(cls, data, strict=True) without the message: WireError for bytes that are no message of a
     RAW_TYPES type, or hold more than 3 bytes after it. The decode is kept for the parses of the same
     bytes (below): the recorder checks what the other nodes parse."""
-    if type(data) is bytes and (cls, data) in _own:  # a writer of this process made them: cdr.py's cls, no byte after
-        return
-    read = RAW_TYPES[cls]
-    _raw(cls, lambda: _decoded(read, data) if type(data) is bytes else read(data), True)
+    if not _is_own(cls, data):
+        _strict(cls, data)
 
 
 def decode_checked(cls, data: bytes):
     """check_decodes(cls, data) and the message: one decode (none for a writer's own bytes, whose decode is
     kept), for the recorder, which reads a status's values after it checks it."""
-    if type(data) is bytes and (cls, data) in _own:
-        return _message(data, cls)
-    read = RAW_TYPES[cls]
-    return _raw(cls, lambda: _decoded(read, data) if type(data) is bytes else read(data), True)
+    return _message(data, cls) if _is_own(cls, data) else _strict(cls, data)
 
 
 def ros_type_name(cls) -> str:
@@ -634,43 +640,45 @@ def _trigger(msg, key):
 _parse_trigger = _memoized(_trigger)
 
 
+HARDWARE_ID = "mems_ilc_ros"  # every status's hardware_id
+
+
+def _tag_parts(name: str, level: int, message: str, pairs) -> list:
+    """What a status's tag covers: its name, level, message and (key, value) pairs, in order."""
+    return [name, str(level), message] + [f"{k}={v}" for k, v in pairs]
+
+
 def _status_parts(msg: DiagnosticStatus, kvs) -> list:
-    return [msg.name, str(level_of(msg)), msg.message] + [f"{kv.key}={kv.value}" for kv in kvs]
+    return _tag_parts(msg.name, level_of(msg), msg.message, ((kv.key, kv.value) for kv in kvs))
 
 
 def status_msg(name: str, level: int, message: str, values: dict, key: bytes | None = None, raw: bool = False):
     """A status: rclpy's DiagnosticStatus, or with raw its CDR bytes (cdr.py), whose decode is kept for its
     readers in the process (the publisher's own /diagnostics among them), made from what was written."""
-    if raw:
-        lv = level if isinstance(level, int) else level[0]
-        kvs = [(str(k), repr(float(v)) if isinstance(v, (float, np.floating)) else str(v)) for k, v in values.items()]
-        if "\x00" in name or "\x00" in message or any("\x00" in k or "\x00" in v for k, v in kvs):
-            # rclpy's message sends a string up to its first NUL: so do these bytes, and the tag covers them
-            name, message = _c_string(name), _c_string(message)
-            kvs = [(_c_string(k), _c_string(v)) for k, v in kvs]
+    lv = level if isinstance(level, int) else level[0]
+    kvs = [(str(k), repr(float(v)) if isinstance(v, (float, np.floating)) else str(v)) for k, v in values.items()]
+    if not raw:
+        msg = DiagnosticStatus(name=name, message=message, hardware_id=HARDWARE_ID)
+        msg.level = bytes([lv])
         if key is not None:
-            kvs.append((MAC, auth.tag(key, name, str(lv), message, *(f"{k}={v}" for k, v in kvs))))
-        try:
-            data = cdr.diagnostic_status(lv, name, message, "mems_ilc_ros", kvs)
-        except cdr.CdrError as exc:
-            raise WireError(f"status {name!r}: {exc}") from None
-        if len(data) <= KEPT_BYTES:
-            status = cdr.DiagnosticStatus(bytes([lv]), name, message, "mems_ilc_ros",
-                                          tuple(cdr.KeyValue(*kv) for kv in kvs))
-            _keep(_decodes, (RAW_TYPES[DiagnosticStatus], data), (status, 0))
-            _keep(_own, (DiagnosticStatus, data), True)
-        return data
-    msg = DiagnosticStatus()
-    msg.level = bytes([level]) if isinstance(level, int) else level
-    msg.name = name
-    msg.message = message
-    msg.hardware_id = "mems_ilc_ros"
-    kvs = [KeyValue(key=str(k), value=(repr(float(v)) if isinstance(v, (float, np.floating)) else str(v)))
-           for k, v in values.items()]
+            kvs.append((MAC, auth.tag(key, *_tag_parts(name, lv, message, kvs))))
+        msg.values = [KeyValue(key=k, value=v) for k, v in kvs]
+        return msg
+    if "\x00" in name or "\x00" in message or any("\x00" in k or "\x00" in v for k, v in kvs):
+        # rclpy's message sends a string up to its first NUL: so do these bytes, and the tag covers them
+        name, message = _c_string(name), _c_string(message)
+        kvs = [(_c_string(k), _c_string(v)) for k, v in kvs]
     if key is not None:
-        kvs.append(KeyValue(key=MAC, value=auth.tag(key, *_status_parts(msg, kvs))))
-    msg.values = kvs
-    return msg
+        kvs.append((MAC, auth.tag(key, *_tag_parts(name, lv, message, kvs))))
+    try:
+        data = cdr.diagnostic_status(lv, name, message, HARDWARE_ID, kvs)
+    except cdr.CdrError as exc:
+        raise WireError(f"status {name!r}: {exc}") from None
+    if len(data) <= KEPT_BYTES:
+        status = cdr.DiagnosticStatus(bytes([lv]), name, message, HARDWARE_ID, tuple(cdr.KeyValue(*kv) for kv in kvs))
+        _keep(_decodes, (RAW_TYPES[DiagnosticStatus], data), (status, 0))
+        _keep(_own, (DiagnosticStatus, data), True)
+    return data
 
 
 def _c_string(text: str) -> str:
@@ -708,7 +716,7 @@ def numeric(value) -> str | None:
 
 
 def diagnostics_msg(node: str, level: int, message: str, values: dict, t_ns: int,
-                    hardware_id: str = "mems_ilc_ros"):
+                    hardware_id: str = HARDWARE_ID):
     """/diagnostics: a DiagnosticArray stamped t_ns with one status named 'mems_ilc_ros: <node>', whose key
     values are the numeric ones of values (text values such as a path are left out; the message says the
     state in words for the diagnostics tools)."""
